@@ -1,0 +1,1 @@
+"""fv exporter: torch -> ONNX graphs and bundles (see DESIGN §3, §4)."""

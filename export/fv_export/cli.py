@@ -1,0 +1,54 @@
+"""The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from fv_runtime.contract import MANIFEST_NAME, BundleError
+from fv_runtime.logs import setup_logging
+
+from .base_model_file import BaseModelArrays, ModelFileError
+from .bundle_writer import write_base_bundle
+from .onnx_graphs import ExportError
+
+log = logging.getLogger("fv_export")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="fv-export", description="Export fv models to ONNX bundles.")
+    parser.add_argument("-v", "--verbose", action="store_true")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    p = sub.add_parser("base", help="bundle a base model file written by fv-train base")
+    p.add_argument("model", type=Path, help="base model file (.npz)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
+    p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
+    p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    return parser
+
+
+def _cmd_base(args: argparse.Namespace) -> int:
+    out = args.out
+    if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
+        raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
+    model = BaseModelArrays.load(args.model)
+    write_base_bundle(model, out, seed=args.seed)
+    log.info("wrote bundle %s (dims %s)", out, model.dims())
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    setup_logging(args.verbose)
+    try:
+        return {"base": _cmd_base}[args.command](args)
+    except (ModelFileError, ExportError, BundleError, OSError) as exc:
+        log.error("fv-export %s: error: %s", args.command, exc)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

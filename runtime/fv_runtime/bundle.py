@@ -1,0 +1,201 @@
+"""Loading and validating a bundle directory (see :mod:`fv_runtime.contract`).
+
+:func:`load_bundle` checks the manifest, that the directory holds exactly the listed files,
+their sha256, and the header of every array. ONNX sessions are made on first use by
+:meth:`Bundle.session`, which checks the graph's metadata and its inputs and outputs against
+the manifest.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from .contract import (
+    CONTRACT_VERSION,
+    MANIFEST_NAME,
+    META_CONTRACT_VERSION,
+    META_GRAPH_NAME,
+    BundleError,
+    Manifest,
+    TensorSpec,
+    contract_major,
+)
+
+log = logging.getLogger(__name__)
+
+_ORT_DTYPES = {
+    "tensor(float)": "float32",
+    "tensor(float16)": "float16",
+    "tensor(int32)": "int32",
+    "tensor(int64)": "int64",
+    "tensor(uint8)": "uint8",
+}
+
+
+def default_bundle_path() -> Path:
+    """The bundle shipped inside the package (``fv_runtime/data/default_bundle``)."""
+    return Path(str(resources.files("fv_runtime") / "data" / "default_bundle"))
+
+
+def sha256_file(path: Path) -> str:
+    """Hex sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+class Bundle:
+    """A validated bundle directory.
+
+    Attributes:
+        root: the bundle directory.
+        manifest: its parsed :class:`~fv_runtime.contract.Manifest`.
+        sha256: sha256 of ``manifest.json``; as the manifest lists the sha256 of every other
+            file, this identifies the whole bundle.
+    """
+
+    def __init__(self, root: Path, manifest: Manifest, sha256: str):
+        self.root = root
+        self.manifest = manifest
+        self.sha256 = sha256
+        self._arrays: dict[str, np.ndarray] = {}
+        self._sessions: dict[str, object] = {}
+
+    def __repr__(self) -> str:
+        return f"Bundle({str(self.root)!r}, sha256={self.sha256[:12]})"
+
+    def array(self, name: str) -> np.ndarray:
+        """The array ``name``, loaded once and read-only, with the manifest's dtype and shape."""
+        if name not in self._arrays:
+            spec = self.manifest.arrays.get(name)
+            if spec is None:
+                raise BundleError(f"bundle {self.root} has no array {name!r}")
+            arr = np.load(self.root / spec.file, allow_pickle=False)
+            arr.setflags(write=False)
+            self._arrays[name] = arr
+        return self._arrays[name]
+
+    def session(self, name: str):
+        """The onnxruntime session of graph ``name``, made once and checked against the manifest."""
+        if name not in self._sessions:
+            import onnxruntime as ort
+
+            spec = self.manifest.graphs.get(name)
+            if spec is None:
+                raise BundleError(f"bundle {self.root} has no graph {name!r}")
+            opts = ort.SessionOptions()
+            opts.log_severity_level = 3
+            try:
+                sess = ort.InferenceSession(str(self.root / spec.file), opts, providers=["CPUExecutionProvider"])
+            except Exception as exc:  # onnxruntime raises its own exception types
+                raise BundleError(f"graph {name} ({spec.file}) cannot be loaded: {exc}") from None
+            meta = sess.get_modelmeta().custom_metadata_map
+            if meta.get(META_GRAPH_NAME) != name:
+                raise BundleError(
+                    f"graph {name}: {spec.file} says it is graph {meta.get(META_GRAPH_NAME)!r} in its metadata"
+                )
+            version = meta.get(META_CONTRACT_VERSION, "missing")
+            if version == "missing" or contract_major(version) != contract_major(CONTRACT_VERSION):
+                raise BundleError(f"graph {name}: contract version {version} in its metadata, expected {CONTRACT_VERSION}")
+            self._check_io(name, "inputs", spec.inputs, sess.get_inputs())
+            self._check_io(name, "outputs", spec.outputs, sess.get_outputs())
+            self._sessions[name] = sess
+        return self._sessions[name]
+
+    def _check_io(self, graph: str, what: str, expected: tuple[TensorSpec, ...], actual: list) -> None:
+        exp_names = [t.name for t in expected]
+        act_names = [a.name for a in actual]
+        if exp_names != act_names:
+            raise BundleError(f"graph {graph}: {what} are {act_names} but the manifest says {exp_names}")
+        for t, a in zip(expected, actual):
+            dtype = _ORT_DTYPES.get(a.type, a.type)
+            shape = self.manifest.resolve_shape(t.shape, f"graph {graph}")
+            act_shape = tuple(s if isinstance(s, int) else None for s in a.shape)
+            if dtype != t.dtype or len(act_shape) != len(shape) or any(
+                s is not None and s != e for s, e in zip(act_shape, shape)
+            ):
+                raise BundleError(
+                    f"graph {graph}: {what[:-1]} {t.name} is {dtype}{list(a.shape)} "
+                    f"but the manifest says {t.dtype}{list(shape)}"
+                )
+
+    def check_graphs(self) -> None:
+        """Load every graph once (raises :class:`BundleError` for the first bad one)."""
+        for name in self.manifest.graphs:
+            self.session(name)
+
+
+def _listed_files(root: Path) -> set[str]:
+    out = set()
+    for p in root.rglob("*"):
+        if p.is_symlink():
+            target = p.resolve()
+            if root.resolve() not in target.parents:
+                raise BundleError(f"bundle {root}: {p.relative_to(root)} links outside the bundle directory")
+        if p.is_file():
+            out.add(p.relative_to(root).as_posix())
+    out.discard(MANIFEST_NAME)
+    return out
+
+
+def load_bundle(path: Path | str | None = None) -> Bundle:
+    """Load and validate the bundle at ``path`` (the embedded default when ``None``).
+
+    Raises:
+        BundleError: for a missing directory or manifest, a malformed manifest, an unknown
+            contract major version, a missing or extra file, a sha256 mismatch, a file name
+            that escapes the directory, or an array whose dtype or shape differ from the manifest.
+    """
+    root = Path(path) if path is not None else default_bundle_path()
+    if not root.is_dir():
+        raise BundleError(f"bundle directory {root} does not exist")
+    manifest_path = root / MANIFEST_NAME
+    if not manifest_path.is_file():
+        raise BundleError(f"{root} is not a bundle: it has no {MANIFEST_NAME}")
+    text = manifest_path.read_bytes()
+    try:
+        manifest = Manifest.from_json(text.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise BundleError(f"{manifest_path} is not UTF-8 text") from None
+    present = _listed_files(root)
+    missing = sorted(set(manifest.files) - present)
+    if missing:
+        raise BundleError(f"bundle {root} lacks file(s) its manifest lists: {', '.join(missing)}")
+    extra = sorted(present - set(manifest.files))
+    if extra:
+        raise BundleError(f"bundle {root} holds file(s) its manifest does not list: {', '.join(extra)}")
+    for name, digest in manifest.files.items():
+        file = root / name
+        if root.resolve() not in file.resolve().parents:
+            raise BundleError(f"bundle {root}: {name} resolves outside the bundle directory")
+        actual = sha256_file(file)
+        if actual != digest:
+            raise BundleError(f"bundle {root}: sha256 of {name} is {actual[:16]}..., the manifest says {digest[:16]}...")
+    for name, spec in manifest.arrays.items():
+        _check_array_header(root / spec.file, name, spec.dtype, manifest.resolve_shape(spec.shape, f"array {name}"))
+    log.debug("loaded bundle %s", root)
+    return Bundle(root, manifest, hashlib.sha256(text).hexdigest())
+
+
+def _check_array_header(path: Path, name: str, dtype: str, shape: tuple[int, ...]) -> None:
+    try:
+        with open(path, "rb") as fh:
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            header = read(fh)  # (shape, fortran_order, dtype)
+    except (ValueError, OSError) as exc:
+        raise BundleError(f"array {name}: {path.name} is not a .npy file: {exc}") from None
+    got_shape, fortran, got_dtype = header
+    if fortran or got_dtype.hasobject:
+        raise BundleError(f"array {name}: {path.name} must be C-ordered plain numbers")
+    if str(got_dtype) != dtype or tuple(got_shape) != shape:
+        raise BundleError(
+            f"array {name}: {path.name} holds {got_dtype}{list(got_shape)}, the manifest says {dtype}{list(shape)}"
+        )

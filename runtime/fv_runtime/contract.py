@@ -1,0 +1,261 @@
+"""The bundle contract: the one place that says what a bundle's manifest holds.
+
+A bundle is a directory with ``manifest.json``, ONNX graphs and ``.npy`` arrays. The
+exporter builds a :class:`Manifest` and writes it with :meth:`Manifest.to_json`; the runtime
+reads it back with :meth:`Manifest.from_json`, which validates every field and raises
+:class:`BundleError` naming the problem. Nothing about a bundle is inferred from tensor
+shapes or node names: every array, graph and dimension is declared here.
+
+Shapes in tensor specs are lists whose entries are ints or symbols; a symbol names an entry
+of ``Manifest.dims`` (for example ``["n_vertices", 3]``).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import asdict, dataclass, field
+from pathlib import PurePosixPath
+from typing import Any
+
+CONTRACT_VERSION = "1.0"
+MANIFEST_NAME = "manifest.json"
+GRAPH_ROLES = ("forward", "grad")
+DTYPES = ("float16", "float32", "int32", "int64", "uint8")
+# ONNX metadata_props keys that every graph of a bundle carries.
+META_GRAPH_NAME = "fv.graph_name"
+META_CONTRACT_VERSION = "fv.contract_version"
+
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+
+
+class BundleError(ValueError):
+    """A bundle is malformed, incomplete, tampered with or of an unsupported contract."""
+
+
+def contract_major(version: str) -> int:
+    """``"1.0"`` -> ``1``; raises :class:`BundleError` for a malformed version string."""
+    m = re.fullmatch(r"(\d+)\.(\d+)", str(version))
+    if not m:
+        raise BundleError(f"contract version {version!r} is not of the form MAJOR.MINOR")
+    return int(m.group(1))
+
+
+def check_relative_path(path: str, what: str) -> str:
+    """Refuse a bundle path that is absolute or climbs out of the bundle directory."""
+    if not isinstance(path, str) or not path:
+        raise BundleError(f"{what}: file name must be a non-empty string, got {path!r}")
+    p = PurePosixPath(path)
+    if p.is_absolute() or "\\" in path or ".." in p.parts or path.startswith("~") or ":" in path:
+        raise BundleError(f"{what}: file name {path!r} escapes the bundle directory")
+    if str(p) != path:
+        raise BundleError(f"{what}: file name {path!r} is not in normal form (use {str(p)!r})")
+    return path
+
+
+@dataclass(frozen=True)
+class TensorSpec:
+    """Name, dtype and shape (ints or symbols of ``Manifest.dims``) of one graph input/output."""
+
+    name: str
+    dtype: str
+    shape: tuple[int | str, ...]
+
+    @staticmethod
+    def from_dict(d: Any, what: str) -> TensorSpec:
+        d = _expect_dict(d, what, ("name", "dtype", "shape"))
+        name, dtype, shape = d["name"], d["dtype"], d["shape"]
+        if not isinstance(name, str) or not _NAME.match(name):
+            raise BundleError(f"{what}: tensor name {name!r} is not an identifier")
+        if dtype not in DTYPES:
+            raise BundleError(f"{what} {name}: dtype {dtype!r} is not one of {', '.join(DTYPES)}")
+        if not isinstance(shape, list) or not all(
+            (isinstance(s, int) and not isinstance(s, bool) and s >= 0) or isinstance(s, str) for s in shape
+        ):
+            raise BundleError(f"{what} {name}: shape must be a list of non-negative ints or symbols")
+        return TensorSpec(name, dtype, tuple(shape))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"name": self.name, "dtype": self.dtype, "shape": list(self.shape)}
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    """One ``.npy`` array of the bundle (bases, means, topology)."""
+
+    file: str
+    dtype: str
+    shape: tuple[int | str, ...]
+
+
+@dataclass(frozen=True)
+class GraphSpec:
+    """One ONNX graph: its file, role and the exact inputs and outputs it must have."""
+
+    file: str
+    role: str
+    inputs: tuple[TensorSpec, ...]
+    outputs: tuple[TensorSpec, ...]
+
+
+@dataclass(frozen=True)
+class Manifest:
+    """The parsed ``manifest.json`` of a bundle.
+
+    Attributes:
+        contract_version: ``"MAJOR.MINOR"``; the runtime refuses another major.
+        model: free-form description: name, units, colour space, coefficient semantics.
+        dims: symbol -> size (``n_vertices``, ``n_shape``, ``n_exp``, ``n_tex``, ...).
+        arrays: array name -> :class:`ArraySpec`.
+        graphs: graph name -> :class:`GraphSpec`.
+        files: every file of the bundle except the manifest -> its sha256 (hex).
+        licences: file names of the licence notices that travel with the bundle.
+        provenance: how the bundle was built (seed, counts, data source, versions, ...).
+    """
+
+    contract_version: str
+    model: dict[str, Any]
+    dims: dict[str, int]
+    arrays: dict[str, ArraySpec]
+    graphs: dict[str, GraphSpec]
+    files: dict[str, str]
+    licences: tuple[str, ...] = ()
+    provenance: dict[str, Any] = field(default_factory=dict)
+
+    def resolve_shape(self, shape: tuple[int | str, ...], what: str) -> tuple[int, ...]:
+        """Replace the symbols of ``shape`` by their sizes in :attr:`dims`."""
+        out = []
+        for s in shape:
+            if isinstance(s, str):
+                if s not in self.dims:
+                    raise BundleError(f"{what}: shape symbol {s!r} is not declared in dims")
+                out.append(self.dims[s])
+            else:
+                out.append(s)
+        return tuple(out)
+
+    def to_json(self) -> str:
+        """Serialise deterministically (sorted keys, two-space indent, trailing newline)."""
+        d = asdict(self)
+        d["arrays"] = {k: {"file": a.file, "dtype": a.dtype, "shape": list(a.shape)} for k, a in self.arrays.items()}
+        d["graphs"] = {
+            k: {
+                "file": g.file,
+                "role": g.role,
+                "inputs": [t.to_dict() for t in g.inputs],
+                "outputs": [t.to_dict() for t in g.outputs],
+            }
+            for k, g in self.graphs.items()
+        }
+        d["licences"] = list(self.licences)
+        return json.dumps(d, indent=2, sort_keys=True) + "\n"
+
+    @staticmethod
+    def from_json(text: str) -> Manifest:
+        """Parse and validate manifest text; every problem raises :class:`BundleError`."""
+        try:
+            raw = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise BundleError(f"{MANIFEST_NAME} is not valid JSON: {exc}") from None
+        d = _expect_dict(raw, MANIFEST_NAME, ("contract_version", "model", "dims", "arrays", "graphs", "files"))
+        version = d["contract_version"]
+        major = contract_major(version)
+        if major != contract_major(CONTRACT_VERSION):
+            raise BundleError(
+                f"bundle contract version {version} is not supported: this runtime reads major "
+                f"version {contract_major(CONTRACT_VERSION)} (contract {CONTRACT_VERSION})"
+            )
+        dims = _expect_dict(d["dims"], "dims", ())
+        for k, v in dims.items():
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise BundleError(f"dims: {k} must be a non-negative int, got {v!r}")
+        files = _expect_dict(d["files"], "files", ())
+        for name, digest in files.items():
+            check_relative_path(name, "files")
+            if name == MANIFEST_NAME:
+                raise BundleError("files: the manifest must not list itself")
+            if not isinstance(digest, str) or not _SHA256.match(digest):
+                raise BundleError(f"files: {name} has no valid sha256 (64 lower-case hex digits)")
+        arrays = {}
+        for name, a in _expect_dict(d["arrays"], "arrays", ()).items():
+            a = _expect_dict(a, f"array {name}", ("file", "dtype", "shape"))
+            spec = TensorSpec.from_dict({"name": name, "dtype": a["dtype"], "shape": a["shape"]}, "array")
+            arrays[name] = ArraySpec(check_relative_path(a["file"], f"array {name}"), spec.dtype, spec.shape)
+        graphs = {}
+        for name, g in _expect_dict(d["graphs"], "graphs", ()).items():
+            g = _expect_dict(g, f"graph {name}", ("file", "role", "inputs", "outputs"))
+            if g["role"] not in GRAPH_ROLES:
+                raise BundleError(f"graph {name}: role {g['role']!r} is not one of {', '.join(GRAPH_ROLES)}")
+            for key in ("inputs", "outputs"):
+                if not isinstance(g[key], list) or not g[key]:
+                    raise BundleError(f"graph {name}: {key} must be a non-empty list")
+            graphs[name] = GraphSpec(
+                file=check_relative_path(g["file"], f"graph {name}"),
+                role=g["role"],
+                inputs=tuple(TensorSpec.from_dict(t, f"graph {name} input") for t in g["inputs"]),
+                outputs=tuple(TensorSpec.from_dict(t, f"graph {name} output") for t in g["outputs"]),
+            )
+        licences = d.get("licences", [])
+        if not isinstance(licences, list):
+            raise BundleError("licences must be a list of file names")
+        manifest = Manifest(
+            contract_version=version,
+            model=_expect_dict(d["model"], "model", ()),
+            dims=dims,
+            arrays=arrays,
+            graphs=graphs,
+            files=files,
+            licences=tuple(check_relative_path(f, "licences") for f in licences),
+            provenance=_expect_dict(d.get("provenance", {}), "provenance", ()),
+        )
+        manifest.check_references()
+        return manifest
+
+    def check_references(self) -> None:
+        """Every file an array, graph or licence names must be listed in :attr:`files`."""
+        named = [(f"array {k}", a.file) for k, a in self.arrays.items()]
+        named += [(f"graph {k}", g.file) for k, g in self.graphs.items()]
+        named += [("licences", f) for f in self.licences]
+        for what, f in named:
+            if f not in self.files:
+                raise BundleError(f"{what}: file {f} is not listed (with its sha256) in files")
+        for k, a in self.arrays.items():
+            self.resolve_shape(a.shape, f"array {k}")
+        for k, g in self.graphs.items():
+            for t in g.inputs + g.outputs:
+                self.resolve_shape(t.shape, f"graph {k} tensor {t.name}")
+
+
+def _expect_dict(d: Any, what: str, required: tuple[str, ...]) -> dict[str, Any]:
+    if not isinstance(d, dict):
+        raise BundleError(f"{what} must be a JSON object, got {type(d).__name__}")
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise BundleError(f"{what} lacks {', '.join(missing)}")
+    return d
+
+
+# Names shared by the exporter and the runtime (one place for each).
+class Names:
+    """Graph and array names of the base model part of a bundle."""
+
+    BASE_FORWARD = "base_forward"
+    MEAN_SHAPE = "mean_shape"  # [n_vertices, 3] float32
+    SHAPE_BASIS = "shape_basis"  # [n_shape, 3 * n_vertices] float16, unit-norm rows
+    SHAPE_STD = "shape_std"  # [n_shape] float32
+    EXP_BASIS = "exp_basis"  # [n_exp, 3 * n_vertices] float16
+    EXP_STD = "exp_std"  # [n_exp] float32
+    MEAN_TEX = "mean_tex"  # [n_vertices, 3] float32, sRGB in [0, 1]
+    TEX_BASIS = "tex_basis"  # [n_tex, 3 * n_vertices] float16
+    TEX_STD = "tex_std"  # [n_tex] float32
+    TRIANGLES = "triangles"  # [n_triangles, 3] int32
+    UV = "uv"  # [n_uv, 2] float32, v up
+    TRI_UV = "tri_uv"  # [n_triangles, 3] int32
+    LANDMARKS_68 = "landmarks_68"  # [68] int32 vertex indices (Multi-PIE order)
+    # coefficient name -> (basis, std, dims symbol)
+    COEFFICIENTS = {
+        "shape": ("shape_basis", "shape_std", "n_shape"),
+        "exp": ("exp_basis", "exp_std", "n_exp"),
+        "tex": ("tex_basis", "tex_std", "n_tex"),
+    }

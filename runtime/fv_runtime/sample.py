@@ -1,0 +1,69 @@
+"""``fv-runtime sample``: random faces from the base model, written as OBJ files."""
+
+from __future__ import annotations
+
+import json
+import logging
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from .config import SampleConfig
+from .meshio import write_obj
+from .model import FaceModel
+
+log = logging.getLogger(__name__)
+
+
+def sample_faces(model: FaceModel, config: SampleConfig) -> list[dict[str, np.ndarray]]:
+    """Draw ``config.count`` coefficient sets; face ``i`` depends only on ``(seed, i)``.
+
+    Returns a list of ``{"shape", "exp", "tex"}`` float32 arrays.
+    """
+    out = []
+    for i in range(config.count):
+        rng = np.random.default_rng([config.seed, i])
+        coeffs = model.random_coefficients(rng, config.scale)
+        if not config.expressions:
+            coeffs["exp"][:] = 0
+        out.append(coeffs)
+    return out
+
+
+def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list[Path]:
+    """Write ``face_NNN.obj`` (UVs, per-vertex colours) and ``face_NNN.json`` (coefficients)
+    for each sample, plus ``sample.json`` (resolved config, bundle sha256) into ``out_dir``.
+
+    All files are first written to a staging folder inside ``out_dir`` and moved into place
+    only once every one is complete. Returns the OBJ paths.
+    """
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    samples = sample_faces(model, config)
+    units = model.bundle.manifest.model.get("units", "?")
+    stage = Path(tempfile.mkdtemp(prefix=".fv-sample.", dir=out_dir))
+    try:
+        for i, coeffs in enumerate(samples):
+            face = model.evaluate(**coeffs)
+            name = f"face_{i:03d}"
+            write_obj(
+                stage / f"{name}.obj",
+                face.vertices,
+                model.triangles,
+                uv=model.uv,
+                tri_uv=model.tri_uv,
+                colours=face.colours,
+                header=f"fv sample {i} (seed {config.seed}), units {units}\nbundle sha256 {model.bundle.sha256}",
+            )
+            coeff_lists = {k: v.tolist() for k, v in coeffs.items()}
+            (stage / f"{name}.json").write_text(json.dumps(coeff_lists) + "\n", encoding="utf-8")
+            log.info("face %d/%d", i + 1, config.count)
+        summary = {"config": config.to_dict(), "bundle": str(model.bundle.root), "bundle_sha256": model.bundle.sha256}
+        (stage / "sample.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")
+        for f in sorted(stage.iterdir()):
+            f.replace(out_dir / f.name)
+    finally:
+        shutil.rmtree(stage, ignore_errors=True)
+    return [out_dir / f"face_{i:03d}.obj" for i in range(config.count)]

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Set up everything the tests need (torch CPU, onnx, the exporter, pytest) and run the suite.
+# Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+source scripts/venv.sh
+make_venv .venv
+.venv/bin/pip install -q -e ".[test]"
+exec .venv/bin/python -m pytest -q "$@"

@@ -1,0 +1,18 @@
+# Sourced by the other scripts: make_venv DIR -> a Python 3 virtual environment at DIR.
+# On a fresh Debian, `python3 -m venv` needs the python3-venv package; install it if we can.
+make_venv() {
+  local dir=$1
+  if [ -x "$dir/bin/python" ]; then return 0; fi
+  if ! python3 -m venv "$dir" 2>/dev/null; then
+    rm -rf "$dir"
+    if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+      echo "installing python3-venv (Debian)" >&2
+      apt-get update -qq && apt-get install -y -qq --no-install-recommends python3-venv >/dev/null
+      python3 -m venv "$dir"
+    else
+      echo "error: python3 -m venv failed; install your distribution's python3-venv package" >&2
+      return 1
+    fi
+  fi
+  "$dir/bin/python" -m pip install -q --upgrade pip
+}

@@ -1,0 +1,47 @@
+"""The embedded default bundle: present, valid, within budget, and a plausible face model."""
+
+import numpy as np
+import pytest
+
+from fv_runtime import FaceModel, default_bundle_path, load_bundle
+
+
+@pytest.fixture(scope="module")
+def model():
+    return FaceModel.load()
+
+
+def test_default_bundle_is_valid_and_small(model):
+    b = load_bundle()
+    b.check_graphs()
+    assert b.root == default_bundle_path()
+    total = sum(p.stat().st_size for p in b.root.rglob("*") if p.is_file())
+    assert total <= 40e6
+    assert "MIT License" in (b.root / "LICENSE.ict-facekit.txt").read_text()
+    assert model.n_vertices == 9409
+    prov = b.manifest.provenance
+    assert prov["build_config"]["seed"] == 0 and "ICT FaceKit" in prov["data_source"]
+
+
+def test_mean_face_has_human_proportions(model):
+    face = model.evaluate()
+    lm = face.vertices[model.landmarks_68]
+    outer_eyes = np.linalg.norm(lm[36] - lm[45])  # cm
+    assert 8.0 < outer_eyes < 11.0
+    nose_to_chin = np.linalg.norm(lm[30] - lm[8])
+    assert 5.0 < nose_to_chin < 9.0
+    assert lm[30, 2] > lm[36, 2]  # the nose tip is in front of the eyes (z towards the viewer)
+    c = face.colours
+    assert 0.25 < c.mean() < 0.8 and (c[:, 0] > c[:, 2]).mean() > 0.95  # skin is redder than blue
+
+
+def test_random_faces_vary_plausibly(model):
+    rng = np.random.default_rng(0)
+    widths, tones = [], []
+    for _ in range(10):
+        face = model.evaluate(**model.random_coefficients(rng))
+        lm = face.vertices[model.landmarks_68]
+        widths.append(np.linalg.norm(lm[0] - lm[16]))
+        tones.append(face.colours.mean())
+        assert np.isfinite(face.vertices).all()
+    assert np.std(widths) > 0.1 and np.std(tones) > 0.01

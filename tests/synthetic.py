@@ -1,0 +1,109 @@
+"""Small synthetic data for the tests: a prior in the ICT file layout and a tiny base model.
+
+A fresh clone has no ``../shared``; these stand in for the real ICT prior with the same file
+formats and the same face-area counts (9,409 vertices, 9,230 polygons), so the real loaders,
+samplers and builders run on them.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from fv_export.base_model_file import BaseModelArrays
+
+# The 68 Multi-PIE landmarks in the UV layout of the ICT face (rounded), for test layouts.
+LANDMARKS_UV = np.array([
+    [0.14, 0.711], [0.16, 0.615], [0.173, 0.534], [0.182, 0.456], [0.209, 0.368], [0.276, 0.297],
+    [0.346, 0.275], [0.433, 0.285], [0.5, 0.283], [0.567, 0.285], [0.654, 0.275], [0.724, 0.297],
+    [0.791, 0.368], [0.818, 0.456], [0.827, 0.534], [0.84, 0.615], [0.86, 0.711], [0.243, 0.796],
+    [0.298, 0.814], [0.353, 0.814], [0.415, 0.809], [0.46, 0.802], [0.54, 0.802], [0.585, 0.809],
+    [0.647, 0.814], [0.702, 0.814], [0.757, 0.796], [0.5, 0.723], [0.5, 0.68], [0.5, 0.65],
+    [0.5, 0.607], [0.433, 0.543], [0.47, 0.541], [0.5, 0.541], [0.53, 0.541], [0.567, 0.543],
+    [0.315, 0.719], [0.339, 0.723], [0.368, 0.722], [0.401, 0.714], [0.368, 0.712], [0.33, 0.712],
+    [0.599, 0.714], [0.632, 0.722], [0.661, 0.723], [0.685, 0.719], [0.67, 0.712], [0.632, 0.712],
+    [0.388, 0.442], [0.424, 0.493], [0.469, 0.51], [0.5, 0.51], [0.531, 0.51], [0.576, 0.493],
+    [0.612, 0.442], [0.594, 0.385], [0.556, 0.363], [0.5, 0.359], [0.444, 0.363], [0.406, 0.385],
+    [0.411, 0.434], [0.455, 0.466], [0.5, 0.469], [0.545, 0.466], [0.589, 0.434], [0.556, 0.395],
+    [0.5, 0.391], [0.444, 0.395],
+], np.float32)
+
+GRID = 97  # 97 x 97 = 9,409 face vertices
+EXP_NAMES = ["PupilDilate_L", "browDown_L", "browDown_R", "jawOpen", "mouthSmile_L", "mouthSmile_R"]
+
+
+def grid_face(n: int = GRID) -> tuple[np.ndarray, np.ndarray]:
+    """A dome-shaped face patch: vertices ``[n*n, 3]`` (cm) and their UVs ``[n*n, 2]``."""
+    u, v = np.meshgrid(np.linspace(0, 1, n), np.linspace(0, 1, n))
+    uv = np.stack([u.ravel(), v.ravel()], 1)
+    x, y = (uv[:, 0] - 0.5) * 16, (uv[:, 1] - 0.5) * 22
+    z = 8 * np.sqrt(np.clip(1 - (x / 11) ** 2 - (y / 15) ** 2, 0.05, None))
+    return np.stack([x, y, z], 1).astype(np.float32), uv.astype(np.float32)
+
+
+def write_synthetic_prior(root: Path, n_id: int = 8, seed: int = 0) -> Path:
+    """Write a prior directory in the ICT FaceKit Light layout to ``root`` and return it.
+
+    The face area is a 97 x 97 grid (9,409 vertices) with 9,216 quads of which 14 are split
+    into triangles (9,230 polygons), followed by a small "head" that the loader must drop.
+    """
+    rng = np.random.default_rng(seed)
+    root.mkdir(parents=True, exist_ok=True)
+    verts, uv = grid_face()
+    n = GRID
+    polys = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c
+            polys.append([a, b, d, e])
+    for i in range(14):  # split 14 quads: 9,216 - 14 + 28 = 9,230 polygons
+        a, b, d, e = polys.pop(0)
+        polys += [[a, b, d], [a, d, e]]
+    head = verts[:3] + np.array([0, 0, -5], np.float32)
+    all_verts = np.vstack([verts, head])
+    head_poly = [len(verts), len(verts) + 1, len(verts) + 2]
+    lines = ["# synthetic prior for tests"]
+    lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in all_verts]
+    lines += [f"vt {a:.6f} {b:.6f}" for a, b in np.vstack([uv, uv[:3]])]
+    lines += ["f " + " ".join(f"{i + 1}/{i + 1}" for i in p) for p in polys + [head_poly]]
+    (root / "neutral.obj").write_text("\n".join(lines) + "\n")
+    # smooth, localized identity and expression modes
+    centres = rng.uniform(-6, 6, size=(n_id + len(EXP_NAMES), 2))
+    modes = []
+    for cx, cy in centres:
+        w = np.exp(-((all_verts[:, 0] - cx) ** 2 + (all_verts[:, 1] - cy) ** 2) / 20.0)
+        modes.append(w[:, None] * rng.normal(0, 0.5, size=3))
+    modes = np.asarray(modes, np.float32)
+    exp = modes[n_id:].copy()
+    exp[0] = 0  # the pupils do not move the face
+    np.savez(root / "ict_face_model.npz", neutral=all_verts, id_deltas=modes[:n_id], exp_deltas=exp,
+             exp_names=np.array(EXP_NAMES))
+    nearest = [int(np.argmin(((uv - p) ** 2).sum(1))) for p in LANDMARKS_UV]
+    (root / "vertex_indices.json").write_text(json.dumps({"idx_to_landmark_verts": nearest}))
+    (root / "LICENSE").write_text("Synthetic test prior: no licence terms.\n")
+    return root
+
+
+def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), seed: int = 0) -> BaseModelArrays:
+    """A random base model of a small triangulated strip (orthonormal bases)."""
+    rng = np.random.default_rng(seed)
+    n = n_vertices
+
+    def basis(k: int) -> np.ndarray:
+        q, _ = np.linalg.qr(rng.normal(size=(3 * n, k)))
+        return q.T.astype(np.float32)
+
+    tris = np.array([[i, i + 1, i + 2] if i % 2 == 0 else [i + 1, i, i + 2] for i in range(n - 2)], np.int32)
+    m, l, k = dims
+    return BaseModelArrays(
+        mean_shape=rng.normal(size=(n, 3)).astype(np.float32) * 5,
+        shape_basis=basis(m), shape_std=np.linspace(2, 0.5, m).astype(np.float32),
+        exp_basis=basis(l), exp_std=np.linspace(1, 0.2, l).astype(np.float32),
+        mean_tex=rng.uniform(0.3, 0.7, size=(n, 3)).astype(np.float32),
+        tex_basis=basis(k), tex_std=np.linspace(0.1, 0.01, k).astype(np.float32),
+        triangles=tris, uv=rng.uniform(size=(n, 2)).astype(np.float32), tri_uv=tris.copy(),
+        landmarks_68=np.arange(68, dtype=np.int32) % n,
+        meta={"name": "tiny", "units": "cm", "licence_files": {"LICENSE.test.txt": "test data\n"}},
+    )
