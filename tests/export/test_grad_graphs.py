@@ -1,0 +1,129 @@
+"""Gradient graphs: ONNX loss and gradients against torch autograd on fresh random inputs."""
+
+import numpy as np
+import onnxruntime as ort
+import pytest
+import torch
+
+from fv_export import fit_losses as fl
+from fv_export.grad_graphs import STAGES, inputs_to_external, trace_stage
+from fv_export.onnx_graphs import finish_graph
+from synthetic import grid_face
+
+N_GRID, DIMS, N_LMS = 16, {"shape": 7, "exp": 5, "tex": 6}, 20
+
+
+def grid_triangles(n):
+    tris = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c
+            tris += [[a, b, d], [a, d, e]]
+    return np.array(tris, np.int32)
+
+
+@pytest.fixture(scope="module")
+def arrays():
+    rng = np.random.default_rng(0)
+    verts, _ = grid_face(N_GRID)
+    n = len(verts)
+    tris = grid_triangles(N_GRID)
+
+    def basis(k):
+        return (rng.normal(size=(k, 3 * n)) * 0.05).astype(np.float16)
+
+    return {
+        "mean_shape": verts, "shape_basis": basis(DIMS["shape"]), "shape_std": rng.uniform(0.5, 2, DIMS["shape"]).astype(np.float32),
+        "exp_basis": basis(DIMS["exp"]), "exp_std": rng.uniform(0.5, 1, DIMS["exp"]).astype(np.float32),
+        "mean_tex": rng.uniform(0.3, 0.7, (n, 3)).astype(np.float32), "tex_basis": basis(DIMS["tex"]),
+        "tex_std": rng.uniform(0.1, 0.3, DIMS["tex"]).astype(np.float32), "triangles": tris,
+        "lm_vertices": tris[rng.integers(0, len(tris), N_LMS)], "lm_bary": rng.dirichlet([2, 2, 2], N_LMS).astype(np.float32),
+    }
+
+
+def data_inputs(arrays, rng, n_pixels):
+    """Realistic per-call data: pixels inside the triangles they name, as a rasterizer gives."""
+    pose = np.array([*rng.normal(0, 0.15, 3), *rng.normal(0, 1, 2), -60 + rng.normal()], np.float32)
+    camera = np.array([800, 128, 128], np.float32)
+    t = {k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items()}
+    with torch.no_grad():
+        v = fl.face_vertices(torch.zeros(DIMS["shape"]), torch.zeros(DIMS["exp"]), t["mean_shape"], t["shape_basis"],
+                             t["shape_std"], t["exp_basis"], t["exp_std"])
+        screen, _ = fl.camera_to_screen(fl.model_to_camera(v, torch.from_numpy(pose)), torch.from_numpy(camera))
+    tri = rng.integers(0, len(arrays["triangles"]), n_pixels)
+    lam = rng.dirichlet([3, 3, 3], n_pixels)
+    xy = (screen.numpy()[arrays["triangles"][tri]] * lam[..., None]).sum(1)
+    light = np.zeros(27, np.float32)
+    light[[0, 9, 18]] = 0.8
+    light += rng.normal(0, 0.05, 27).astype(np.float32)
+    return {
+        "shape": rng.normal(0, 0.5, DIMS["shape"]), "exp": rng.normal(0, 0.5, DIMS["exp"]), "tex": rng.normal(0, 0.5, DIMS["tex"]),
+        "pose": pose, "light": light, "pixel_xy": xy, "pixel_tri": tri.astype(np.int32),
+        "pixel_rgb": rng.uniform(0, 1, (n_pixels, 3)), "pixel_weight": rng.uniform(0.5, 1, n_pixels),
+        "lm_target": rng.uniform(60, 200, (N_LMS, 2)), "lm_weight": rng.uniform(0.2, 1, N_LMS), "camera": camera,
+        "w_photo": np.float32(1.0), "w_lms": np.float32(rng.uniform(0.5, 2)), "w_shape": np.float32(0.01),
+        "w_exp": np.float32(0.02), "w_tex": np.float32(0.03),
+    }
+
+
+def as_feeds(d, names):
+    out = {}
+    for k in names:
+        v = np.asarray(d[k])
+        out[k] = v.astype(np.int32) if v.dtype.kind == "i" else v.astype(v.dtype if v.dtype == np.float16 else np.float32)
+    return out
+
+
+@pytest.fixture(scope="module", params=sorted(STAGES))
+def exported(request, arrays, tmp_path_factory):
+    stage = STAGES[request.param]
+    root = tmp_path_factory.mktemp(stage.name)
+    (root / "arrays").mkdir()
+    for k in stage.arrays:
+        np.save(root / "arrays" / f"{k}.npy", arrays[k])
+    example = {k: torch.from_numpy(v) for k, v in as_feeds({**data_inputs(arrays, np.random.default_rng(1), 50), **arrays},
+                                                            stage.inputs).items()}
+    proto = trace_stage(stage, example)
+    inputs_to_external(proto, {k: (f"arrays/{k}.npy", root / "arrays" / f"{k}.npy") for k in stage.arrays})
+    finish_graph(proto, stage.name, root / f"{stage.name}.onnx")
+    return stage, ort.InferenceSession(str(root / f"{stage.name}.onnx"), providers=["CPUExecutionProvider"])
+
+
+def autograd_reference(stage, feeds, arrays):
+    """Loss and gradients through plain torch autograd (not the traced grad_and_value)."""
+    t = {k: torch.tensor(np.asarray(v)) for k, v in {**feeds, **arrays}.items()}
+    params = [t[p].clone().requires_grad_(True) for p in stage.params]
+    args = params + [t[k] for k in stage.data + stage.arrays]
+    loss, _ = stage.loss(*args)
+    grads = torch.autograd.grad(loss, params)
+    return [loss.detach().numpy()] + [g.numpy() for g in grads]
+
+
+def test_graph_inputs_are_parameters_and_data_only(exported):
+    stage, sess = exported
+    assert [i.name for i in sess.get_inputs()] == list(stage.params + stage.data)
+    assert [o.name for o in sess.get_outputs()] == list(stage.outputs)
+
+
+@pytest.mark.parametrize("n_pixels", [300, 1234])
+def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels):
+    stage, sess = exported
+    rng = np.random.default_rng()  # fresh random inputs every run
+    for _ in range(3):
+        feeds = as_feeds(data_inputs(arrays, rng, n_pixels), stage.params + stage.data)
+        out = sess.run(None, feeds)
+        ref = autograd_reference(stage, feeds, arrays)
+        for name, got, want in zip(stage.outputs, out, ref):
+            err = np.abs(got - want).max() / max(np.abs(want).max(), 1e-12)
+            assert err <= 1e-4, f"{stage.name} {name}: relative error {err:.2e}"
+            assert np.isfinite(got).all()
+        assert np.abs(out[1]).max() > 0  # gradients are not trivially zero
+
+
+def test_aux_outputs(exported, arrays):
+    stage, sess = exported
+    feeds = as_feeds(data_inputs(arrays, np.random.default_rng(3), 200), stage.params + stage.data)
+    out = dict(zip(stage.outputs, sess.run(None, feeds)))
+    assert out["landmarks_2d"].shape == (N_LMS, 2)
+    if "rendered" in out:
+        assert out["rendered"].shape == (200, 3) and np.isfinite(out["rendered"]).all()
