@@ -5,5 +5,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 source scripts/venv.sh
 make_venv .venv
+install_egl
 .venv/bin/pip install -q -e ".[test]"
 exec .venv/bin/python -m pytest -q "$@"

@@ -16,3 +16,16 @@ make_venv() {
   fi
   "$dir/bin/python" -m pip install -q --upgrade pip
 }
+
+# install_egl: the system libraries moderngl needs for headless EGL rendering (Mesa llvmpipe
+# where there is no GPU). Without them fv falls back to its numpy rasterizer and says so.
+install_egl() {
+  local pkgs="libegl1 libgl1 libegl-mesa0 libgl1-mesa-dri"
+  if ! command -v dpkg >/dev/null || dpkg -s $pkgs >/dev/null 2>&1; then return 0; fi
+  if command -v apt-get >/dev/null && [ "$(id -u)" = 0 ]; then
+    echo "installing EGL/Mesa libraries (Debian)" >&2
+    apt-get update -qq && apt-get install -y -qq --no-install-recommends $pkgs >/dev/null
+  else
+    echo "warning: EGL libraries missing and not root: rendering will use the numpy fallback" >&2
+  fi
+}

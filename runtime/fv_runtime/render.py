@@ -1,0 +1,299 @@
+"""Offscreen preview rendering: a shaded, optionally textured mesh composited over an image.
+
+``impl="egl"`` draws with moderngl on the process-wide EGL context of :mod:`fv_runtime.raster`;
+``impl="numpy"`` (and the fallback where no EGL context can be made) is built on
+:func:`~fv_runtime.raster.rasterize` and :func:`~fv_runtime.raster.barycentrics` and computes
+the same shading, so both give nearly identical images (pixels on silhouettes may differ).
+
+Shading is Lambert plus ambient: ``colour * (AMBIENT + DIFFUSE * max(n . l, 0))`` with ``n``
+the interpolated, renormalised per-vertex normal and ``l`` the unit light direction, both in
+camera space (the camera looks down -z: a normal ``(0, 0, 1)`` faces the viewer). Without
+normals the mesh is drawn unlit (its colour as is). No antialiasing.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fv_runtime import raster
+from fv_runtime.raster import barycentrics, check_mesh, depth_range, front_triangles, rasterize
+
+AMBIENT = 0.3
+DIFFUSE = 0.7
+DEFAULT_COLOUR = (0.8, 0.8, 0.8)
+
+
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Area-weighted unit vertex normals.
+
+    Args:
+        vertices: ``[n, 3] float`` positions.
+        triangles: ``[t, 3] int`` vertex indices; counter-clockwise seen from outside gives
+            outward normals.
+
+    Returns:
+        ``[n, 3] float32``; zeros for vertices used by no triangle of non-zero area.
+    """
+    vertices = np.asarray(vertices, dtype=np.float64)
+    triangles = np.asarray(triangles)
+    if vertices.ndim != 2 or vertices.shape[1] != 3:
+        raise ValueError(f"vertices must be [n, 3], got shape {vertices.shape}")
+    if triangles.ndim != 2 or triangles.shape[1] != 3:
+        raise ValueError(f"triangles must be [t, 3], got shape {triangles.shape}")
+    if triangles.size and (triangles.min() < 0 or triangles.max() >= len(vertices)):
+        raise ValueError("triangles index vertices out of range")
+    v = vertices[triangles]
+    face = np.cross(v[:, 1] - v[:, 0], v[:, 2] - v[:, 0])  # length = 2 * area
+    idx = triangles.reshape(-1)
+    n = np.stack([np.bincount(idx, np.repeat(face[:, k], 3), minlength=len(vertices))
+                  for k in range(3)], axis=1)
+    length = np.linalg.norm(n, axis=1, keepdims=True)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(np.float32)
+
+
+def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """Sample ``texture [Ht, Wt, C] uint8`` at ``uv [m, 2]`` (v up, OBJ convention) as GL's
+    LINEAR filter with clamp-to-edge does. Returns ``[m, C] float64`` in [0, 1]."""
+    ht, wt = texture.shape[:2]
+    tex = texture.astype(np.float64) / 255.0
+    x = uv[:, 0] * wt - 0.5
+    y = (1.0 - uv[:, 1]) * ht - 0.5  # row 0 of the image is v = 1
+    x0, y0 = np.floor(x), np.floor(y)
+    fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+    xa, xb = (np.clip(x0 + d, 0, wt - 1).astype(np.int64) for d in (0, 1))
+    ya, yb = (np.clip(y0 + d, 0, ht - 1).astype(np.int64) for d in (0, 1))
+    top = tex[ya, xa] * (1 - fx) + tex[ya, xb] * fx
+    bottom = tex[yb, xa] * (1 - fx) + tex[yb, xb] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+def _corner_attributes(screen, triangles, vertex_colours, normals, texture, uv, tri_uv):
+    """Validate the optional inputs and expand them to per-corner arrays ``[t, 3, k]``."""
+    n, t = len(screen), len(triangles)
+    if vertex_colours is not None and texture is not None:
+        raise ValueError("give vertex_colours or texture, not both")
+    out = {}
+    if vertex_colours is not None:
+        c = np.asarray(vertex_colours, dtype=np.float32)
+        if c.shape != (n, 3):
+            raise ValueError(f"vertex_colours must be [{n}, 3], got shape {c.shape}")
+        out["colour"] = c[triangles]
+    else:
+        out["colour"] = np.broadcast_to(np.float32(DEFAULT_COLOUR), (t, 3, 3))
+    if normals is not None:
+        nm = np.asarray(normals, dtype=np.float32)
+        if nm.shape != (n, 3):
+            raise ValueError(f"normals must be [{n}, 3], got shape {nm.shape}")
+        out["normal"] = nm[triangles]
+    if texture is not None:
+        tex = np.asarray(texture)
+        if tex.ndim != 3 or tex.shape[2] != 3 or tex.dtype != np.uint8:
+            raise ValueError(f"texture must be [Ht, Wt, 3] uint8, got {tex.dtype} {tex.shape}")
+        if uv is None or tri_uv is None:
+            raise ValueError("a texture needs uv [n_uv, 2] and tri_uv [t, 3]")
+        uv = np.asarray(uv, dtype=np.float32)
+        tri_uv = np.asarray(tri_uv)
+        if uv.ndim != 2 or uv.shape[1] != 2:
+            raise ValueError(f"uv must be [n_uv, 2], got shape {uv.shape}")
+        if tri_uv.shape != (t, 3) or not np.issubdtype(tri_uv.dtype, np.integer):
+            raise ValueError(f"tri_uv must be integer [{t}, 3], got {tri_uv.dtype} "
+                             f"{tri_uv.shape}")
+        if tri_uv.size and (tri_uv.min() < 0 or tri_uv.max() >= len(uv)):
+            raise ValueError(f"tri_uv indexes UVs out of range (there are {len(uv)})")
+        out["uv"] = uv[tri_uv]
+        out["texture"] = np.ascontiguousarray(tex)
+    elif uv is not None or tri_uv is not None:
+        raise ValueError("uv and tri_uv are only used with a texture")
+    return out
+
+
+def _check_light(light_dir) -> np.ndarray:
+    light = np.asarray(light_dir, dtype=np.float64).reshape(-1)
+    if light.shape != (3,) or not np.all(np.isfinite(light)) or np.linalg.norm(light) == 0:
+        raise ValueError(f"light_dir must be a non-zero 3-vector, got {light_dir!r}")
+    return light / np.linalg.norm(light)
+
+
+def _check_background(background, width, height):
+    if background is None:
+        return None
+    bg = np.asarray(background)
+    if bg.shape != (height, width, 3) or bg.dtype != np.uint8:
+        raise ValueError(f"background must be [{height}, {width}, 3] uint8, got {bg.dtype} "
+                         f"{bg.shape}")
+    return bg
+
+
+def render_mesh(screen: np.ndarray, triangles: np.ndarray, width: int, height: int,
+                vertex_colours: np.ndarray | None = None, normals: np.ndarray | None = None,
+                light_dir=(0.0, 0.0, 1.0), texture: np.ndarray | None = None,
+                uv: np.ndarray | None = None, tri_uv: np.ndarray | None = None,
+                background: np.ndarray | None = None, impl: str = "egl") -> np.ndarray:
+    """Render a mesh offscreen.
+
+    Args:
+        screen: ``[n, 3] float32`` as for :func:`~fv_runtime.raster.rasterize` (pixels, top-left
+            origin, y down; z positive depth). Triangles with a vertex at ``z <= 0`` are skipped;
+            no back-face culling.
+        triangles: ``[t, 3] int32``.
+        width, height: image size in pixels.
+        vertex_colours: ``[n, 3] float`` in [0, 1] (default light grey), or
+        texture: ``[Ht, Wt, 3] uint8`` (row 0 at the top) sampled bilinearly at ``uv [n_uv, 2]``
+            (v up, OBJ convention) through per-corner indices ``tri_uv [t, 3]``.
+        normals: ``[n, 3] float`` camera-space vertex normals; ``None`` draws unlit.
+        light_dir: direction towards the light in camera space; ``(0, 0, 1)`` is from the camera.
+        background: ``[H, W, 3] uint8`` image shown where no surface is.
+        impl: ``"egl"`` (moderngl; falls back to numpy with a warning) or ``"numpy"``.
+
+    Returns:
+        ``[H, W, 4] uint8`` RGBA, alpha 255 on the surface and 0 elsewhere (RGB there is the
+        background, or 0).
+
+    Raises:
+        ValueError: bad shapes, ranges, dtypes, or impl.
+    """
+    width, height = raster._check_size(width, height)
+    raster._check_impl(impl)
+    screen, triangles = check_mesh(screen, triangles)
+    attrs = _corner_attributes(screen, triangles, vertex_colours, normals, texture, uv, tri_uv)
+    light = _check_light(light_dir)
+    bg = _check_background(background, width, height)
+    if raster.resolve_impl(impl) == "egl":
+        rgba = _render_egl(screen, triangles, attrs, light, width, height)
+    else:
+        rgba = _render_numpy(screen, triangles, attrs, light, width, height)
+    if bg is not None:
+        rgba[..., :3] = np.where(rgba[..., 3:] > 0, rgba[..., :3], bg)
+    return rgba
+
+
+# --------------------------------------------------------------------------- numpy
+
+
+def _render_numpy(screen, triangles, attrs, light, width, height) -> np.ndarray:
+    r = rasterize(screen, triangles, width, height, impl="numpy")
+    bary = barycentrics(screen, triangles, r.tri_id).astype(np.float64)
+    ii, jj = np.nonzero(r.tri_id >= 0)
+    t = r.tri_id[ii, jj]
+    b = bary[ii, jj][:, :, None]  # [m, 3, 1]
+
+    def interp(name):
+        return (attrs[name][t].astype(np.float64) * b).sum(axis=1)
+
+    if "texture" in attrs:
+        colour = sample_bilinear(attrs["texture"], interp("uv"))
+    else:
+        colour = interp("colour")
+    if "normal" in attrs:
+        n = interp("normal")
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
+        colour = colour * (AMBIENT + DIFFUSE * np.maximum(n @ light, 0.0))[:, None]
+    rgba = np.zeros((height, width, 4), np.uint8)
+    rgba[ii, jj, :3] = np.round(np.clip(colour, 0.0, 1.0) * 255.0).astype(np.uint8)
+    rgba[ii, jj, 3] = 255
+    return rgba
+
+
+# --------------------------------------------------------------------------- EGL
+
+_FS = """#version 330
+uniform bool use_texture;
+uniform bool use_normal;
+uniform vec3 light;
+uniform float ambient;
+uniform float diffuse;
+uniform sampler2D tex;
+in vec3 v_colour;
+in vec3 v_normal;
+in vec2 v_uv;
+out vec4 frag;
+void main() {
+    vec3 c = use_texture ? texture(tex, vec2(v_uv.x, 1.0 - v_uv.y)).rgb : v_colour;
+    if (use_normal) {
+        float len = length(v_normal);
+        vec3 n = len > 0.0 ? v_normal / len : vec3(0.0);
+        c *= ambient + diffuse * max(dot(n, light), 0.0);
+    }
+    frag = vec4(clamp(c, 0.0, 1.0), 1.0);
+}
+"""
+
+_VS = "#version 330\n" + raster.VERTEX_CLIP_GLSL + """
+in vec3 in_pos;
+in vec3 in_colour;
+in vec3 in_normal;
+in vec2 in_uv;
+out vec3 v_colour;
+out vec3 v_normal;
+out vec2 v_uv;
+void main() {
+    gl_Position = screen_to_clip(in_pos);
+    v_colour = in_colour;
+    v_normal = in_normal;
+    v_uv = in_uv;
+}
+"""
+
+_prog = None
+_fbo: dict = {}
+
+
+def _framebuffer(ctx, width, height):
+    key = (width, height)
+    if _fbo.get("size") != key:
+        for obj in _fbo.get("objects", ()):
+            obj.release()
+        colour = ctx.texture(key, 4, dtype="f1")
+        zb = ctx.depth_renderbuffer(key)
+        fbo = ctx.framebuffer(color_attachments=[colour], depth_attachment=zb)
+        _fbo.update(size=key, objects=(fbo, colour, zb), fbo=fbo)
+    return _fbo["fbo"]
+
+
+def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
+    global _prog
+    import moderngl
+
+    ctx = raster.gl_context()
+    if _prog is None:
+        _prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+    fbo = _framebuffer(ctx, width, height)
+    fbo.use()
+    fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+    kept = front_triangles(screen, triangles)
+    if len(kept):
+        k = len(kept)
+        pos = screen[triangles[kept]].reshape(-1, 3)
+        colour = np.asarray(attrs["colour"])[kept].reshape(-1, 3)
+        normal = attrs["normal"][kept].reshape(-1, 3) if "normal" in attrs else np.zeros((3 * k, 3))
+        uvs = attrs["uv"][kept].reshape(-1, 2) if "uv" in attrs else np.zeros((3 * k, 2))
+        data = np.concatenate([pos, colour, normal, uvs], axis=1).astype(np.float32)
+        _prog["size"].value = (float(width), float(height))
+        _prog["depth_ab"].value = raster.depth_ab(*depth_range(screen, triangles[kept]))
+        _prog["light"].value = tuple(float(x) for x in light)
+        _prog["ambient"].value = AMBIENT
+        _prog["diffuse"].value = DIFFUSE
+        _prog["use_normal"].value = "normal" in attrs
+        _prog["use_texture"].value = "texture" in attrs
+        release = []
+        if "texture" in attrs:
+            tex_img = attrs["texture"]
+            tex = ctx.texture((tex_img.shape[1], tex_img.shape[0]), 3, tex_img.tobytes(),
+                              alignment=1)
+            tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+            tex.use(location=0)
+            _prog["tex"].value = 0
+            release.append(tex)
+        vbo = ctx.buffer(data.tobytes())
+        vao = ctx.vertex_array(_prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_colour", "in_normal",
+                                        "in_uv")])
+        ctx.enable(moderngl.DEPTH_TEST)
+        ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
+        ctx.depth_func = "<"
+        vao.render(moderngl.TRIANGLES)
+        for obj in [vao, vbo, *release]:
+            obj.release()
+    raw = np.frombuffer(fbo.read(components=4, attachment=0), np.uint8)
+    return raw.reshape(height, width, 4).copy()
