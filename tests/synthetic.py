@@ -43,6 +43,16 @@ def grid_face(n: int = GRID) -> tuple[np.ndarray, np.ndarray]:
     return np.stack([x, y, z], 1).astype(np.float32), uv.astype(np.float32)
 
 
+def grid_triangles(n: int = GRID) -> np.ndarray:
+    """``[2 (n-1)^2, 3] int32`` triangles of the :func:`grid_face` grid."""
+    tris = []
+    for r in range(n - 1):
+        for c in range(n - 1):
+            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c
+            tris += [[a, b, d], [a, d, e]]
+    return np.array(tris, np.int32)
+
+
 def write_synthetic_prior(root: Path, n_id: int = 8, seed: int = 0) -> Path:
     """Write a prior directory in the ICT FaceKit Light layout to ``root`` and return it.
 

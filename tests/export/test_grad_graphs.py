@@ -8,18 +8,9 @@ import torch
 from fv_export import fit_losses as fl
 from fv_export.grad_graphs import STAGES, inputs_to_external, trace_stage
 from fv_export.onnx_graphs import finish_graph
-from synthetic import grid_face
+from synthetic import grid_face, grid_triangles
 
 N_GRID, DIMS, N_LMS = 16, {"shape": 7, "exp": 5, "tex": 6}, 20
-
-
-def grid_triangles(n):
-    tris = []
-    for r in range(n - 1):
-        for c in range(n - 1):
-            a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c
-            tris += [[a, b, d], [a, d, e]]
-    return np.array(tris, np.int32)
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,165 @@
+"""Where the 468 MediaPipe face-mesh landmarks lie on our model's surface.
+
+Method: render the mean face (mean albedo, Lambert shading, grey background) from several
+views; run the ONNX face detector and landmark model on each render; back-project every
+landmark through the triangle-id buffer to a point on the mean surface (perspective-correct
+barycentrics at the landmark's sub-pixel position); take the per-landmark median of those
+points over the views where the landmark falls on the mesh; snap the median to the nearest
+point of the surface (triangle + barycentrics).
+
+Weights: a landmark whose back-projections scatter over the views is less reliable
+(``w = 1 / (1 + (spread / 0.3 cm)^2)``); the face-oval landmarks lie on the silhouette,
+whose surface point moves with the pose, so their weight is further scaled by
+:data:`OVAL_WEIGHT`. Landmarks never seen on the mesh get weight 0.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from fv_runtime.camera import euler_to_matrix, model_to_screen
+from fv_runtime.detect import NoFaceError, find_faces
+from fv_runtime.raster import rasterize
+from fv_runtime.render import render_mesh, vertex_normals
+
+log = logging.getLogger(__name__)
+
+N_LANDMARKS = 468
+# MediaPipe's face-oval contour (FACEMESH_FACE_OVAL), the silhouette landmarks.
+FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
+             152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
+OVAL_WEIGHT = 0.2
+DEFAULT_VIEWS = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12), (-35, 0), (35, 0), (-15, 10), (15, -10))
+
+
+@dataclass(frozen=True)
+class LandmarkEmbedding:
+    """Attributes:
+    lm_vertices: ``[468, 3] int32`` the corners of the triangle each landmark lies on.
+    lm_bary: ``[468, 3] float32`` barycentric coordinates in that triangle.
+    lm_weight: ``[468] float32`` fitting weight in [0, 1].
+    spread_cm: ``[468] float32`` median distance of the per-view points from their median.
+    views_seen: ``[468] int32`` in how many views the landmark fell on the mesh.
+    """
+
+    lm_vertices: np.ndarray
+    lm_bary: np.ndarray
+    lm_weight: np.ndarray
+    spread_cm: np.ndarray
+    views_seen: np.ndarray
+
+
+def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, focal=1400.0, distance=60.0):
+    """Render the face from a view: returns (``[size,size,3] uint8`` RGB, screen ``[n,3]``,
+    pose ``[6]``, camera ``[3]``)."""
+    pose = np.array([np.radians(pitch_deg), np.radians(yaw_deg), 0, 0, 0, -distance], np.float64)
+    centre = vertices.mean(axis=0)
+    pose[3:] = -euler_to_matrix(pose[:3]) @ centre + np.array([0, 0, -distance])
+    camera = np.array([focal, size / 2, size / 2])
+    screen = model_to_screen(vertices, pose, camera)
+    cam_normals = vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T
+    background = np.full((size, size, 3), 110, np.uint8)
+    rgba = render_mesh(screen, triangles, size, size, vertex_colours=np.clip(colours, 0, 1),
+                       normals=cam_normals.astype(np.float32), light_dir=(0.3, 0.4, 1.0), background=background)
+    return rgba[..., :3].copy(), screen, pose, camera
+
+
+def _point_on_surface(xy, tri, screen, vertices, triangles):
+    """The model-frame surface point under image point ``xy [2]`` in triangle ``tri``."""
+    corners = triangles[tri]
+    a, b, c = screen[corners, :2].astype(np.float64)
+    m = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
+    l0, l1 = np.linalg.solve(m, np.asarray(xy, np.float64) - c)
+    lam = np.array([l0, l1, 1 - l0 - l1]) / screen[corners, 2]
+    lam /= lam.sum()
+    return lam @ vertices[corners]
+
+
+def closest_surface_points(points, vertices, triangles):
+    """For each of ``points [L,3]``: the nearest point on the mesh as (triangle index ``[L]``,
+    barycentrics ``[L,3]``). Exact point-triangle distance over the triangles near the point."""
+    v = vertices.astype(np.float64)
+    tri_centres = v[triangles].mean(axis=1)
+    out_tri = np.zeros(len(points), np.int64)
+    out_bary = np.zeros((len(points), 3))
+    for i, p in enumerate(np.asarray(points, np.float64)):
+        near = np.argsort(((tri_centres - p) ** 2).sum(1))[:64]
+        best = (np.inf, 0, None)
+        for t in near:
+            q, bary = _closest_on_triangle(p, *v[triangles[t]])
+            d = ((q - p) ** 2).sum()
+            if d < best[0]:
+                best = (d, t, bary)
+        out_tri[i], out_bary[i] = best[1], best[2]
+    return out_tri, out_bary
+
+
+def _closest_on_triangle(p, a, b, c):
+    """Closest point to ``p`` on triangle abc and its barycentrics (Ericson, RTCD §5.1.5)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1, d2 = ab @ ap, ac @ ap
+    if d1 <= 0 and d2 <= 0:
+        return a, np.array([1.0, 0, 0])
+    bp = p - b
+    d3, d4 = ab @ bp, ac @ bp
+    if d3 >= 0 and d4 <= d3:
+        return b, np.array([0, 1.0, 0])
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0 and d1 >= 0 and d3 <= 0:
+        t = d1 / (d1 - d3)
+        return a + t * ab, np.array([1 - t, t, 0])
+    cp = p - c
+    d5, d6 = ab @ cp, ac @ cp
+    if d6 >= 0 and d5 <= d6:
+        return c, np.array([0, 0, 1.0])
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0 and d2 >= 0 and d6 <= 0:
+        t = d2 / (d2 - d6)
+        return a + t * ac, np.array([1 - t, 0, t])
+    va = d3 * d6 - d5 * d4
+    if va <= 0 and (d4 - d3) >= 0 and (d5 - d6) >= 0:
+        t = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        return b + t * (c - b), np.array([0, 1 - t, t])
+    denom = 1.0 / (va + vb + vc)
+    s, t = vb * denom, vc * denom
+    return a + s * ab + t * ac, np.array([1 - s - t, s, t])
+
+
+def build_landmark_embedding(vertices, colours, triangles, detector_session, landmark_session,
+                             views=DEFAULT_VIEWS, size=512) -> LandmarkEmbedding:
+    """Run the method of the module docstring on the mean face ``vertices [n,3]`` (cm),
+    ``colours [n,3]``, ``triangles [t,3]`` with the two ONNX sessions."""
+    samples = [[] for _ in range(N_LANDMARKS)]
+    for yaw, pitch in views:
+        image, screen, _, _ = render_view(vertices, colours, triangles, yaw, pitch, size=size)
+        try:
+            face = find_faces(image, detector_session, landmark_session, image_name=f"view {yaw},{pitch}")[0]
+        except NoFaceError:
+            log.warning("no face detected in the render at yaw %s, pitch %s", yaw, pitch)
+            continue
+        tri_id = rasterize(screen, triangles, size, size).tri_id
+        for k, (x, y, _) in enumerate(face.landmarks):
+            i, j = int(np.floor(y)), int(np.floor(x))
+            if 0 <= i < size and 0 <= j < size and tri_id[i, j] >= 0:
+                samples[k].append(_point_on_surface((x, y), tri_id[i, j], screen, vertices, triangles))
+        log.info("view yaw %+d pitch %+d: %d landmarks on the mesh", yaw, pitch,
+                 sum(1 for s in samples if s))
+    seen = np.array([len(s) for s in samples], np.int32)
+    if (seen == 0).all():
+        raise RuntimeError("no landmark was found on any render of the mean face")
+    median = np.array([np.median(s, axis=0) if s else vertices.mean(0) for s in samples])
+    spread = np.array([np.median(np.linalg.norm(np.asarray(s) - m, axis=1)) if s else np.inf
+                       for s, m in zip(samples, median)], np.float32)
+    tri, bary = closest_surface_points(median, vertices, triangles)
+    weight = np.where(seen > 0, 1.0 / (1.0 + (spread / 0.3) ** 2), 0.0)
+    weight[list(FACE_OVAL)] *= OVAL_WEIGHT
+    return LandmarkEmbedding(
+        lm_vertices=triangles[tri].astype(np.int32),
+        lm_bary=bary.astype(np.float32),
+        lm_weight=weight.astype(np.float32),
+        spread_cm=np.where(np.isfinite(spread), spread, -1).astype(np.float32),
+        views_seen=seen,
+    )
