@@ -19,6 +19,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from synthetic import synthetic_face_drawing
+
 pytest.importorskip("tflite")
 import flatbuffers  # noqa: E402  (a dependency of tflite)
 import tflite  # noqa: E402
@@ -76,34 +78,6 @@ def _sigmoid(x: np.ndarray) -> np.ndarray:
 
 
 # ------------------------------------------------------------------ images
-def _synthetic_face(size: int) -> np.ndarray:
-    """A frontal, face-like RGB uint8 ``[size, size, 3]`` drawing."""
-    import cv2
-
-    s = size / 256.0
-    img = np.zeros((size, size, 3), np.uint8)
-    ramp = np.linspace(60, 160, size, dtype=np.float32)
-    img[:] = np.stack([ramp * 0.6, ramp * 0.7, ramp], -1)[:, None, :].astype(np.uint8)  # backdrop
-
-    def p(x, y):
-        return int(round(x * s)), int(round(y * s))
-
-    def r(v):
-        return max(1, int(round(v * s)))
-
-    cv2.ellipse(img, p(128, 118), (r(70), r(82)), 0, 180, 360, (40, 30, 25), -1, cv2.LINE_AA)  # hair
-    cv2.rectangle(img, p(90, 200), p(166, 256), (205, 160, 135), -1)  # neck
-    cv2.ellipse(img, p(128, 132), (r(62), r(80)), 0, 0, 360, (224, 180, 150), -1, cv2.LINE_AA)
-    for x in (100, 156):
-        cv2.ellipse(img, p(x, 115), (r(13), r(6)), 0, 0, 360, (250, 250, 250), -1, cv2.LINE_AA)
-        cv2.circle(img, p(x, 115), r(5), (70, 45, 30), -1, cv2.LINE_AA)
-        cv2.circle(img, p(x, 115), r(2), (10, 10, 10), -1, cv2.LINE_AA)
-        cv2.line(img, p(x - 15, 98), p(x + 15, 96), (60, 40, 30), r(4), cv2.LINE_AA)  # brow
-    nose = np.array([p(128, 118), p(118, 152), p(138, 152)], np.int32)
-    cv2.polylines(img, [nose], False, (170, 120, 100), r(2), cv2.LINE_AA)
-    cv2.ellipse(img, p(128, 176), (r(22), r(8)), 0, 0, 180, (160, 60, 70), -1, cv2.LINE_AA)
-    cv2.ellipse(img, p(128, 176), (r(22), r(3)), 0, 180, 360, (170, 70, 80), -1, cv2.LINE_AA)
-    return cv2.GaussianBlur(img, (3, 3), 0)
 
 
 def _uv_visualization(size: int, folder: Path) -> np.ndarray:
@@ -151,7 +125,7 @@ def _inputs(kind: str, name: str, folder: Path) -> np.ndarray:
     side, lo, hi, _, _ = MODEL_SPECS[name]
     rng = np.random.default_rng(1234 if kind == "random" else 4321)
     if kind == "synthetic_face":
-        return _normalise(_synthetic_face(side), lo, hi)
+        return _normalise(synthetic_face_drawing(side), lo, hi)
     if kind == "uv_visualization":
         return _normalise(_uv_visualization(side, folder), lo, hi)
     if kind == "random":

@@ -7,22 +7,14 @@ import logging
 import numpy as np
 import pytest
 
+from impls import parametrize_impl  # noqa: F401  (with the impl fixture of conftest)
+
 from fv_runtime import raster
 from fv_runtime.raster import Raster, barycentrics, rasterize
 
-IMPLS = ["egl", "numpy"]
 W, H, F = 200, 160, 300.0  # non-square, so a swapped width/height shows
 
 
-@pytest.fixture
-def impl(request):
-    if request.param == "egl" and not raster.egl_available():
-        pytest.skip(f"no EGL context: {raster.egl_error()}")
-    return request.param
-
-
-def parametrize_impl(fn):
-    return pytest.mark.parametrize("impl", IMPLS, indirect=True)(fn)
 
 
 def require_egl():

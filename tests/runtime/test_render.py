@@ -5,23 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from impls import parametrize_impl  # noqa: F401  (with the impl fixture of conftest)
+
 from fv_runtime import raster
 from fv_runtime.raster import rasterize
 from fv_runtime.render import render_mesh, sample_bilinear, vertex_normals
 
-IMPLS = ["egl", "numpy"]
 W, H, F = 120, 100, 200.0
 
 
-@pytest.fixture
-def impl(request):
-    if request.param == "egl" and not raster.egl_available():
-        pytest.skip(f"no EGL context: {raster.egl_error()}")
-    return request.param
-
-
-def parametrize_impl(fn):
-    return pytest.mark.parametrize("impl", IMPLS, indirect=True)(fn)
 
 
 def camera_to_screen(p: np.ndarray) -> np.ndarray:
