@@ -8,6 +8,7 @@ samplers and builders run on them.
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
@@ -148,3 +149,17 @@ def synthetic_face_drawing(size: int) -> np.ndarray:
     cv2.ellipse(img, p(128, 176), (r(22), r(8)), 0, 0, 180, (160, 60, 70), -1, cv2.LINE_AA)
     cv2.ellipse(img, p(128, 176), (r(22), r(3)), 0, 180, 360, (170, 70, 80), -1, cv2.LINE_AA)
     return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+MEDIAPIPE_MODELS = ("face_detection_short_range.tflite", "face_landmark.tflite")
+
+
+def find_mediapipe_dir() -> Path | None:
+    """The folder with the MediaPipe source models: ``$FV_MEDIAPIPE_DIR``, else ``shared/`` in
+    or beside the repository; ``None`` in a clone without them (those tests skip)."""
+    repo = Path(__file__).resolve().parents[1]
+    for candidate in (os.environ.get("FV_MEDIAPIPE_DIR"), repo / "shared/data/mediapipe",
+                      repo.parent / "shared/data/mediapipe"):
+        if candidate and all((Path(candidate) / m).is_file() for m in MEDIAPIPE_MODELS):
+            return Path(candidate)
+    return None

@@ -13,13 +13,12 @@ Normalisation (from the models' TFLITE_METADATA): the detector takes RGB in
 from __future__ import annotations
 
 import hashlib
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from synthetic import synthetic_face_drawing
+from synthetic import find_mediapipe_dir, synthetic_face_drawing
 
 pytest.importorskip("tflite")
 import flatbuffers  # noqa: E402  (a dependency of tflite)
@@ -33,21 +32,11 @@ from fv_export.tflite_to_onnx import (  # noqa: E402
     tflite_to_onnx_model,
 )
 
-REPO = Path(__file__).resolve().parents[2]
 DETECTOR = "face_detection_short_range.tflite"
 LANDMARKS = "face_landmark.tflite"
 PX_TOL = 0.5  # required: outputs are pixels of the model input
 FLOAT_TOL = 1e-2  # tighter guard; observed differences are ~1e-4
 SIGMOID_TOL = 1e-3
-
-
-def _mediapipe_dir() -> Path | None:
-    candidates = [os.environ.get("FV_MEDIAPIPE_DIR")]
-    candidates += [str(REPO / "shared/data/mediapipe"), str(REPO.parent / "shared/data/mediapipe")]
-    for candidate in candidates:
-        if candidate and (Path(candidate) / DETECTOR).is_file() and (Path(candidate) / LANDMARKS).is_file():
-            return Path(candidate)
-    return None
 
 
 def _interpreter(path: Path):
@@ -105,7 +94,7 @@ def _normalise(rgb: np.ndarray, lo: float, hi: float) -> np.ndarray:
 # ---------------------------------------------------------------- fixtures
 @pytest.fixture(scope="module")
 def mediapipe_dir() -> Path:
-    folder = _mediapipe_dir()
+    folder = find_mediapipe_dir()
     if folder is None:
         pytest.skip("MediaPipe models not found (shared/data/mediapipe or FV_MEDIAPIPE_DIR)")
     return folder

@@ -8,7 +8,6 @@ Pixel convention: OpenCV's, the top-left pixel's centre at (0, 0).
 from __future__ import annotations
 
 import math
-import os
 import time
 from pathlib import Path
 from types import SimpleNamespace
@@ -17,7 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
-from synthetic import synthetic_face_drawing
+from synthetic import find_mediapipe_dir, synthetic_face_drawing
 
 from fv_runtime import detect as D
 from fv_runtime.detect import (
@@ -37,7 +36,6 @@ from fv_runtime.detect import (
     weighted_nms,
 )
 
-REPO = Path(__file__).resolve().parents[2]
 DETECTOR = "face_detection_short_range.tflite"
 LANDMARKS = "face_landmark.tflite"
 
@@ -263,18 +261,9 @@ def test_no_detection_raises_no_face_error():
 
 
 # ------------------------------------------------------------- end to end
-def _mediapipe_dir() -> Path | None:
-    candidates = [os.environ.get("FV_MEDIAPIPE_DIR"), str(REPO / "shared/data/mediapipe"),
-                  str(REPO.parent / "shared/data/mediapipe"), "/work/shared/data/mediapipe"]
-    for c in candidates:
-        if c and (Path(c) / DETECTOR).is_file() and (Path(c) / LANDMARKS).is_file():
-            return Path(c)
-    return None
-
-
 @pytest.fixture(scope="module")
 def sessions(tmp_path_factory):
-    folder = _mediapipe_dir()
+    folder = find_mediapipe_dir()
     if folder is None:
         pytest.skip("MediaPipe models not found (shared/data/mediapipe or FV_MEDIAPIPE_DIR)")
     convert = pytest.importorskip("fv_export.tflite_to_onnx", reason="fv_export needs onnx/tflite").convert_tflite

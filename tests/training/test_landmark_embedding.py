@@ -1,14 +1,11 @@
 """Landmark embedding: surface geometry helpers, and the full method on the default model."""
 
-import os
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from fv_runtime.camera import model_to_screen
 from fv_training.landmark_embedding import _point_on_surface, closest_surface_points, render_view
-from synthetic import grid_face, grid_triangles
+from synthetic import find_mediapipe_dir, grid_face, grid_triangles
 
 
 
@@ -37,14 +34,7 @@ def test_point_on_surface_inverts_the_projection():
         np.testing.assert_allclose(_point_on_surface(xy, t, screen, verts, tris), point, atol=1e-3)
 
 
-def mediapipe_dir():
-    for d in (os.environ.get("FV_MEDIAPIPE_DIR"), Path(__file__).parents[3] / "shared/data/mediapipe"):
-        if d and (Path(d) / "face_landmark.tflite").is_file():
-            return Path(d)
-    return None
-
-
-@pytest.mark.skipif(mediapipe_dir() is None or pytest.importorskip("tflite") is None,
+@pytest.mark.skipif(find_mediapipe_dir() is None or pytest.importorskip("tflite") is None,
                     reason="the MediaPipe models (../shared/data/mediapipe) are not here")
 def test_embedding_of_the_default_model_reprojects_onto_detections(tmp_path):
     import onnxruntime as ort
@@ -54,7 +44,7 @@ def test_embedding_of_the_default_model_reprojects_onto_detections(tmp_path):
     from fv_runtime.detect import find_faces
     from fv_training.landmark_embedding import build_landmark_embedding
 
-    src = mediapipe_dir()
+    src = find_mediapipe_dir()
     sessions = []
     for name in ("face_detection_short_range", "face_landmark"):
         convert_tflite(src / f"{name}.tflite", tmp_path / f"{name}.onnx", name, {})
