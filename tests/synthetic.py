@@ -69,7 +69,7 @@ def write_synthetic_prior(root: Path, n_id: int = 8, seed: int = 0) -> Path:
         for c in range(n - 1):
             a, b, d, e = r * n + c, r * n + c + 1, (r + 1) * n + c + 1, (r + 1) * n + c
             polys.append([a, b, d, e])
-    for i in range(14):  # split 14 quads: 9,216 - 14 + 28 = 9,230 polygons
+    for _ in range(14):  # split 14 quads: 9,216 - 14 + 28 = 9,230 polygons
         a, b, d, e = polys.pop(0)
         polys += [[a, b, d], [a, d, e]]
     head = verts[:3] + np.array([0, 0, -5], np.float32)
