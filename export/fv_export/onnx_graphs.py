@@ -19,6 +19,7 @@ import numpy as np
 import onnx
 import torch
 
+from fv_runtime.bundle import read_npy_header
 from fv_runtime.contract import CONTRACT_VERSION, META_CONTRACT_VERSION, META_GRAPH_NAME
 
 log = logging.getLogger(__name__)
@@ -46,11 +47,7 @@ def export_module(module: torch.nn.Module, args: tuple, input_names: list[str], 
 
 def npy_data_offset(path: Path) -> int:
     """Byte offset of the data in a ``.npy`` file (the header length)."""
-    with open(path, "rb") as fh:
-        version = np.lib.format.read_magic(fh)
-        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-        read(fh)
-        return fh.tell()
+    return read_npy_header(path)[3]
 
 
 def link_arrays(model: onnx.ModelProto, arrays: dict[str, tuple[str, Path]]) -> list[str]:

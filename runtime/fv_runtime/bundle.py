@@ -184,15 +184,21 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
     return Bundle(root, manifest, hashlib.sha256(text).hexdigest())
 
 
+def read_npy_header(path: Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
+    """``(shape, fortran_order, dtype, data_offset)`` of a ``.npy`` file, without reading its
+    data; ``data_offset`` is where the raw array bytes start (ONNX external data points there)."""
+    with open(path, "rb") as fh:
+        version = np.lib.format.read_magic(fh)
+        read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read(fh)
+        return tuple(shape), fortran, dtype, fh.tell()
+
+
 def _check_array_header(path: Path, name: str, dtype: str, shape: tuple[int, ...]) -> None:
     try:
-        with open(path, "rb") as fh:
-            version = np.lib.format.read_magic(fh)
-            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
-            header = read(fh)  # (shape, fortran_order, dtype)
+        got_shape, fortran, got_dtype, _ = read_npy_header(path)
     except (ValueError, OSError) as exc:
         raise BundleError(f"array {name}: {path.name} is not a .npy file: {exc}") from None
-    got_shape, fortran, got_dtype = header
     if fortran or got_dtype.hasobject:
         raise BundleError(f"array {name}: {path.name} must be C-ordered plain numbers")
     if str(got_dtype) != dtype or tuple(got_shape) != shape:
