@@ -39,3 +39,13 @@ def camera_to_screen(points: np.ndarray, camera: np.ndarray) -> np.ndarray:
 def model_to_screen(vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """:func:`model_to_camera` then :func:`camera_to_screen`: ``[n, 3]``."""
     return camera_to_screen(model_to_camera(vertices, pose), camera)
+
+
+def matrix_to_euler(r: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`euler_to_matrix`: ``[3, 3]`` rotation -> ``[3]`` angles (rx, ry, rz),
+    ``ry`` in [-pi/2, pi/2] (float64)."""
+    r = np.asarray(r, np.float64)
+    ry = np.arcsin(np.clip(-r[2, 0], -1.0, 1.0))
+    rx = np.arctan2(r[2, 1], r[2, 2])
+    rz = np.arctan2(r[1, 0], r[0, 0])
+    return np.array([rx, ry, rz])
