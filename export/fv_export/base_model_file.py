@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "fv-base-model/1"
+OPTIONAL = ("lm_vertices", "lm_bary", "lm_weight")
 
 
 class ModelFileError(ValueError):
@@ -37,6 +38,9 @@ class BaseModelArrays:
         tex_std: ``[k]``.
         triangles: ``[t, 3] int32``; uv ``[n_uv, 2]``; tri_uv ``[t, 3] int32``.
         landmarks_68: ``[68] int32`` vertex indices of the Multi-PIE landmarks.
+        lm_vertices, lm_bary, lm_weight: the optional 468-point MediaPipe landmark embedding
+            (``[468, 3] int32`` triangle corners, ``[468, 3]`` barycentrics, ``[468]`` weights),
+            added by ``fv-train embed``; a bundle gets fitting graphs only with it.
         meta: provenance (JSON-ready dict); ``meta["licence_files"]`` maps a notice's file
             name to its text.
     """
@@ -53,6 +57,9 @@ class BaseModelArrays:
     uv: np.ndarray
     tri_uv: np.ndarray
     landmarks_68: np.ndarray
+    lm_vertices: np.ndarray | None = None
+    lm_bary: np.ndarray | None = None
+    lm_weight: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -68,6 +75,14 @@ class BaseModelArrays:
         for basis in ("shape", "exp", "tex"):
             b, s = getattr(self, f"{basis}_basis"), getattr(self, f"{basis}_std")
             checks.append((f"{basis}_basis", b.ndim == 2 and b.shape[1] == 3 * n and s.shape == (b.shape[0],)))
+        embedding = (self.lm_vertices, self.lm_bary, self.lm_weight)
+        if any(e is not None for e in embedding):
+            if any(e is None for e in embedding):
+                raise ModelFileError("the landmark embedding needs lm_vertices, lm_bary and lm_weight together")
+            k = self.lm_vertices.shape[0] if self.lm_vertices.ndim == 2 else -1
+            checks += [("lm_vertices", self.lm_vertices.shape == (k, 3) and self.lm_vertices.min() >= 0
+                        and self.lm_vertices.max() < n),
+                       ("lm_bary", self.lm_bary.shape == (k, 3)), ("lm_weight", self.lm_weight.shape == (k,))]
         bad = [name for name, ok in checks if not ok]
         if bad:
             raise ModelFileError(f"base model arrays of inconsistent shape: {', '.join(bad)}")
@@ -75,6 +90,10 @@ class BaseModelArrays:
             raise ModelFileError("triangles refer to vertices that do not exist")
         if self.tri_uv.size and (self.tri_uv.min() < 0 or self.tri_uv.max() >= self.uv.shape[0]):
             raise ModelFileError("tri_uv refers to texture coordinates that do not exist")
+
+    @property
+    def has_embedding(self) -> bool:
+        return self.lm_vertices is not None
 
     @property
     def n_vertices(self) -> int:
@@ -85,7 +104,8 @@ class BaseModelArrays:
 
     def save(self, path: Path | str) -> None:
         """Write the ``.npz`` (uncompressed; float32/int32 arrays, ``meta`` as JSON text)."""
-        arrays = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "meta"}
+        arrays = {f.name: getattr(self, f.name) for f in fields(self)
+                  if f.name != "meta" and getattr(self, f.name) is not None}
         meta = json.dumps({"format": FORMAT, **self.meta}, sort_keys=True)
         with open(path, "wb") as fh:
             np.savez(fh, meta=np.array(meta), **arrays)
@@ -101,13 +121,14 @@ class BaseModelArrays:
                 data = {k: npz[k] for k in npz.files}
         except (ValueError, OSError) as exc:
             raise ModelFileError(f"{path} is not a base model file (.npz): {exc}") from None
-        names = [f.name for f in fields(BaseModelArrays)]
+        names = [f.name for f in fields(BaseModelArrays) if f.name not in OPTIONAL]
         missing = [k for k in names if k not in data]
         if missing:
             raise ModelFileError(f"{path} lacks {', '.join(missing)}")
         meta = json.loads(str(data.pop("meta")))
         if meta.pop("format", None) != FORMAT:
             raise ModelFileError(f"{path} is not in format {FORMAT}")
-        ints = ("triangles", "tri_uv", "landmarks_68")
-        kw = {k: data[k].astype(np.int32 if k in ints else np.float32) for k in names if k != "meta"}
+        ints = ("triangles", "tri_uv", "landmarks_68", "lm_vertices")
+        kw = {k: data[k].astype(np.int32 if k in ints else np.float32) for k in names + list(OPTIONAL)
+              if k != "meta" and k in data}
         return BaseModelArrays(meta=meta, **kw)

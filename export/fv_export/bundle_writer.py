@@ -1,4 +1,5 @@
-"""Writing a base-model bundle (DESIGN §3): arrays, the forward graph, licences, manifest.
+"""Writing a bundle (DESIGN §3): arrays, the forward graph, licences, manifest, and where the
+model has a landmark embedding, the fitting graphs (:mod:`fv_export.fit_bundle`).
 
 The bundle is assembled in a staging directory and moved into place only after the runtime
 has loaded it and its ONNX forward graph has matched the numpy evaluation of the same arrays;
@@ -22,6 +23,7 @@ from fv_runtime.model import FaceModel
 
 from .base_graphs import BASE_ARRAYS, BaseForward
 from .base_model_file import BaseModelArrays
+from .fit_bundle import DEFAULT_FOCAL_FACTOR, EMBEDDING_LAYOUT, write_detection_graphs, write_grad_graphs
 from .onnx_graphs import ExportError, export_module, finish_graph, link_arrays
 
 log = logging.getLogger(__name__)
@@ -55,7 +57,8 @@ def relative_error(a: np.ndarray, b: np.ndarray) -> float:
 
 def _dims(model: BaseModelArrays) -> dict[str, int]:
     d = model.dims()
-    return {
+    extra = {"n_landmarks": int(model.lm_weight.shape[0])} if model.has_embedding else {}
+    return extra | {
         "n_vertices": model.n_vertices,
         "n_coords": 3 * model.n_vertices,
         "n_triangles": int(model.triangles.shape[0]),
@@ -80,9 +83,18 @@ def _storage_error(model: BaseModelArrays, stored: dict[str, np.ndarray], rng: n
     return {"bases_dtype": "float16", "max_abs_error": worst}
 
 
-def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0) -> Path:
-    """Write the bundle of ``model`` to ``out_dir`` (replaced only when complete) and return it."""
+def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0,
+                      mediapipe_dir: Path | str | None = None) -> Path:
+    """Write the bundle of ``model`` to ``out_dir`` (replaced only when complete) and return it.
+
+    With a landmark embedding in ``model`` the bundle gets the gradient graphs; with
+    ``mediapipe_dir`` (the folder of the MediaPipe ``.tflite`` models and their ``LICENSE``)
+    also the face detector and landmark model that ``fv-runtime fit`` needs.
+    """
     out_dir = Path(out_dir)
+    if mediapipe_dir is not None and not model.has_embedding:
+        raise ExportError("the model has no landmark embedding (run fv-train embed): detection models "
+                          "without fitting graphs are of no use")
     licence_files = dict(model.meta.get("licence_files", {}))
     if not licence_files:
         raise ExportError("the model carries no licence notice of its data (meta['licence_files'])")
@@ -90,7 +102,8 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
     with staged_directory(out_dir) as stage:
         (stage / ARRAY_DIR).mkdir()
         stored = {}
-        for name, (dtype, _) in ARRAY_LAYOUT.items():
+        layout = ARRAY_LAYOUT | (EMBEDDING_LAYOUT if model.has_embedding else {})
+        for name, (dtype, _) in layout.items():
             arr = np.ascontiguousarray(getattr(model, name).astype(dtype))
             if not np.isfinite(arr.astype(np.float64)).all():
                 raise ExportError(f"array {name} has non-finite values in {dtype}")
@@ -104,6 +117,14 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
         proto = export_module(BaseForward(stored), example, ["shape", "exp", "tex"], ["vertices", "colours"])
         link_arrays(proto, {n: (f"{ARRAY_DIR}/{n}.npy", stage / ARRAY_DIR / f"{n}.npy") for n in BASE_ARRAYS})
         finish_graph(proto, Names.BASE_FORWARD, stage / FORWARD_FILE)
+
+        graphs = {}
+        rng = np.random.default_rng(seed + 2)
+        if model.has_embedding:
+            graphs.update(write_grad_graphs(stage, {n: f"{ARRAY_DIR}/{n}.npy" for n in layout}, rng))
+        if mediapipe_dir is not None:
+            graphs.update(write_detection_graphs(stage, Path(mediapipe_dir)))
+        licences = sorted(licence_files) + sorted(f.name for f in stage.glob("LICENSE.*") if f.name not in licence_files)
 
         f32 = "float32"
         graph = GraphSpec(
@@ -128,12 +149,15 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
                 "coefficients": "unit variance: N(0, 1) coefficients give plausible faces",
                 "axes": "x to the face's left, y up, z out of the face (towards the viewer)",
                 "landmarks_68": "Multi-PIE 68-point order",
+                "camera": {"projection": "pinhole, looking down -z, y up", "focal_factor": DEFAULT_FOCAL_FACTOR,
+                           "focal": "f = focal_factor * max(width, height) pixels unless the user gives one"},
+                **({"landmarks": "MediaPipe face mesh, 468 points"} if model.has_embedding else {}),
             },
             dims=dims,
-            arrays={n: ArraySpec(f"{ARRAY_DIR}/{n}.npy", dt, shape) for n, (dt, shape) in ARRAY_LAYOUT.items()},
-            graphs={Names.BASE_FORWARD: graph},
+            arrays={n: ArraySpec(f"{ARRAY_DIR}/{n}.npy", dt, shape) for n, (dt, shape) in layout.items()},
+            graphs={Names.BASE_FORWARD: graph, **graphs},
             files={f: sha256_file(stage / f) for f in files},
-            licences=tuple(sorted(licence_files)),
+            licences=tuple(licences),
             provenance=provenance,
         )
         (stage / MANIFEST_NAME).write_text(manifest.to_json(), encoding="utf-8")

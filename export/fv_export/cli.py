@@ -27,6 +27,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
     p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
     p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
+                   help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
+                        "model (needs a model with a landmark embedding, see fv-train embed)")
     return parser
 
 
@@ -35,7 +38,7 @@ def _cmd_base(args: argparse.Namespace) -> int:
     if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
         raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
     model = BaseModelArrays.load(args.model)
-    write_base_bundle(model, out, seed=args.seed)
+    write_base_bundle(model, out, seed=args.seed, mediapipe_dir=args.mediapipe)
     log.info("wrote bundle %s (dims %s)", out, model.dims())
     return 0
 

@@ -58,6 +58,16 @@ def face_vertices(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp
     return flat.reshape(-1, 3)
 
 
+def landmark_corners(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
+                     lm_vertices) -> torch.Tensor:
+    """The corners of each landmark's triangle, ``[L, 3, 3]``, computed from the basis columns
+    of those vertices only (the landmark stage needs no other vertex)."""
+    cols = (lm_vertices.reshape(-1, 1) * 3 + torch.arange(3)).reshape(-1)  # [9L]
+    flat = (mean_shape.reshape(-1)[cols] + (shape * shape_std) @ shape_basis[:, cols].float()
+            + (exp * exp_std) @ exp_basis[:, cols].float())
+    return flat.reshape(-1, 3, 3)
+
+
 def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
     """Base-model albedo: ``[n, 3]``."""
     return (mean_tex.reshape(-1) + linear_offset(tex, tex_std, tex_basis)).reshape(-1, 3)

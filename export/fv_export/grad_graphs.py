@@ -35,8 +35,8 @@ LANDMARK_ARRAYS = ("lm_vertices", "lm_bary")
 def landmarks_loss(shape, exp, pose, lm_target, lm_weight, camera, w_lms, w_shape, w_exp,
                    mean_shape, shape_basis, shape_std, exp_basis, exp_std, lm_vertices, lm_bary):
     """Stage (a): landmarks only. Returns (loss, projected landmarks ``[L, 2]``)."""
-    verts = fl.face_vertices(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std)
-    points = fl.landmark_points(verts, lm_vertices.long(), lm_bary)
+    corners = fl.landmark_corners(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std, lm_vertices.long())
+    points = (corners * lm_bary[..., None]).sum(dim=1)
     l_lms, uv = fl.landmark_term(points, pose, camera, lm_target, lm_weight)
     return w_lms * l_lms + w_shape * fl.l2(shape) + w_exp * fl.l2(exp), uv
 

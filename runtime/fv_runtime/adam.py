@@ -10,7 +10,9 @@ class Adam:
 
     Args:
         params: name -> float32 array; updated in place by :meth:`step`.
-        lr: name -> learning rate (every parameter needs one).
+        lr: name -> learning rate (every parameter needs one): a number, or an array that
+            broadcasts against the parameter (one rate per element, e.g. for a pose whose
+            angles and translation have different units).
         betas, eps: as in the paper (and ``torch.optim.Adam``).
     """
 
@@ -20,7 +22,7 @@ class Adam:
         if missing:
             raise ValueError(f"no learning rate for {', '.join(missing)}")
         self.params = params
-        self.lr = dict(lr)
+        self.lr = {k: np.asarray(v, np.float64) for k, v in lr.items()}
         self.b1, self.b2 = betas
         self.eps = eps
         self.t = 0

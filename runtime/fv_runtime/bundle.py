@@ -116,10 +116,10 @@ class Bundle:
             raise BundleError(f"graph {graph}: {what} are {act_names} but the manifest says {exp_names}")
         for t, a in zip(expected, actual):
             dtype = _ORT_DTYPES.get(a.type, a.type)
-            shape = self.manifest.resolve_shape(t.shape, f"graph {graph}")
+            shape = self.manifest.resolve_shape(t.shape, f"graph {graph}", dynamic=True)
             act_shape = tuple(s if isinstance(s, int) else None for s in a.shape)
             if dtype != t.dtype or len(act_shape) != len(shape) or any(
-                s is not None and s != e for s, e in zip(act_shape, shape)
+                s is not None and e is not None and s != e for s, e in zip(act_shape, shape)
             ):
                 raise BundleError(
                     f"graph {graph}: {what[:-1]} {t.name} is {dtype}{list(a.shape)} "

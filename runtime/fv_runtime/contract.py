@@ -7,7 +7,11 @@ reads it back with :meth:`Manifest.from_json`, which validates every field and r
 shapes or node names: every array, graph and dimension is declared here.
 
 Shapes in tensor specs are lists whose entries are ints or symbols; a symbol names an entry
-of ``Manifest.dims`` (for example ``["n_vertices", 3]``).
+of ``Manifest.dims`` (for example ``["n_vertices", 3]``) or one of :data:`DYNAMIC_DIMS`, a size
+that each call chooses (the number of pixels a photometric gradient graph is fed).
+
+Contract history: 1.0 base model; 1.1 adds the fitting graphs (detector, landmarks, gradient
+graphs with dynamic dims) and the landmark embedding arrays.
 """
 
 from __future__ import annotations
@@ -18,13 +22,15 @@ from dataclasses import asdict, dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
-CONTRACT_VERSION = "1.0"
+CONTRACT_VERSION = "1.1"
 MANIFEST_NAME = "manifest.json"
 GRAPH_ROLES = ("forward", "grad")
 DTYPES = ("float16", "float32", "int32", "int64", "uint8")
 # ONNX metadata_props keys that every graph of a bundle carries.
 META_GRAPH_NAME = "fv.graph_name"
 META_CONTRACT_VERSION = "fv.contract_version"
+#: shape symbols of graph tensors whose size each call chooses (never in ``Manifest.dims``).
+DYNAMIC_DIMS = ("n_pixels",)
 
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
@@ -123,14 +129,18 @@ class Manifest:
     licences: tuple[str, ...] = ()
     provenance: dict[str, Any] = field(default_factory=dict)
 
-    def resolve_shape(self, shape: tuple[int | str, ...], what: str) -> tuple[int, ...]:
-        """Replace the symbols of ``shape`` by their sizes in :attr:`dims`."""
+    def resolve_shape(self, shape: tuple[int | str, ...], what: str, dynamic: bool = False) -> tuple[int | None, ...]:
+        """Replace the symbols of ``shape`` by their sizes in :attr:`dims`; with ``dynamic``,
+        a symbol of :data:`DYNAMIC_DIMS` becomes ``None`` (any size)."""
         out = []
         for s in shape:
             if isinstance(s, str):
-                if s not in self.dims:
+                if dynamic and s in DYNAMIC_DIMS:
+                    out.append(None)
+                elif s not in self.dims:
                     raise BundleError(f"{what}: shape symbol {s!r} is not declared in dims")
-                out.append(self.dims[s])
+                else:
+                    out.append(self.dims[s])
             else:
                 out.append(s)
         return tuple(out)
@@ -224,7 +234,7 @@ class Manifest:
             self.resolve_shape(a.shape, f"array {k}")
         for k, g in self.graphs.items():
             for t in g.inputs + g.outputs:
-                self.resolve_shape(t.shape, f"graph {k} tensor {t.name}")
+                self.resolve_shape(t.shape, f"graph {k} tensor {t.name}", dynamic=True)
 
 
 def _expect_dict(d: Any, what: str, required: tuple[str, ...]) -> dict[str, Any]:
@@ -253,6 +263,14 @@ class Names:
     UV = "uv"  # [n_uv, 2] float32, v up
     TRI_UV = "tri_uv"  # [n_triangles, 3] int32
     LANDMARKS_68 = "landmarks_68"  # [68] int32 vertex indices (Multi-PIE order)
+    # fitting (contract 1.1): the 468 MediaPipe landmarks on the surface, and the graphs
+    LM_VERTICES = "lm_vertices"  # [n_landmarks, 3] int32 corners of each landmark's triangle
+    LM_BARY = "lm_bary"  # [n_landmarks, 3] float32 barycentric coordinates in it
+    LM_WEIGHT = "lm_weight"  # [n_landmarks] float32 fitting weight in [0, 1]
+    FACE_DETECTOR = "face_detector"  # MediaPipe short-range BlazeFace, converted
+    FACE_LANDMARKS = "face_landmarks"  # MediaPipe 468-point face mesh, converted
+    FIT_LANDMARKS = "fit_landmarks"  # grad graph: landmarks + regularisation
+    FIT_PHOTO = "fit_photo"  # grad graph: photometric + landmarks + regularisation
     # coefficient name -> (basis, std, dims symbol)
     COEFFICIENTS = {
         "shape": ("shape_basis", "shape_std", "n_shape"),

@@ -15,8 +15,11 @@ whose surface point moves with the pose, so their weight is further scaled by
 
 from __future__ import annotations
 
+import dataclasses
 import logging
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -33,6 +36,10 @@ FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365
              152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 OVAL_WEIGHT = 0.2
 DEFAULT_VIEWS = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12), (-35, 0), (35, 0), (-15, 10), (15, -10))
+
+
+class EmbeddingError(RuntimeError):
+    """The embedding cannot be built (models missing, no landmark found on any view)."""
 
 
 @dataclass(frozen=True)
@@ -141,7 +148,7 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
             log.warning("no face detected in the render at yaw %s, pitch %s", yaw, pitch)
             continue
         tri_id = rasterize(screen, triangles, size, size).tri_id
-        for k, (x, y, _) in enumerate(face.landmarks):
+        for k, (x, y, _) in enumerate(face.landmarks + np.float32(0.5)):  # OpenCV pixel indices -> continuous
             i, j = int(np.floor(y)), int(np.floor(x))
             if 0 <= i < size and 0 <= j < size and tri_id[i, j] >= 0:
                 samples[k].append(_point_on_surface((x, y), tri_id[i, j], screen, vertices, triangles))
@@ -149,7 +156,7 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
                  sum(1 for s in samples if s))
     seen = np.array([len(s) for s in samples], np.int32)
     if (seen == 0).all():
-        raise RuntimeError("no landmark was found on any render of the mean face")
+        raise EmbeddingError("no landmark was found on any render of the mean face")
     median = np.array([np.median(s, axis=0) if s else vertices.mean(0) for s in samples])
     spread = np.array([np.median(np.linalg.norm(np.asarray(s) - m, axis=1)) if s else np.inf
                        for s, m in zip(samples, median)], np.float32)
@@ -163,3 +170,43 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
         spread_cm=np.where(np.isfinite(spread), spread, -1).astype(np.float32),
         views_seen=seen,
     )
+
+
+MEDIAPIPE_SOURCES = {"face_detector": "face_detection_short_range.tflite", "face_landmarks": "face_landmark.tflite"}
+
+
+def mediapipe_sessions(mediapipe_dir, work_dir):
+    """Convert the two MediaPipe models of ``mediapipe_dir`` to ONNX in ``work_dir`` and return
+    their onnxruntime sessions ``(detector, landmarks)``."""
+    import onnxruntime as ort
+
+    from fv_export.tflite_to_onnx import convert_tflite
+
+    sessions = []
+    for name, source in MEDIAPIPE_SOURCES.items():
+        src = Path(mediapipe_dir) / source
+        if not src.is_file():
+            raise EmbeddingError(f"{src} does not exist (the MediaPipe models are needed for the embedding)")
+        out = convert_tflite(src, Path(work_dir) / f"{name}.onnx", name, {})
+        sessions.append(ort.InferenceSession(str(out.onnx_path), providers=["CPUExecutionProvider"]))
+    return tuple(sessions)
+
+
+def embed_model(model, mediapipe_dir):
+    """``model`` (:class:`~fv_export.base_model_file.BaseModelArrays`) with the embedding of
+    its mean face added (and recorded in ``meta["landmark_embedding"]``)."""
+    with tempfile.TemporaryDirectory() as tmp:
+        det, lms = mediapipe_sessions(mediapipe_dir, tmp)
+        emb = build_landmark_embedding(model.mean_shape, model.mean_tex, model.triangles, det, lms)
+    meta = dict(model.meta)
+    seen = emb.spread_cm[emb.spread_cm >= 0]
+    meta["landmark_embedding"] = {
+        "method": "median back-projection of MediaPipe landmarks over renders of the mean face "
+                  "(fv_training.landmark_embedding)",
+        "views": [list(v) for v in DEFAULT_VIEWS],
+        "median_spread_cm": round(float(np.median(seen)), 4) if len(seen) else None,
+        "unused": int((emb.lm_weight == 0).sum()),
+        "oval_weight": OVAL_WEIGHT,
+    }
+    return dataclasses.replace(model, lm_vertices=emb.lm_vertices, lm_bary=emb.lm_bary,
+                               lm_weight=emb.lm_weight, meta=meta)

@@ -1,0 +1,105 @@
+"""The validated configuration of a fit (DESIGN §8): ``fv-runtime fit`` options -> :class:`FitConfig`.
+
+Units: the fit works in a square crop around the face resampled to ``render_size`` pixels, so
+loss weights do not depend on the photo's resolution (landmark errors are in crop pixels,
+colours in [0, 1]). Learning rates are Adam step sizes in the parameter's own units
+(unit-variance coefficients, radians, model units for the translation).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from .config import ConfigError
+
+IMPLS = ("egl", "numpy")
+
+
+@dataclass(frozen=True)
+class FitConfig:
+    """Options of a fit.
+
+    Attributes:
+        seed: seed of the pixel sampling of the photometric stage (the fit is deterministic).
+        focal_factor: pinhole focal length as a multiple of the photo's larger side; ``None``
+            takes the bundle's (``manifest.model["camera"]["focal_factor"]``).
+        landmark_iterations: Adam steps of the landmark stage (shape, exp, pose).
+        rigid_iterations: of those, the first steps that move the pose only.
+        photo_iterations: Adam steps of the photometric stage (adds tex and light); 0 skips it.
+        render_size: side in pixels of the face crop the photometric stage renders.
+        max_pixels: face pixels sampled per photometric step (all of them when fewer).
+        lr_shape, lr_exp, lr_tex, lr_light: Adam step sizes of the coefficient vectors.
+        lr_angle, lr_translation: Adam step sizes of the pose (radians, model units).
+        w_lms, w_photo, w_shape, w_exp, w_tex: loss weights (L = w_lms L_lms + w_photo L_photo
+            + w_shape |shape|^2 + w_exp |exp|^2 + w_tex |tex|^2).
+        w_lms_photo: landmark weight during the photometric stage.
+        divergence_factor: a stage stops (keeping its best parameters) when the loss exceeds
+            this multiple of its first value.
+        texture_size: side of the written UV texture.
+        impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
+    """
+
+    seed: int = 0
+    focal_factor: float | None = None
+    landmark_iterations: int = 100
+    rigid_iterations: int = 20
+    photo_iterations: int = 20
+    render_size: int = 160
+    max_pixels: int = 6000
+    lr_shape: float = 0.1
+    lr_exp: float = 0.1
+    lr_tex: float = 0.1
+    lr_light: float = 0.05
+    lr_angle: float = 0.02
+    lr_translation: float = 0.3
+    w_lms: float = 1.0
+    w_photo: float = 200.0
+    w_shape: float = 0.01
+    w_exp: float = 0.01
+    w_tex: float = 0.01
+    w_lms_photo: float = 0.2
+    divergence_factor: float = 10.0
+    texture_size: int = 512
+    impl: str = "egl"
+
+    def __post_init__(self) -> None:
+        ints = {"seed": (0, 2**32 - 1), "landmark_iterations": (1, 100000), "rigid_iterations": (0, 100000),
+                "photo_iterations": (0, 100000), "render_size": (32, 2048), "max_pixels": (100, 10**7),
+                "texture_size": (16, 8192)}
+        for name, (lo, hi) in ints.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ConfigError(f"{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {v!r}")
+        if self.rigid_iterations > self.landmark_iterations:
+            raise ConfigError("rigid-iterations cannot exceed landmark-iterations")
+        for f in fields(self):
+            if f.name.startswith(("lr_", "w_")) or f.name in ("focal_factor", "divergence_factor"):
+                v = getattr(self, f.name)
+                if v is None and f.name == "focal_factor":
+                    continue
+                positive = f.name.startswith("lr_") or f.name in ("focal_factor", "divergence_factor")
+                if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (
+                        positive and v == 0):
+                    need = "a positive number" if positive else "a non-negative number"
+                    raise ConfigError(f"{f.name.replace('_', '-')} must be {need}, got {v!r}")
+        if self.focal_factor is not None and not 0.1 <= self.focal_factor <= 50:
+            raise ConfigError(f"focal-factor must be between 0.1 and 50, got {self.focal_factor!r}")
+        if self.divergence_factor <= 1:
+            raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
+        if self.impl not in IMPLS:
+            raise ConfigError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
+
+    @staticmethod
+    def from_options(**options: Any) -> FitConfig:
+        """Build from CLI options (``None`` = not given = the default); unknown names raise
+        :class:`ConfigError`."""
+        known = {f.name for f in fields(FitConfig)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigError(f"unknown fit option(s): {', '.join(unknown)}")
+        return FitConfig(**{k: v for k, v in options.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

@@ -1,0 +1,353 @@
+"""Fitting the base model to one photo (paper §4.3, first phase), driven by the bundle's
+exported gradient graphs (DESIGN §4, §5); Adam runs in numpy.
+
+Steps for each face found by :mod:`fv_runtime.detect`:
+
+1. a square crop around the 468 detected landmarks is resampled to ``render_size`` pixels; the
+   fit works in that crop's pixels (the camera is the photo's pinhole, scaled and shifted);
+2. the pose starts from ``cv2.solvePnP`` between the landmark embedding on the mean face and
+   the detected landmarks;
+3. stage ``fit_landmarks``: pose only for ``rigid_iterations`` steps, then shape, expression
+   and pose;
+4. stage ``fit_photo``: every step rasterizes the current mesh (triangle ids, outside the
+   graph), keeps the covered pixels inside the detected face outline and samples up to
+   ``max_pixels`` of them; the graph shades them (albedo x SH light) and returns the
+   photometric + landmark + regularisation loss and its gradients.
+
+A stage stops early, keeping its best parameters, when the loss or a gradient is not finite
+or the loss exceeds ``divergence_factor`` times its first value.
+
+Pixel coordinates here and in :class:`~fv_runtime.fit_result.FitResult` are continuous: the
+image's top-left corner is (0, 0) and pixel (row i, column j) has its centre at (j + 0.5, i + 0.5)
+(the rasterizer's convention; OpenCV's pixel indices are these minus 0.5).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .adam import Adam
+from .bundle import Bundle, load_bundle
+from .camera import matrix_to_euler, model_to_screen
+from .contract import BundleError, Names
+from .detect import FaceLandmarks, find_faces
+from .fit_config import FitConfig
+from .fit_result import FitResult, StageReport
+from .image_io import LoadedImage, as_rgb_image, read_image
+from .model import FaceModel
+from .raster import rasterize
+from .sh import ambient_light
+
+log = logging.getLogger(__name__)
+
+#: MediaPipe's face-oval contour: the outline that bounds the photometric mask.
+FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
+             152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
+CROP_MARGIN = 1.5  # crop side / larger extent of the landmarks
+MIN_PIXELS = 50
+FIT_GRAPHS = (Names.FIT_LANDMARKS, Names.FIT_PHOTO)
+DETECTION_GRAPHS = (Names.FACE_DETECTOR, Names.FACE_LANDMARKS)
+
+Progress = Callable[[str, int, int, float], None]
+
+
+@dataclass(frozen=True)
+class WorkCrop:
+    """The square face crop the fit works in.
+
+    Attributes:
+        x0, y0: its top-left corner in image pixels (integers); side: its side in image pixels.
+        scale: crop pixels per image pixel (``render_size / side``).
+        rgb: ``[R, R, 3] float32`` the resampled photo in [0, 1].
+        valid: ``[R, R] bool`` crop pixels that lie inside the photo.
+    """
+
+    x0: int
+    y0: int
+    side: int
+    scale: float
+    rgb: np.ndarray
+    valid: np.ndarray
+
+    def image_to_crop(self, xy: np.ndarray) -> np.ndarray:
+        return (np.asarray(xy, np.float64) - (self.x0, self.y0)) * self.scale
+
+    def crop_to_image(self, xy: np.ndarray) -> np.ndarray:
+        return np.asarray(xy, np.float64) / self.scale + (self.x0, self.y0)
+
+    def camera(self, image_camera: np.ndarray) -> np.ndarray:
+        """``[3]`` the crop's pinhole ``(f, cx, cy)`` from the photo's."""
+        f, cx, cy = image_camera
+        return np.array([f * self.scale, (cx - self.x0) * self.scale, (cy - self.y0) * self.scale], np.float32)
+
+
+def make_crop(image_rgb: np.ndarray, landmarks_xy: np.ndarray, size: int) -> WorkCrop:
+    """Square crop of side ``CROP_MARGIN`` x the landmarks' larger extent, resampled to
+    ``size`` (area averaging when shrinking); parts outside the photo are marked invalid."""
+    lo, hi = landmarks_xy.min(0), landmarks_xy.max(0)
+    side = max(int(round(CROP_MARGIN * float((hi - lo).max()))), 8)
+    x0, y0 = (int(round(c - side / 2)) for c in (lo + hi) / 2)
+    h, w = image_rgb.shape[:2]
+    pad = ((max(0, -y0), max(0, y0 + side - h)), (max(0, -x0), max(0, x0 + side - w)))
+    ys, xs = slice(max(0, y0), min(h, y0 + side)), slice(max(0, x0), min(w, x0 + side))
+    roi = np.pad(image_rgb[ys, xs], pad + ((0, 0),), mode="edge")
+    inside = np.pad(np.ones((ys.stop - ys.start, xs.stop - xs.start), np.uint8), pad)
+    interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
+    rgb = cv2.resize(roi, (size, size), interpolation=interp).astype(np.float32) / 255.0
+    valid = cv2.resize(inside * 255, (size, size), interpolation=cv2.INTER_AREA) == 255
+    return WorkCrop(x0, y0, side, size / side, rgb, valid)
+
+
+def initial_pose(points_3d: np.ndarray, points_2d: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """``[6]`` pose from ``cv2.solvePnP`` (model points ``[k, 3]``, pixels ``[k, 2]`` in the
+    continuous convention, camera ``(f, cx, cy)``); our camera frame is OpenCV's with y and z
+    flipped."""
+    f, cx, cy = (float(c) for c in camera)
+    k = np.array([[f, 0, cx - 0.5], [0, f, cy - 0.5], [0, 0, 1]])  # OpenCV: pixel centres at integers
+    ok, rvec, tvec = cv2.solvePnP(points_3d.astype(np.float64), (points_2d - 0.5).astype(np.float64), k, None,
+                                  flags=cv2.SOLVEPNP_EPNP)
+    if ok:
+        ok, rvec, tvec = cv2.solvePnP(points_3d.astype(np.float64), (points_2d - 0.5).astype(np.float64), k, None,
+                                      rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
+    flip = np.diag([1.0, -1.0, -1.0])
+    if not ok or tvec[2, 0] <= 0:
+        log.warning("solvePnP failed; starting from a frontal pose")
+        return np.array([0, 0, 0, 0, 0, -f * 15.0 / max(cx, 1.0)], np.float32)
+    r = flip @ cv2.Rodrigues(rvec)[0]
+    return np.concatenate([matrix_to_euler(r), (flip @ tvec).ravel()]).astype(np.float32)
+
+
+def run_stage(name: str, step: Callable[[dict[str, np.ndarray], int], tuple[float, dict, tuple]],
+              params: dict[str, np.ndarray], lr: dict[str, object], iterations: int, divergence: float,
+              frozen: Callable[[int], tuple[str, ...]] = lambda it: (),
+              progress: Progress | None = None) -> tuple[StageReport, tuple]:
+    """Adam over ``params`` (updated in place) with ``step(params, it) -> (loss, grads, aux)``.
+
+    Returns the report and the ``aux`` outputs of the last good step. On a non-finite loss or
+    gradient, or a loss above ``divergence`` times the first (and the best), the best parameters are restored
+    and the stage stops."""
+    adam = Adam(params, lr)
+    t0 = time.perf_counter()
+    history, best, best_params, aux_best, stopped = [], np.inf, None, (), ""
+    for it in range(iterations):
+        loss, grads, aux = step(params, it)
+        finite = np.isfinite(loss) and all(np.isfinite(g).all() for g in grads.values())
+        if not finite or (history and loss > divergence * max(best, history[0])):
+            stopped = (f"non-finite loss or gradient at step {it}" if not finite
+                       else f"diverged at step {it} (loss {loss:.4g}, best {best:.4g})")
+            log.warning("%s: %s; keeping the best parameters", name, stopped)
+            break
+        history.append(float(loss))
+        if loss < best:
+            best, aux_best = float(loss), aux
+            best_params = {k: v.copy() for k, v in params.items()}
+        for k in frozen(it):
+            grads[k] = np.zeros_like(grads[k])
+        adam.step(grads)
+        if progress:
+            progress(name, it + 1, iterations, float(loss))
+    if stopped and best_params is not None:
+        for k, v in best_params.items():
+            params[k][...] = v
+    elif history:
+        aux_best = aux
+    report = StageReport(name=name, iterations=len(history), loss_start=history[0] if history else float("nan"),
+                         loss_end=history[-1] if history else float("nan"), seconds=time.perf_counter() - t0,
+                         history=tuple(history), stopped=stopped)
+    return report, aux_best
+
+
+class Fitter:
+    """Fits a bundle's base model to photos; holds the sessions so that many images share them.
+
+    Args:
+        bundle: a :class:`~fv_runtime.bundle.Bundle`, a bundle directory, or ``None`` for the
+            embedded default.
+        config: a :class:`~fv_runtime.fit_config.FitConfig` (defaults when ``None``).
+
+    Raises:
+        BundleError: the bundle has no fitting graphs or landmark embedding.
+    """
+
+    def __init__(self, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None):
+        self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        self.config = config or FitConfig()
+        m = self.bundle.manifest
+        missing = [g for g in FIT_GRAPHS if g not in m.graphs] + [
+            a for a in (Names.LM_VERTICES, Names.LM_BARY, Names.LM_WEIGHT) if a not in m.arrays]
+        if missing:
+            raise BundleError(f"bundle {self.bundle.root} cannot fit photos: it lacks {', '.join(missing)} "
+                              f"(export it with a landmark embedding, contract 1.1)")
+        self.model = FaceModel(self.bundle)
+        a = self.bundle.array
+        self.lm_vertices, self.lm_bary, self.lm_weight = a(Names.LM_VERTICES), a(Names.LM_BARY), a(Names.LM_WEIGHT)
+        self.focal_factor = self.config.focal_factor or float(m.model.get("camera", {}).get("focal_factor", 2.0))
+
+    # ------------------------------------------------------------------ public
+    def find_faces(self, image: LoadedImage, all_faces: bool = False) -> list[FaceLandmarks]:
+        """Detect the faces of ``image`` (raises :class:`~fv_runtime.detect.NoFaceError`)."""
+        missing = [g for g in DETECTION_GRAPHS if g not in self.bundle.manifest.graphs]
+        if missing:
+            raise BundleError(f"bundle {self.bundle.root} has no face detection graphs ({', '.join(missing)})")
+        return find_faces(image.rgb, self.bundle.session(Names.FACE_DETECTOR),
+                          self.bundle.session(Names.FACE_LANDMARKS), all_faces, image_name=image.name)
+
+    def fit_image(self, image: LoadedImage, all_faces: bool = False,
+                  progress: Progress | None = None) -> list[FitResult]:
+        """Detect and fit every face (or the best one) of ``image``; best detection first."""
+        t0 = time.perf_counter()
+        faces = self.find_faces(image, all_faces)
+        detect_s = time.perf_counter() - t0
+        return [self.fit_face(image, face, progress, {"detect": detect_s}) for face in faces]
+
+    def camera(self, width: int, height: int) -> np.ndarray:
+        """``[3]`` the photo's pinhole ``(f, cx, cy)``: principal point at the centre."""
+        return np.array([self.focal_factor * max(width, height), width / 2, height / 2], np.float32)
+
+    def fit_face(self, image: LoadedImage, face: FaceLandmarks, progress: Progress | None = None,
+                 timings: dict[str, float] | None = None) -> FitResult:
+        """Fit one detected face of ``image``."""
+        cfg = self.config
+        timings = dict(timings or {})
+        h, w = image.rgb.shape[:2]
+        detected = face.landmarks[:, :2].astype(np.float64) + 0.5  # OpenCV indices -> continuous
+        t0 = time.perf_counter()
+        crop = make_crop(image.rgb, detected, cfg.render_size)
+        cam_img = self.camera(w, h)
+        cam = crop.camera(cam_img)
+        target = crop.image_to_crop(detected).astype(np.float32)
+        timings["crop"] = time.perf_counter() - t0
+
+        d = self.model.dims
+        params = {"shape": np.zeros(d["shape"], np.float32), "exp": np.zeros(d["exp"], np.float32),
+                  "pose": self._initial_pose(target, cam)}
+        stages = []
+        report, aux = self._landmark_stage(params, target, cam, progress)
+        stages.append(report)
+        timings[report.name] = report.seconds
+        params["tex"] = np.zeros(d["tex"], np.float32)
+        params["light"] = ambient_light(1.0)
+        if cfg.photo_iterations:
+            report, aux = self._photo_stage(params, crop, target, cam, progress)
+            stages.append(report)
+            timings[report.name] = report.seconds
+        fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
+        lm2d = aux[-1] if aux else crop.image_to_crop(detected)
+        return FitResult(
+            image_name=image.name, image_size=(w, h),
+            params={k: np.asarray(v, np.float32).copy() for k, v in params.items()},
+            camera=cam_img, vertices=fitted.vertices, colours=fitted.colours,
+            landmarks_detected=detected.astype(np.float32),
+            landmarks_fitted=crop.crop_to_image(lm2d).astype(np.float32),
+            landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
+            detection_score=float(face.detection.score), presence=float(face.presence),
+            stages=tuple(stages), timings=timings, config=cfg.to_dict(), bundle_sha256=self.bundle.sha256,
+        )
+
+    # ------------------------------------------------------------------ stages
+    def _landmark_points(self, vertices: np.ndarray) -> np.ndarray:
+        return (vertices[self.lm_vertices] * self.lm_bary[..., None]).sum(1)
+
+    def _initial_pose(self, target: np.ndarray, cam: np.ndarray) -> np.ndarray:
+        mean = self.model.evaluate().vertices
+        use = self.lm_weight > 0.5
+        return initial_pose(self._landmark_points(mean)[use], target[use], cam)
+
+    def _lr(self, names: tuple[str, ...]) -> dict[str, object]:
+        c = self.config
+        table = {"shape": c.lr_shape, "exp": c.lr_exp, "tex": c.lr_tex, "light": c.lr_light,
+                 "pose": np.array([c.lr_angle] * 3 + [c.lr_translation] * 3)}
+        return {k: table[k] for k in names}
+
+    def _landmark_stage(self, params, target, cam, progress):
+        c = self.config
+        sess = self.bundle.session(Names.FIT_LANDMARKS)
+        feeds = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "camera": cam,
+                 "w_lms": np.array(c.w_lms, np.float32), "w_shape": np.array(c.w_shape, np.float32), "w_exp": np.array(c.w_exp, np.float32)}
+        names = ("shape", "exp", "pose")
+
+        def step(p, it):
+            loss, g_shape, g_exp, g_pose, lm2d = sess.run(None, {**feeds, **{k: p[k] for k in names}})
+            return float(loss), {"shape": g_shape, "exp": g_exp, "pose": g_pose}, (lm2d,)
+
+        sub = {k: params[k] for k in names}
+        return run_stage(Names.FIT_LANDMARKS, step, sub, self._lr(names), c.landmark_iterations,
+                         c.divergence_factor, lambda it: ("shape", "exp") if it < c.rigid_iterations else (), progress)
+
+    def _photo_mask(self, crop: WorkCrop, target: np.ndarray) -> np.ndarray:
+        """``[R, R] bool``: inside the detected face outline and the photo."""
+        mask = np.zeros(crop.valid.shape, np.uint8)
+        hull = cv2.convexHull((target[list(FACE_OVAL)] - 0.5).astype(np.float32))
+        cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
+        return (mask > 0) & crop.valid
+
+    def _init_light(self, params, crop, mask, cam) -> None:
+        """Ambient light that matches the mean colour of the face pixels per channel."""
+        albedo = float(np.clip(self.model.evaluate().colours.mean(), 0.05, None))
+        rgb = crop.rgb[mask]
+        if len(rgb):
+            light = np.zeros(27, np.float32)
+            for ch in range(3):
+                light[9 * ch:9 * ch + 9] = ambient_light(float(np.median(rgb[:, ch])) / albedo)[:9]
+            params["light"] = light
+
+    def _photo_stage(self, params, crop, target, cam, progress):
+        c = self.config
+        sess = self.bundle.session(Names.FIT_PHOTO)
+        size = c.render_size
+        face_mask = self._photo_mask(crop, target)
+        self._init_light(params, crop, face_mask, cam)
+        rng = np.random.default_rng(c.seed)
+        triangles = self.model.triangles
+        const = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "camera": cam,
+                 "w_photo": np.array(c.w_photo, np.float32), "w_lms": np.array(c.w_lms_photo, np.float32),
+                 "w_shape": np.array(c.w_shape, np.float32), "w_exp": np.array(c.w_exp, np.float32), "w_tex": np.array(c.w_tex, np.float32)}
+        names = ("shape", "exp", "tex", "pose", "light")
+
+        def step(p, it):
+            verts = self.model.evaluate(p["shape"], p["exp"]).vertices
+            tri_id = rasterize(model_to_screen(verts, p["pose"], cam), triangles, size, size, impl=c.impl).tri_id
+            ii, jj = np.nonzero((tri_id >= 0) & face_mask)
+            if len(ii) < MIN_PIXELS:
+                return float("nan"), {k: p[k] for k in names}, ()
+            if len(ii) > c.max_pixels:
+                pick = np.sort(rng.choice(len(ii), c.max_pixels, replace=False))
+                ii, jj = ii[pick], jj[pick]
+            feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                     "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
+                     "pixel_weight": np.ones(len(ii), np.float32), **const}
+            out = sess.run(None, {**feeds, **{k: p[k] for k in names}})
+            return float(out[0]), dict(zip(names, out[1:6])), (out[7],)
+
+        sub = {k: params[k] for k in names}
+        return run_stage(Names.FIT_PHOTO, step, sub, self._lr(names), c.photo_iterations, c.divergence_factor,
+                         progress=progress)
+
+
+def fit(image, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None,
+        all_faces: bool = False) -> list[FitResult]:
+    """Fit the base model to the face(s) of one photo.
+
+    Args:
+        image: a file path, or an ``[H, W, 3]`` RGB array (uint8, uint16 or float in [0, 1];
+            grayscale and RGBA are converted).
+        bundle: a bundle, its directory, or ``None`` for the embedded default.
+        config: :class:`~fv_runtime.fit_config.FitConfig`; ``None`` for the defaults.
+        all_faces: fit every face found instead of the best one.
+
+    Returns:
+        :class:`~fv_runtime.fit_result.FitResult` list, best detection first.
+
+    Raises:
+        ImageError, NoFaceError, BundleError: unusable image, no face, unusable bundle.
+    """
+    loaded = read_image(image) if isinstance(image, (str, Path)) else as_rgb_image(image)
+    return Fitter(bundle, config).fit_image(loaded, all_faces)
+
