@@ -1,4 +1,4 @@
-"""The ``fv-runtime`` command line: ``info`` and ``sample`` (``fit`` comes with fitting)."""
+"""The ``fv-runtime`` command line: ``fit``, ``info`` and ``sample``."""
 
 from __future__ import annotations
 
@@ -10,13 +10,25 @@ import sys
 from . import __version__
 from .bundle import load_bundle
 from .config import ConfigError, SampleConfig
-from .logs import setup_logging
 from .contract import BundleError
+from .detect import NoFaceError
+from .fit_config import IMPLS, FitConfig
+from .image_io import ImageError
+from .logs import setup_logging
 from .model import FaceModel, ParameterError
 
 log = logging.getLogger("fv_runtime")
 
-USER_ERRORS = (BundleError, ConfigError, ParameterError)
+USER_ERRORS = (BundleError, ConfigError, ParameterError, ImageError, NoFaceError)
+#: fit options on the command line: name -> (type, help)
+FIT_OPTIONS = {
+    "landmark_iterations": (int, "Adam steps of the landmark stage"),
+    "photo_iterations": (int, "Adam steps of the photometric stage (0 skips it)"),
+    "render_size": (int, "side in pixels of the face crop the photometric stage renders"),
+    "focal_factor": (float, "focal length as a multiple of the photo's larger side (default: the bundle's)"),
+    "seed": (int, "seed of the pixel sampling"),
+    "texture_size": (int, "side of the written UV texture"),
+}
 
 
 def _add_bundle(p: argparse.ArgumentParser) -> None:
@@ -32,6 +44,19 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
+
+    p = sub.add_parser("fit", help="fit the face model to photos: mesh, texture, parameters, preview")
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="photo(s), or folders of photos")
+    p.add_argument("-o", "--out", metavar="DIR", default="fv-out", help="output folder (default fv-out)")
+    _add_bundle(p)
+    p.add_argument("--all-faces", action="store_true", help="fit every face found (OUT/<stem>/face1, face2, ...)")
+    p.add_argument("--json", action="store_true", help="print one JSON summary per face to stdout")
+    p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
+    defaults = FitConfig()
+    for name, (kind, text) in FIT_OPTIONS.items():
+        default = getattr(defaults, name)
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
+                       help=f"{text} (default {default})" if default is not None else text)
 
     p = sub.add_parser("info", help="print a bundle's dimensions, provenance and sizes")
     _add_bundle(p)
@@ -67,7 +92,54 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"info": _cmd_info, "sample": _cmd_sample}
+def _cmd_fit(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from .atomic import staged_directory
+    from .fit_outputs import write_fit_outputs
+    from .fitting import Fitter
+    from .image_io import expand_inputs, read_image, unique_stems
+    from .progress import FitProgress
+
+    config = FitConfig.from_options(impl=args.impl, **{k: getattr(args, k) for k in FIT_OPTIONS})
+    paths = expand_inputs(args.images)
+    fitter = Fitter(args.bundle, config)
+    out_root = Path(args.out)
+    failures = 0
+    for path, stem in zip(paths, unique_stems(paths)):
+        try:
+            image = read_image(path)
+            for note in image.notes:
+                log.warning("%s: %s", image.name, note)
+            progress = FitProgress(image.name, enabled=not args.quiet)
+            try:
+                results = fitter.fit_image(image, all_faces=args.all_faces, progress=progress)
+            finally:
+                progress.close()
+            out = out_root / stem
+            if args.all_faces:
+                with staged_directory(out) as stage:
+                    dirs = [write_fit_outputs(stage / f"face{k}", r, image.rgb, fitter.model, config.impl,
+                                              config.texture_size) for k, r in enumerate(results, 1)]
+                dirs = [out / d.name for d in dirs]
+            else:
+                dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size)]
+        except (ImageError, NoFaceError, ParameterError) as exc:
+            log.error("fv-runtime fit: %s: %s", path, exc)
+            failures += 1
+            continue
+        for result, d in zip(results, dirs):
+            stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
+            log.info("%s: wrote %s (landmark error %.2f px; %s; %.2f s)", image.name, d, result.landmark_error(),
+                     stages, sum(result.timings.values()))
+            if args.json:
+                print(json.dumps({**result.summary(), "output": str(d)}), flush=True)
+    if failures:
+        log.error("fv-runtime fit: %d of %d image(s) failed", failures, len(paths))
+    return 1 if failures else 0
+
+
+COMMANDS = {"fit": _cmd_fit, "info": _cmd_info, "sample": _cmd_sample}
 
 
 def main(argv: list[str] | None = None) -> int:

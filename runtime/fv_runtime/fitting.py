@@ -56,6 +56,20 @@ FIT_GRAPHS = (Names.FIT_LANDMARKS, Names.FIT_PHOTO)
 DETECTION_GRAPHS = (Names.FACE_DETECTOR, Names.FACE_LANDMARKS)
 
 Progress = Callable[[str, int, int, float], None]
+#: ``backend(graph_name, feeds) -> outputs``: runs one gradient-graph step; outputs in the
+#: manifest's order (loss, gradients, auxiliary outputs).
+Backend = Callable[[str, dict[str, np.ndarray]], list[np.ndarray]]
+
+
+class OnnxBackend:
+    """The gradient graphs of a bundle, run by onnxruntime (the runtime's only backend; the
+    torch reference fitter of ``fv_training`` swaps in autograd)."""
+
+    def __init__(self, bundle: Bundle):
+        self.bundle = bundle
+
+    def __call__(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        return self.bundle.session(name).run(None, feeds)
 
 
 @dataclass(frozen=True)
@@ -171,13 +185,16 @@ class Fitter:
         bundle: a :class:`~fv_runtime.bundle.Bundle`, a bundle directory, or ``None`` for the
             embedded default.
         config: a :class:`~fv_runtime.fit_config.FitConfig` (defaults when ``None``).
+        backend: what runs the gradient graphs (default :class:`OnnxBackend`).
 
     Raises:
         BundleError: the bundle has no fitting graphs or landmark embedding.
     """
 
-    def __init__(self, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None):
+    def __init__(self, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None,
+                 backend: Backend | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
+        self.backend = backend or OnnxBackend(self.bundle)
         self.config = config or FitConfig()
         m = self.bundle.manifest
         missing = [g for g in FIT_GRAPHS if g not in m.graphs] + [
@@ -268,13 +285,12 @@ class Fitter:
 
     def _landmark_stage(self, params, target, cam, progress):
         c = self.config
-        sess = self.bundle.session(Names.FIT_LANDMARKS)
         feeds = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "camera": cam,
                  "w_lms": np.array(c.w_lms, np.float32), "w_shape": np.array(c.w_shape, np.float32), "w_exp": np.array(c.w_exp, np.float32)}
         names = ("shape", "exp", "pose")
 
         def step(p, it):
-            loss, g_shape, g_exp, g_pose, lm2d = sess.run(None, {**feeds, **{k: p[k] for k in names}})
+            loss, g_shape, g_exp, g_pose, lm2d = self.backend(Names.FIT_LANDMARKS, {**feeds, **{k: p[k] for k in names}})
             return float(loss), {"shape": g_shape, "exp": g_exp, "pose": g_pose}, (lm2d,)
 
         sub = {k: params[k] for k in names}
@@ -300,7 +316,6 @@ class Fitter:
 
     def _photo_stage(self, params, crop, target, cam, progress):
         c = self.config
-        sess = self.bundle.session(Names.FIT_PHOTO)
         size = c.render_size
         face_mask = self._photo_mask(crop, target)
         self._init_light(params, crop, face_mask, cam)
@@ -323,7 +338,7 @@ class Fitter:
             feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
                      "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
                      "pixel_weight": np.ones(len(ii), np.float32), **const}
-            out = sess.run(None, {**feeds, **{k: p[k] for k in names}})
+            out = self.backend(Names.FIT_PHOTO, {**feeds, **{k: p[k] for k in names}})
             return float(out[0]), dict(zip(names, out[1:6])), (out[7],)
 
         sub = {k: params[k] for k in names}
