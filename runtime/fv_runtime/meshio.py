@@ -14,6 +14,13 @@ import numpy as np
 from .atomic import write_text_atomic
 
 
+def _write_rows(buf: io.StringIO, rows: np.ndarray, fmt: str) -> None:
+    """Write one ``fmt % row`` line per row of ``rows [k, c]``: what ``np.savetxt`` writes, in one
+    formatting call (several times faster for large meshes)."""
+    if len(rows):
+        buf.write(((fmt + "\n") * len(rows)) % tuple(np.asarray(rows).ravel().tolist()))
+
+
 def obj_text(
     vertices: np.ndarray,
     triangles: np.ndarray,
@@ -51,17 +58,17 @@ def obj_text(
         colours = np.clip(np.asarray(colours, np.float64), 0.0, 1.0)
         if colours.shape != vertices.shape:
             raise ValueError(f"colours must be {vertices.shape}, got {colours.shape}")
-        np.savetxt(buf, np.hstack([vertices, colours]), fmt="v %.6f %.6f %.6f %.5f %.5f %.5f")
+        _write_rows(buf, np.hstack([vertices, colours]), "v %.6f %.6f %.6f %.5f %.5f %.5f")
     else:
-        np.savetxt(buf, vertices, fmt="v %.6f %.6f %.6f")
+        _write_rows(buf, vertices, "v %.6f %.6f %.6f")
     if uv is not None:
-        np.savetxt(buf, np.asarray(uv, np.float64), fmt="vt %.6f %.6f")
+        _write_rows(buf, np.asarray(uv, np.float64), "vt %.6f %.6f")
         if mtl is not None:
             buf.write(f"usemtl {mtl[1]}\n")
         faces = np.stack([triangles + 1, np.asarray(tri_uv, np.int64) + 1], axis=2).reshape(-1, 6)
-        np.savetxt(buf, faces, fmt="f %d/%d %d/%d %d/%d")
+        _write_rows(buf, faces, "f %d/%d %d/%d %d/%d")
     else:
-        np.savetxt(buf, triangles + 1, fmt="f %d %d %d")
+        _write_rows(buf, triangles + 1, "f %d %d %d")
     return buf.getvalue()
 
 

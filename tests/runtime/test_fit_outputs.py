@@ -1,0 +1,270 @@
+"""What ``fv-runtime fit`` writes per face: unwrapped texture, textured OBJ, JSON, preview."""
+
+from __future__ import annotations
+
+import json
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+from fv_runtime import fit_outputs, raster
+from fv_runtime.camera import euler_to_matrix, model_to_camera, model_to_screen
+from fv_runtime.fit_outputs import (
+    landmarks_dict,
+    make_preview,
+    params_dict,
+    unwrap_texture,
+    write_fit_outputs,
+    write_mesh,
+)
+from fv_runtime.fit_result import FitResult, StageReport
+from fv_runtime.meshio import read_obj
+from fv_runtime.render import render_mesh, vertex_normals
+from fv_runtime.sh import ambient_light
+from impls import parametrize_impl
+from synthetic import grid_face, grid_triangles
+
+N, W, H, F, DIST = 25, 200, 180, 520.0, 60.0
+TEX = 128
+U_SCALE = 0.8  # the grid's UVs fill u in [0, 0.8]; the occluder sits at u in [0.85, 0.95]
+ALBEDO = (0.9, 0.1, 0.8)
+
+
+def scene():
+    """A dome grid plus a small square floating 12 cm in front of its top (an occluder).
+
+    Returns ``vertices [n, 3]``, ``triangles [t, 3]``, ``uv [n_uv, 2]`` (permuted, so that
+    ``tri_uv`` differs from ``triangles``), ``tri_uv [t, 3]`` and the surface pattern
+    ``[n, 3]`` (r = grid u, g = grid v, b = 0.5).
+    """
+    grid, guv = grid_face(N)
+    gtri = grid_triangles(N)
+    occ = np.array([[-2, -2, 12], [2, -2, 12], [2, 2, 12], [-2, 2, 12]], np.float32)
+    ouv = np.array([[0.85, 0.45], [0.95, 0.45], [0.95, 0.55], [0.85, 0.55]], np.float32)
+    k = len(grid)
+    vertices = np.vstack([grid, occ])
+    triangles = np.vstack([gtri, [[k, k + 1, k + 2], [k, k + 2, k + 3]]]).astype(np.int32)
+    uv = np.vstack([guv * [U_SCALE, 1.0], ouv]).astype(np.float32)
+    pattern = np.column_stack([np.r_[guv[:, 0], [0.2] * 4], np.r_[guv[:, 1], [0.2] * 4],
+                               np.full(len(vertices), 0.5)]).astype(np.float32)
+    perm = np.random.default_rng(0).permutation(len(uv))
+    inverse = np.argsort(perm)
+    return vertices, triangles, uv[perm], inverse[triangles].astype(np.int32), pattern
+
+
+def make_result(vertices, triangles, yaw_deg=0.0, light=None):
+    """A hand-made fit of ``vertices`` seen from ``DIST`` cm and its "photo" (the pattern, unlit)."""
+    pose = np.array([0.0, np.radians(yaw_deg), 0.0, 0, 0, 0])
+    centre = vertices[: N * N].mean(axis=0)
+    pose[3:] = -euler_to_matrix(pose[:3]) @ centre + [0, 0, -DIST]
+    camera = np.array([F, W / 2, H / 2], np.float32)
+    screen = model_to_screen(vertices, pose, camera)
+    rng = np.random.default_rng(1)
+    idx = rng.choice(min(N * N, len(vertices)), 468)
+    detected = screen[idx, :2]  # continuous pixel convention, as FitResult
+    result = FitResult(
+        image_name="photo.png", image_size=(W, H),
+        params={"shape": np.zeros(6, np.float32), "exp": np.zeros(4, np.float32),
+                "tex": np.zeros(5, np.float32), "pose": pose.astype(np.float32),
+                "light": ambient_light(0.9) if light is None else light},
+        camera=camera, vertices=vertices, colours=np.tile(np.float32(ALBEDO), (len(vertices), 1)),
+        landmarks_detected=detected.astype(np.float32),
+        landmarks_fitted=(detected + rng.normal(0, 1, detected.shape)).astype(np.float32),
+        landmark_weight=np.ones(468, np.float32), detection_score=0.97, presence=0.99,
+        stages=(StageReport("fit_landmarks", 3, 10.0, 2.0, 0.01, (10.0, 5.0, 2.0)),),
+        timings={"detect": 0.01, "fit_landmarks": 0.02}, config={"iterations": 3}, bundle_sha256="ab" * 32)
+    return result
+
+
+def photo_of(result, triangles, pattern, impl):
+    rgba = render_mesh(result.screen(), triangles, W, H, vertex_colours=pattern,
+                       background=np.full((H, W, 3), 30, np.uint8), impl=impl)
+    return rgba[..., :3].copy()
+
+
+def texel_grid_xy(size=TEX):
+    """Grid-face (x, y) in cm of each texel centre, from its UV (u up to U_SCALE)."""
+    j, i = np.meshgrid(np.arange(size), np.arange(size))
+    u, v = (j + 0.5) / size / U_SCALE, 1.0 - (i + 0.5) / size
+    return u, v, (u - 0.5) * 16, (v - 0.5) * 22
+
+
+def assert_albedo(texels):
+    """``texels [m, 3] uint8`` all have the albedo colour (within rounding)."""
+    assert np.abs(texels.astype(float) - np.round(np.float32(ALBEDO) * 255)).max() <= 1
+
+
+@parametrize_impl
+def test_unwrap_maps_the_photo_back_and_hidden_texels_keep_the_albedo(impl):
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    result = make_result(vertices, triangles)
+    photo = photo_of(result, triangles, pattern, impl)
+    texture, vis = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl=impl)
+    assert texture.shape == (TEX, TEX, 3) and texture.dtype == np.uint8
+    assert vis.shape == (TEX, TEX) and vis.dtype == np.float32
+    assert vis.min() >= 0 and vis.max() <= 1
+    u, v, x, y = texel_grid_xy()
+    on_grid = (u > 0.02) & (u < 0.98) & (v > 0.02) & (v < 0.98)
+    # seen texels reproduce the photo's pattern (r = u, g = v, b = 0.5), also next to the
+    # occluder's and the mesh's edges in the photo (no background or occluder colour bleeds in)
+    seen = on_grid & (vis > 0.99)
+    assert seen.sum() > 0.8 * on_grid.sum()
+    expected = np.stack([u, v, np.full_like(u, 0.5)], -1) * 255
+    err = np.abs(texture.astype(float) - expected)[seen].max(axis=1)
+    assert np.median(err) <= 1.0 and err.max() <= 3.0
+    # the grid's centre is hidden behind the occluder: it keeps the albedo
+    hidden = on_grid & (np.abs(x) < 1.5) & (np.abs(y) < 1.5)
+    assert hidden.sum() > 20
+    assert np.all(vis[hidden] == 0)
+    assert_albedo(texture[hidden])
+    # the occluder's own texels are seen and carry its photo colour (0.2, 0.2, 0.5)
+    occ = texture[int(0.47 * TEX):int(0.53 * TEX), int(0.87 * TEX):int(0.93 * TEX)]
+    np.testing.assert_allclose(occ.reshape(-1, 3).mean(0), [51, 51, 127.5], atol=3)
+    # texels outside every UV triangle were filled: no black seams
+    assert texture.reshape(-1, 3).sum(1).min() > 0
+
+
+@parametrize_impl
+def test_unwrap_gives_the_albedo_where_the_surface_faces_away(impl):
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    result = make_result(vertices, triangles, yaw_deg=70.0)
+    photo = photo_of(result, triangles, pattern, impl)
+    texture, vis = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl=impl)
+    grid = vertices[: N * N]
+    r = euler_to_matrix(result.params["pose"][:3])
+    n = vertex_normals(vertices, triangles)[: N * N] @ r.T
+    cam = model_to_camera(grid, result.params["pose"])
+    facing = -(n * cam).sum(1) / np.linalg.norm(cam, axis=1)
+    guv = uv[tri_uv][:-2].reshape(-1, 2)  # per-corner UVs of the grid triangles ...
+    gv = triangles[:-2].reshape(-1)  # ... and their vertices
+    away = facing[gv] < -0.05
+    toward = facing[gv] > 0.6
+    assert away.sum() > 10 and toward.sum() > 10
+    jj = np.clip((guv[:, 0] * TEX).astype(int), 0, TEX - 1)
+    ii = np.clip(((1 - guv[:, 1]) * TEX).astype(int), 0, TEX - 1)
+    assert np.all(vis[ii[away], jj[away]] == 0)
+    assert_albedo(texture[ii[away], jj[away]])
+    assert np.median(vis[ii[toward], jj[toward]]) == 1.0
+
+
+def test_mesh_files_reference_each_other_and_parse_back(tmp_path):
+    vertices, triangles, uv, tri_uv, _ = scene()
+    result = make_result(vertices, triangles)
+    texture = np.random.default_rng(0).integers(0, 256, (16, 16, 3), dtype=np.uint8)
+    path = write_mesh(tmp_path, result, triangles, uv, tri_uv, texture)
+    assert path == tmp_path / "mesh.obj"
+    text = path.read_text()
+    assert "mtllib mesh.mtl\n" in text and "usemtl face\n" in text
+    obj = read_obj(path)
+    np.testing.assert_allclose(obj["vertices"], vertices, atol=1e-5)
+    np.testing.assert_allclose(obj["uv"], uv, atol=1e-5)
+    np.testing.assert_array_equal(obj["triangles"], triangles)
+    np.testing.assert_array_equal(obj["tri_uv"], tri_uv)
+    mtl = (tmp_path / "mesh.mtl").read_text().split("\n")
+    assert "newmtl face" in mtl and "map_Kd texture.png" in mtl and "Kd 1 1 1" in mtl
+    back = cv2.cvtColor(cv2.imread(str(tmp_path / "texture.png")), cv2.COLOR_BGR2RGB)
+    np.testing.assert_array_equal(back, texture)
+
+
+def test_params_and_landmarks_are_json_with_the_right_lengths():
+    vertices, triangles, *_ = scene()
+    result = make_result(vertices, triangles, yaw_deg=20.0)
+    p = json.loads(json.dumps(params_dict(result, units="cm")))
+    assert {k: len(v) for k, v in p["params"].items()} == {"shape": 6, "exp": 4, "tex": 5, "pose": 6, "light": 27}
+    assert p["camera"] == {"f": F, "cx": W / 2, "cy": H / 2, "image_size": [W, H]}
+    np.testing.assert_allclose(p["pose"]["rotation"], euler_to_matrix(result.params["pose"][:3]), atol=1e-6)
+    np.testing.assert_allclose(p["pose"]["translation"], result.params["pose"][3:], rtol=1e-6)
+    assert "Rz @ Ry @ Rx" in p["conventions"]["pose"] and "-z" in p["conventions"]["camera"]
+    assert "cm" in p["conventions"]["units"]
+    assert p["stages"][0]["iterations"] == 3 and p["stages"][0]["loss_end"] == 2.0
+    assert p["stages"][0]["history"] == [10.0, 5.0, 2.0]
+    assert p["timings"] == {"detect": 0.01, "fit_landmarks": 0.02} and p["config"] == {"iterations": 3}
+    assert p["bundle_sha256"] == "ab" * 32
+    assert set(p["versions"]) == {"fv_runtime", "numpy", "onnxruntime", "opencv", "python"}
+    lm = json.loads(json.dumps(landmarks_dict(result)))
+    assert len(lm["detected"]) == len(lm["fitted"]) == len(lm["weight"]) == 468
+    assert all(len(q) == 2 for q in lm["detected"] + lm["fitted"])
+    assert "OpenCV" in lm["pixel_convention"]
+    np.testing.assert_allclose(lm["detected"], result.landmarks_detected, atol=1e-3)
+
+
+@parametrize_impl
+def test_preview_has_four_panels_and_the_overlay_shows_the_mesh(impl):
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    light = ambient_light(0.8)
+    light[[2, 11, 20]] = 0.5  # some light from the camera (first-order term in z)
+    result = make_result(vertices, triangles, yaw_deg=15.0, light=light)
+    photo = photo_of(result, triangles, pattern, impl)
+    texture, vis = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl=impl)
+    prev = make_preview(result, photo, triangles, uv, tri_uv, texture, impl=impl, visibility=vis)
+    assert prev.shape == (384, 1536, 3) and prev.dtype == np.uint8
+    a, b, c, d = (prev[:, k * 384:(k + 1) * 384].astype(float) for k in range(4))
+    centre = np.s_[150:234, 150:234]
+    assert np.abs(c - a)[centre].mean() > 20  # the grey render over the photo
+    assert np.abs(b - a).max() > 100  # landmark dots
+    # the textured render where the photo was unwrapped looks like the photo
+    assert np.abs(d - a)[centre].mean() < 12
+    # without visibility the whole texture is lit by the SH light (brighter here)
+    lit = make_preview(result, photo, triangles, uv, tri_uv, texture, impl=impl)[:, 3 * 384:]
+    assert lit.astype(float)[centre].mean() > d[centre].mean() + 5
+
+
+def stand_in_model(vertices, triangles, uv, tri_uv):
+    """What write_fit_outputs uses of a FaceModel."""
+    manifest = SimpleNamespace(model={"units": "cm"})
+    return SimpleNamespace(triangles=triangles, uv=uv, tri_uv=tri_uv, bundle=SimpleNamespace(manifest=manifest))
+
+
+EXPECTED_FILES = {"mesh.obj", "mesh.mtl", "texture.png", "params.json", "landmarks.json", "preview.png"}
+
+
+@parametrize_impl
+def test_write_fit_outputs_writes_the_folder(impl, tmp_path):
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    result = make_result(vertices, triangles)
+    photo = photo_of(result, triangles, pattern, impl)
+    out = write_fit_outputs(tmp_path / "out" / "photo", result, photo, stand_in_model(vertices, triangles, uv, tri_uv),
+                            impl=impl, texture_size=64)
+    assert out == tmp_path / "out" / "photo"
+    assert {p.name for p in out.iterdir()} == EXPECTED_FILES
+    assert [p.name for p in (tmp_path / "out").iterdir()] == ["photo"]  # no staging left over
+    assert cv2.imread(str(out / "texture.png")).shape == (64, 64, 3)
+    assert cv2.imread(str(out / "preview.png")).shape == (384, 1536, 3)
+    assert json.loads((out / "params.json").read_text())["conventions"]["units"].endswith("cm")
+    assert len(json.loads((out / "landmarks.json").read_text())["fitted"]) == 468
+
+
+def test_a_failure_leaves_no_folder_and_keeps_an_existing_one(tmp_path, monkeypatch):
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    result = make_result(vertices, triangles)
+    photo = photo_of(result, triangles, pattern, "numpy")
+    model = stand_in_model(vertices, triangles, uv, tri_uv)
+
+    def boom(*args, **kwargs):
+        raise RuntimeError("preview failed")
+
+    monkeypatch.setattr(fit_outputs, "make_preview", boom)
+    with pytest.raises(RuntimeError, match="preview failed"):
+        write_fit_outputs(tmp_path / "new", result, photo, model, impl="numpy", texture_size=32)
+    assert list(tmp_path.iterdir()) == []
+    old = tmp_path / "old"
+    old.mkdir()
+    (old / "mesh.obj").write_text("old\n")
+    with pytest.raises(RuntimeError):
+        write_fit_outputs(old, result, photo, model, impl="numpy", texture_size=32)
+    assert [p.name for p in tmp_path.iterdir()] == ["old"]
+    assert [p.name for p in old.iterdir()] == ["mesh.obj"] and (old / "mesh.obj").read_text() == "old\n"
+
+
+def test_unwrap_egl_and_numpy_agree():
+    if not raster.egl_available():
+        pytest.skip(f"no EGL context: {raster.egl_error()}")
+    vertices, triangles, uv, tri_uv, pattern = scene()
+    result = make_result(vertices, triangles, yaw_deg=40.0)
+    photo = photo_of(result, triangles, pattern, "numpy")
+    tex_e, vis_e = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl="egl")
+    tex_n, vis_n = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl="numpy")
+    close = np.abs(tex_e.astype(int) - tex_n).max(axis=2) <= 2
+    assert close.mean() > 0.99
+    assert np.mean(np.abs(vis_e - vis_n) < 0.02) > 0.99
