@@ -97,8 +97,10 @@ def write_synthetic_prior(root: Path, n_id: int = 8, seed: int = 0) -> Path:
     return root
 
 
-def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), seed: int = 0) -> BaseModelArrays:
-    """A random base model of a small triangulated strip (orthonormal bases)."""
+def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), seed: int = 0,
+               embedding: bool = False) -> BaseModelArrays:
+    """A random base model of a small triangulated strip (orthonormal bases); with
+    ``embedding``, 12 landmarks at random points of random triangles."""
     rng = np.random.default_rng(seed)
     n = n_vertices
 
@@ -116,6 +118,9 @@ def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), see
         tex_basis=basis(k), tex_std=np.linspace(0.1, 0.01, k).astype(np.float32),
         triangles=tris, uv=rng.uniform(size=(n, 2)).astype(np.float32), tri_uv=tris.copy(),
         landmarks_68=np.arange(68, dtype=np.int32) % n,
+        **({"lm_vertices": tris[rng.integers(0, len(tris), 12)],
+            "lm_bary": rng.dirichlet([2, 2, 2], 12).astype(np.float32),
+            "lm_weight": rng.uniform(0, 1, 12).astype(np.float32)} if embedding else {}),
         meta={"name": "tiny", "units": "cm", "licence_files": {"LICENSE.test.txt": "test data\n"}},
     )
 

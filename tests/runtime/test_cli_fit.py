@@ -1,0 +1,90 @@
+"""``fv-runtime fit``: outputs per image, JSON summaries, folders, and clear failures that
+leave no partial output behind."""
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from fv_runtime.cli import main
+from fv_runtime.model import FaceModel
+from fv_training.landmark_embedding import render_view
+
+FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128"]
+OUTPUTS = ["landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
+
+
+@pytest.fixture(scope="module")
+def photos(tmp_path_factory):
+    """A folder with two rendered faces (one wide), a face-less image and a non-image."""
+    root = tmp_path_factory.mktemp("photos")
+    m = FaceModel.load()
+    for k, (yaw, size) in enumerate(((15, 384), (-10, 320))):
+        face = m.evaluate(**m.random_coefficients(np.random.default_rng(k), 0.7))
+        img, *_ = render_view(face.vertices, face.colours, m.triangles, yaw, 0, size=size, focal=2.0 * size)
+        if k == 1:
+            img = np.pad(img, ((0, 0), (100, 60), (0, 0)), mode="edge")  # 480 x 320
+        cv2.imwrite(str(root / f"face{k}.png"), img[..., ::-1])
+    cv2.imwrite(str(root / "blank.png"), np.full((240, 240, 3), 90, np.uint8))
+    (root / "notes.txt").write_text("not an image")
+    (root / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 this is no jpeg")
+    return root
+
+
+def test_fit_writes_every_output(photos, tmp_path, capsys):
+    out = tmp_path / "out"
+    assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), "--json", *FAST]) == 0
+    assert sorted(p.name for p in (out / "face0").iterdir()) == OUTPUTS
+    summary = json.loads(capsys.readouterr().out.strip())
+    assert summary["image"] == "face0.png" and summary["output"] == str(out / "face0")
+    params = json.loads((out / "face0" / "params.json").read_text())
+    assert len(params["params"]["shape"]) == FaceModel.load().dims["shape"]
+    assert [s["name"] for s in params["stages"]] == ["fit_landmarks", "fit_photo"]
+    assert params["bundle_sha256"] == summary["bundle_sha256"]
+    lms = json.loads((out / "face0" / "landmarks.json").read_text())
+    assert np.asarray(lms["detected"]).shape == np.asarray(lms["fitted"]).shape == (468, 2)
+    preview = cv2.imread(str(out / "face0" / "preview.png"))
+    assert preview.shape[1] == 4 * preview.shape[0]
+    mtl = (out / "face0" / "mesh.mtl").read_text()
+    assert "map_Kd texture.png" in mtl and "mtllib mesh.mtl" in (out / "face0" / "mesh.obj").read_text()[:500]
+
+
+def test_a_folder_with_bad_files_fits_the_good_ones_and_fails(photos, tmp_path, caplog):
+    out = tmp_path / "out"
+    assert main(["fit", str(photos), "-o", str(out), *FAST]) == 1
+    assert sorted(p.name for p in out.iterdir()) == ["face0", "face1"]  # nothing for the failures
+    text = caplog.text
+    assert "blank.png: no face found" in text and "broken.jpg" in text and "not an image" in text
+    assert "2 of 4 image(s) failed" in text  # notes.txt is not an image suffix: not listed
+
+
+def test_all_faces_layout(photos, tmp_path):
+    out = tmp_path / "out"
+    assert main(["-q", "fit", str(photos / "face1.png"), "-o", str(out), "--all-faces", *FAST]) == 0
+    assert [p.name for p in (out / "face1").iterdir()] == ["face1"]
+    assert sorted(p.name for p in (out / "face1" / "face1").iterdir()) == OUTPUTS
+
+
+@pytest.mark.parametrize("args, message", [
+    (["fit", "missing.jpg"], "missing.jpg does not exist"),
+    (["fit", "x.jpg", "--render-size", "4"], "render-size must be an integer"),
+    (["fit", "x.jpg", "--bundle", "/nonexistent"], "bundle directory /nonexistent does not exist"),
+])
+def test_user_errors_exit_1_without_traceback(args, message, tmp_path):
+    cv2.imwrite(str(tmp_path / "x.jpg"), np.full((64, 64, 3), 100, np.uint8))
+    proc = subprocess.run([sys.executable, "-m", "fv_runtime", *args, "-o", str(tmp_path / "o")],
+                          capture_output=True, text=True, cwd=tmp_path)
+    assert proc.returncode == 1, proc.stderr
+    assert message in proc.stderr and "Traceback" not in proc.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_failed_image_keeps_an_earlier_output(photos, tmp_path):
+    out = tmp_path / "out"
+    (out / "blank").mkdir(parents=True)
+    (out / "blank" / "keep.txt").write_text("earlier result")
+    assert main(["fit", str(photos / "blank.png"), "-o", str(out), *FAST]) == 1
+    assert (out / "blank" / "keep.txt").read_text() == "earlier result"

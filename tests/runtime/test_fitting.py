@@ -1,0 +1,165 @@
+"""The fitting loop: its pieces (crop, initial pose, guarded Adam stages) and whole fits of
+rendered faces with the embedded default bundle."""
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from fv_runtime import fit
+from fv_runtime.camera import euler_to_matrix, model_to_screen
+from fv_runtime.contract import BundleError
+from fv_runtime.detect import NoFaceError
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fitting import Fitter, initial_pose, make_crop, run_stage
+from fv_runtime.image_io import ImageError, as_rgb_image
+from fv_training.landmark_embedding import render_view
+
+FAST = FitConfig(landmark_iterations=40, rigid_iterations=10, photo_iterations=6)
+
+
+@pytest.fixture(scope="module")
+def fitter():
+    return Fitter(None, FAST)
+
+
+@pytest.fixture(scope="module")
+def rendered(fitter):
+    """A random face of the default model rendered at yaw 20, pitch -8 (truth kept)."""
+    m = fitter.model
+    c = m.random_coefficients(np.random.default_rng(7), 0.8)
+    face = m.evaluate(**c)
+    focal = 2.0 * 512
+    img, _, pose, cam = render_view(face.vertices, face.colours, m.triangles, 20, -8, size=512, focal=focal)
+    return {"image": img, "pose": pose, "camera": cam, "face": face}
+
+
+def test_crop_maps_between_image_and_crop():
+    rng = np.random.default_rng(0)
+    image = rng.integers(0, 255, (300, 400, 3), np.uint8)
+    pts = rng.uniform([-20, 10], [120, 200], (50, 2))  # partly outside the image
+    crop = make_crop(image, pts, 96)
+    assert crop.rgb.shape == (96, 96, 3) and crop.rgb.dtype == np.float32
+    np.testing.assert_allclose(crop.crop_to_image(crop.image_to_crop(pts)), pts, atol=1e-9)
+    assert not crop.valid.all() and crop.valid.any()  # the left part lies outside the photo
+    # a crop pixel centre samples the photo where image_to_crop says
+    one = make_crop(image, np.array([[100.0, 100.0], [196.0, 196.0]]), 144)  # side 144: scale 1
+    assert one.scale == 1.0
+    x, y = one.crop_to_image([[10.5, 20.5]])[0]
+    np.testing.assert_allclose(one.rgb[20, 10] * 255, image[int(y), int(x)], atol=0.51)
+
+
+def test_crop_camera_projects_like_the_photo_camera():
+    image = np.zeros((240, 320, 3), np.uint8)
+    crop = make_crop(image, np.array([[100.0, 60.0], [180.0, 150.0]]), 128)
+    cam = np.array([640.0, 160.0, 120.0], np.float32)
+    pts = np.random.default_rng(1).normal(0, 5, (20, 3)) + [0, 0, -60]
+    screen = model_to_screen(pts, np.zeros(6), cam)[:, :2]
+    screen_crop = model_to_screen(pts, np.zeros(6), crop.camera(cam))[:, :2]
+    np.testing.assert_allclose(crop.image_to_crop(screen), screen_crop, rtol=1e-4, atol=1e-3)
+
+
+def test_initial_pose_recovers_a_known_pose():
+    rng = np.random.default_rng(2)
+    pts = rng.normal(0, 5, (60, 3))
+    cam = np.array([1000.0, 256.0, 256.0])
+    pose = np.array([0.2, -0.4, 0.1, 1.0, -2.0, -55.0])
+    found = initial_pose(pts, model_to_screen(pts, pose, cam)[:, :2].astype(np.float64), cam)
+    np.testing.assert_allclose(euler_to_matrix(found[:3]), euler_to_matrix(pose[:3]), atol=1e-4)
+    np.testing.assert_allclose(found[3:], pose[3:], atol=1e-3)
+
+
+def quadratic(target):
+    def step(p, it):
+        d = p["x"] - target
+        return float((d * d).sum()), {"x": 2 * d}, (it,)
+    return step
+
+
+def test_run_stage_converges_and_reports():
+    params = {"x": np.zeros(3, np.float32)}
+    seen = []
+    report, aux = run_stage("q", quadratic(np.array([1.0, -2.0, 0.5])), params, {"x": 0.1}, 300, 10.0,
+                            progress=lambda *a: seen.append(a))
+    np.testing.assert_allclose(params["x"], [1, -2, 0.5], atol=0.05)
+    assert report.iterations == 300 and report.loss_end < 1e-2 < report.loss_start and not report.stopped
+    assert len(report.history) == 300 and aux == (299,) and seen[-1][:3] == ("q", 300, 300)
+
+
+def test_run_stage_stops_on_nan_and_keeps_the_best():
+    def step(p, it):
+        loss, grads, aux = quadratic(np.ones(2))(p, it)
+        return (float("nan") if it == 5 else loss), grads, aux
+    params = {"x": np.zeros(2, np.float32)}
+    report, aux = run_stage("q", step, params, {"x": 0.1}, 50, 10.0)
+    assert report.iterations == 5 and "non-finite" in report.stopped
+    assert np.isfinite(params["x"]).all() and aux == (4,)
+
+
+def test_run_stage_stops_on_divergence():
+    def step(p, it):
+        return float(10.0 ** it), {"x": np.ones(1)}, ()
+    params = {"x": np.zeros(1, np.float32)}
+    report, _ = run_stage("q", step, params, {"x": 0.1}, 20, 50.0)
+    assert "diverged" in report.stopped and report.iterations == 2
+    np.testing.assert_array_equal(params["x"], [0.0])  # the best (first) parameters are back
+
+
+def test_frozen_parameters_do_not_move():
+    params = {"x": np.zeros(2, np.float32), "y": np.zeros(2, np.float32)}
+
+    def step(p, it):
+        return float(((p["x"] - 1) ** 2).sum() + ((p["y"] - 1) ** 2).sum()), {"x": 2 * (p["x"] - 1),
+                                                                               "y": 2 * (p["y"] - 1)}, ()
+    run_stage("q", step, params, {"x": 0.1, "y": 0.1}, 10, 10.0, frozen=lambda it: ("y",))
+    assert (params["x"] > 0.5).all() and (params["y"] == 0).all()
+
+
+def test_fit_of_a_rendered_face(fitter, rendered):
+    result = fitter.fit_image(as_rgb_image(rendered["image"], "render"))[0]
+    assert [s.name for s in result.stages] == ["fit_landmarks", "fit_photo"]
+    for s in result.stages:
+        assert s.loss_end < s.loss_start and not s.stopped
+    assert result.landmarks_fitted.shape == result.landmarks_detected.shape == (468, 2)
+    # fitted landmarks follow the detected ones: within 2% of the image side (weighted mean)
+    assert result.landmark_error() < 0.02 * 512
+    # pose: the render's rotation within 10 degrees, distance within 10%
+    r = euler_to_matrix(result.params["pose"][:3]).T @ euler_to_matrix(rendered["pose"][:3])
+    angle = np.degrees(np.arccos(np.clip((np.trace(r) - 1) / 2, -1, 1)))
+    assert angle < 10, angle
+    assert abs(result.params["pose"][5] / rendered["pose"][5] - 1) < 0.1
+    np.testing.assert_allclose(result.camera, rendered["camera"], rtol=1e-6)
+    assert all(np.isfinite(v).all() for v in result.params.values())
+    assert result.params["light"].shape == (27,) and result.bundle_sha256 == fitter.bundle.sha256
+
+
+def test_fit_is_deterministic(fitter, rendered):
+    a = fitter.fit_image(as_rgb_image(rendered["image"]))[0]
+    b = fitter.fit_image(as_rgb_image(rendered["image"]))[0]
+    for k in a.params:
+        np.testing.assert_array_equal(a.params[k], b.params[k])
+
+
+def test_fit_api_takes_paths_and_arrays(tmp_path, rendered):
+    import cv2
+
+    path = tmp_path / "face.png"
+    cv2.imwrite(str(path), rendered["image"][..., ::-1])
+    config = replace(FAST, photo_iterations=0)
+    from_path = fit(path, config=config)[0]
+    from_array = fit(rendered["image"], config=config)[0]
+    assert from_path.image_name == "face.png" and from_array.image_name == "image"
+    np.testing.assert_allclose(from_path.params["pose"], from_array.params["pose"], atol=1e-5)
+    assert len(from_path.stages) == 1
+
+
+def test_fit_errors(tmp_path, tiny_bundle_dir):
+    with pytest.raises(NoFaceError, match="no face found in image"):
+        fit(np.full((200, 200, 3), 128, np.uint8), config=FAST)
+    with pytest.raises(ImageError):
+        fit(np.zeros((10, 10, 3), np.uint8))
+    with pytest.raises(ImageError, match="does not exist"):
+        fit(tmp_path / "missing.jpg")
+    with pytest.raises(BundleError, match="cannot fit photos"):
+        Fitter(tiny_bundle_dir)
+

@@ -1,0 +1,49 @@
+"""The torch reference fitter: autograd over the same losses gives the runtime's ONNX loss
+and gradients, on fresh random inputs and along a whole fit. (The rendered colours, an
+auxiliary output, are compared to 1e-3: at pixels on sliver triangles the barycentric
+division amplifies float rounding.)"""
+
+import numpy as np
+import pytest
+
+from fv_export.fit_bundle import realistic_inputs
+from fv_export.grad_graphs import STAGES
+from fv_runtime.bundle import load_bundle
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fitting import Fitter, OnnxBackend
+from fv_runtime.image_io import as_rgb_image
+from fv_training.landmark_embedding import render_view
+from fv_training.reference_fit import TorchBackend, reference_fitter
+
+
+@pytest.fixture(scope="module")
+def bundle():
+    return load_bundle()
+
+
+@pytest.mark.parametrize("stage_name", sorted(STAGES))
+def test_torch_backend_matches_onnx_on_fresh_inputs(bundle, stage_name):
+    stage = STAGES[stage_name]
+    arrays = {n: np.array(bundle.array(n)) for n in bundle.manifest.arrays}
+    onnx_backend, torch_backend = OnnxBackend(bundle), TorchBackend(bundle)
+    rng = np.random.default_rng()
+    for _ in range(3):
+        feeds = realistic_inputs(stage, arrays, rng, n_pixels=int(rng.integers(200, 4000)))
+        n_checked = 1 + len(stage.params)  # loss and gradients to 1e-4; the auxiliary outputs to 1e-3
+        for k, (name, a, b) in enumerate(zip(stage.outputs, onnx_backend(stage_name, feeds),
+                                             torch_backend(stage_name, feeds))):
+            err = np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)
+            assert err <= (1e-4 if k < n_checked else 1e-3), f"{stage_name} {name}: {err:.2e}"
+
+
+def test_reference_fit_follows_the_runtime_fit(bundle):
+    model = Fitter(bundle).model
+    face = model.evaluate(**model.random_coefficients(np.random.default_rng(3), 0.6))
+    img, *_ = render_view(face.vertices, face.colours, model.triangles, -12, 5, size=320, focal=640)
+    config = FitConfig(landmark_iterations=30, rigid_iterations=5, photo_iterations=4)
+    image = as_rgb_image(img)
+    ours = Fitter(bundle, config).fit_image(image)[0]
+    ref = reference_fitter(bundle, config).fit_image(image)[0]
+    for a, b in zip(ours.stages, ref.stages):
+        np.testing.assert_allclose(a.history, b.history, rtol=2e-3)
+    np.testing.assert_allclose(ours.params["pose"], ref.params["pose"], rtol=1e-3, atol=1e-3)
