@@ -67,29 +67,35 @@ def grad_graph_spec(stage: Stage, file: str) -> GraphSpec:
 
 def realistic_inputs(stage: Stage, arrays: dict[str, np.ndarray], rng: np.random.Generator,
                      n_pixels: int = 500) -> dict[str, np.ndarray]:
-    """Per-call inputs of ``stage`` around the mean face seen from the front at 60 units: random
-    coefficients, pixels at random points of random triangles (as a rasterizer gives), random
-    targets. Used to trace the graphs and to check them against autograd."""
+    """Per-call inputs of ``stage``: a random face (coefficients N(0, 0.5^2)) seen from about
+    the front at 60 units, pixels at random points of random triangles that cover at least a pixel
+    (as a rasterizer gives), random targets. Used to trace the graphs and to check them against autograd."""
     dims = {k: len(arrays[std]) for k, (_, std, _) in Names.COEFFICIENTS.items()}
     verts = arrays[Names.MEAN_SHAPE].astype(np.float64)
     centre = verts.mean(0)
     pose = np.array([*rng.normal(0, 0.1, 3), -centre[0], -centre[1], -centre[2] - 60.0], np.float32)
     camera = np.array([1000.0, 256.0, 256.0], np.float32)
+    shape, exp = rng.normal(0, 0.5, dims["shape"]), rng.normal(0, 0.5, dims["exp"])
     t = {k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items()}
     with torch.no_grad():
-        screen, _ = fl.camera_to_screen(fl.model_to_camera(t[Names.MEAN_SHAPE].float(), torch.from_numpy(pose)),
-                                        torch.from_numpy(camera))
+        verts = fl.face_vertices(torch.tensor(shape, dtype=torch.float32), torch.tensor(exp, dtype=torch.float32),
+                                 *(t[k] for k in ("mean_shape", "shape_basis", "shape_std", "exp_basis", "exp_std")))
+        screen, _ = fl.camera_to_screen(fl.model_to_camera(verts, torch.from_numpy(pose)), torch.from_numpy(camera))
     tris = arrays[Names.TRIANGLES]
-    tri = rng.integers(0, len(tris), n_pixels)
-    xy = (screen.numpy()[tris[tri]] * rng.dirichlet([3, 3, 3], n_pixels)[..., None]).sum(1)
+    corners = screen.numpy()[tris]  # [t, 3, 2]
+    e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    # a rasterizer only reports triangles that cover pixel centres: leave out edge-on slivers
+    candidates = np.flatnonzero(area >= min(1.0, float(np.median(area))))
+    tri = candidates[rng.integers(0, len(candidates), n_pixels)]
+    xy = (corners[tri] * rng.dirichlet([3, 3, 3], n_pixels)[..., None]).sum(1)
     light = np.zeros(27, np.float32)
     light[[0, 9, 18]] = 0.8
     light += rng.normal(0, 0.05, 27).astype(np.float32)
     n_lms = len(arrays[Names.LM_WEIGHT])
     f32 = np.float32
     values = {
-        "shape": rng.normal(0, 0.5, dims["shape"]), "exp": rng.normal(0, 0.5, dims["exp"]),
-        "tex": rng.normal(0, 0.5, dims["tex"]), "pose": pose, "light": light,
+        "shape": shape, "exp": exp, "tex": rng.normal(0, 0.5, dims["tex"]), "pose": pose, "light": light,
         "pixel_xy": xy, "pixel_tri": tri.astype(np.int32), "pixel_rgb": rng.uniform(0, 1, (n_pixels, 3)),
         "pixel_weight": rng.uniform(0.5, 1, n_pixels), "lm_target": rng.uniform(150, 350, (n_lms, 2)),
         "lm_weight": rng.uniform(0.2, 1, n_lms), "camera": camera,

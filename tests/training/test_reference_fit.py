@@ -1,7 +1,6 @@
 """The torch reference fitter: autograd over the same losses gives the runtime's ONNX loss
-and gradients, on fresh random inputs and along a whole fit. (The rendered colours, an
-auxiliary output, are compared to 1e-3: at pixels on sliver triangles the barycentric
-division amplifies float rounding.)"""
+and gradients, on fresh random inputs and along a whole fit (loss, gradients and
+the auxiliary outputs: rendered colours, projected landmarks)."""
 
 import numpy as np
 import pytest
@@ -29,11 +28,9 @@ def test_torch_backend_matches_onnx_on_fresh_inputs(bundle, stage_name):
     rng = np.random.default_rng()
     for _ in range(3):
         feeds = realistic_inputs(stage, arrays, rng, n_pixels=int(rng.integers(200, 4000)))
-        n_checked = 1 + len(stage.params)  # loss and gradients to 1e-4; the auxiliary outputs to 1e-3
-        for k, (name, a, b) in enumerate(zip(stage.outputs, onnx_backend(stage_name, feeds),
-                                             torch_backend(stage_name, feeds))):
+        for name, a, b in zip(stage.outputs, onnx_backend(stage_name, feeds), torch_backend(stage_name, feeds)):
             err = np.abs(a - b).max() / max(np.abs(b).max(), 1e-12)
-            assert err <= (1e-4 if k < n_checked else 1e-3), f"{stage_name} {name}: {err:.2e}"
+            assert err <= 1e-4, f"{stage_name} {name}: {err:.2e}"
 
 
 def test_reference_fit_follows_the_runtime_fit(bundle):
