@@ -146,8 +146,12 @@ def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pi
     l2 = 1.0 - l0 - l1
     inv_z = torch.stack([l0 / depth[corners[:, 0]], l1 / depth[corners[:, 1]], l2 / depth[corners[:, 2]]], dim=1)
     bary = inv_z / inv_z.sum(dim=1, keepdim=True)
-    albedo = (colours[corners] * bary[..., None]).sum(dim=1)
-    normal = safe_normalize((normals[corners] * bary[..., None]).sum(dim=1))
+    # weighted sums written out per corner: onnxruntime's ReduceSum over the middle axis of a
+    # [p, 3, 3] gather was the slowest node of the graph
+    w0, w1, w2 = bary[:, 0:1], bary[:, 1:2], bary[:, 2:3]
+    i0, i1, i2 = corners[:, 0], corners[:, 1], corners[:, 2]
+    albedo = colours[i0] * w0 + colours[i1] * w1 + colours[i2] * w2
+    normal = safe_normalize(normals[i0] * w0 + normals[i1] * w1 + normals[i2] * w2)
     return albedo * (sh_basis(normal) @ light.reshape(3, 9).T)
 
 

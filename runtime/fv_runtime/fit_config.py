@@ -35,7 +35,7 @@ class FitConfig:
         w_lms, w_photo, w_shape, w_exp, w_tex: loss weights (L = w_lms L_lms + w_photo L_photo
             + w_shape |shape|^2 + w_exp |exp|^2 + w_tex |tex|^2).
         w_lms_photo: landmark weight during the photometric stage.
-        divergence_factor: a stage stops (keeping its best parameters) when the loss exceeds
+        divergence_factor: a stage stops (keeping its best parameters) when the loss stays above
             this multiple of its first value.
         texture_size: side of the written UV texture.
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
@@ -52,15 +52,15 @@ class FitConfig:
     lr_exp: float = 0.1
     lr_tex: float = 0.1
     lr_light: float = 0.05
-    lr_angle: float = 0.02
-    lr_translation: float = 0.3
+    lr_angle: float = 0.01
+    lr_translation: float = 0.1
     w_lms: float = 1.0
-    w_photo: float = 200.0
-    w_shape: float = 0.01
-    w_exp: float = 0.01
-    w_tex: float = 0.01
+    w_photo: float = 100.0
+    w_shape: float = 0.02
+    w_exp: float = 0.1
+    w_tex: float = 0.5
     w_lms_photo: float = 0.2
-    divergence_factor: float = 10.0
+    divergence_factor: float = 100.0
     texture_size: int = 512
     impl: str = "egl"
 

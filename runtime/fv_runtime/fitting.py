@@ -15,7 +15,7 @@ Steps for each face found by :mod:`fv_runtime.detect`:
    photometric + landmark + regularisation loss and its gradients.
 
 A stage stops early, keeping its best parameters, when the loss or a gradient is not finite
-or the loss exceeds ``divergence_factor`` times its first value.
+or the loss stays above ``divergence_factor`` times its first value.
 
 Pixel coordinates here and in :class:`~fv_runtime.fit_result.FitResult` are continuous: the
 image's top-left corner is (0, 0) and pixel (row i, column j) has its centre at (j + 0.5, i + 0.5)
@@ -52,6 +52,7 @@ FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365
              152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 CROP_MARGIN = 1.5  # crop side / larger extent of the landmarks
 MIN_PIXELS = 50
+DIVERGED_STEPS = 3  # steps in a row above the divergence threshold (Adam's first steps may overshoot)
 FIT_GRAPHS = (Names.FIT_LANDMARKS, Names.FIT_PHOTO)
 DETECTION_GRAPHS = (Names.FACE_DETECTOR, Names.FACE_LANDMARKS)
 
@@ -149,13 +150,14 @@ def run_stage(name: str, step: Callable[[dict[str, np.ndarray], int], tuple[floa
     and the stage stops."""
     adam = Adam(params, lr)
     t0 = time.perf_counter()
-    history, best, best_params, aux_best, stopped = [], np.inf, None, (), ""
+    history, best, best_params, aux_best, stopped, above = [], np.inf, None, (), "", 0
     for it in range(iterations):
         loss, grads, aux = step(params, it)
         finite = np.isfinite(loss) and all(np.isfinite(g).all() for g in grads.values())
-        if not finite or (history and loss > divergence * max(best, history[0])):
+        above = above + 1 if finite and history and loss > divergence * max(best, history[0]) else 0
+        if not finite or above >= DIVERGED_STEPS:
             stopped = (f"non-finite loss or gradient at step {it}" if not finite
-                       else f"diverged at step {it} (loss {loss:.4g}, best {best:.4g})")
+                       else f"diverged at step {it} (loss {loss:.4g}, first {history[0]:.4g})")
             log.warning("%s: %s; keeping the best parameters", name, stopped)
             break
         history.append(float(loss))
@@ -274,7 +276,7 @@ class Fitter:
 
     def _initial_pose(self, target: np.ndarray, cam: np.ndarray) -> np.ndarray:
         mean = self.model.evaluate().vertices
-        use = self.lm_weight > 0.5
+        use = self.lm_weight >= np.median(self.lm_weight)  # the more reliable half
         return initial_pose(self._landmark_points(mean)[use], target[use], cam)
 
     def _lr(self, names: tuple[str, ...]) -> dict[str, object]:

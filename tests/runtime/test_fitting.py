@@ -101,7 +101,7 @@ def test_run_stage_stops_on_divergence():
         return float(10.0 ** it), {"x": np.ones(1)}, ()
     params = {"x": np.zeros(1, np.float32)}
     report, _ = run_stage("q", step, params, {"x": 0.1}, 20, 50.0)
-    assert "diverged" in report.stopped and report.iterations == 2
+    assert "diverged" in report.stopped and report.iterations == 4  # 3 steps in a row above 50x
     np.testing.assert_array_equal(params["x"], [0.0])  # the best (first) parameters are back
 
 

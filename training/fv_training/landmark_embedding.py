@@ -1,16 +1,20 @@
 """Where the 468 MediaPipe face-mesh landmarks lie on our model's surface.
 
-Method: render the mean face (mean albedo, Lambert shading, grey background) from several
-views; run the ONNX face detector and landmark model on each render; back-project every
-landmark through the triangle-id buffer to a point on the mean surface (perspective-correct
-barycentrics at the landmark's sub-pixel position); take the per-landmark median of those
-points over the views where the landmark falls on the mesh; snap the median to the nearest
-point of the surface (triangle + barycentrics).
+Method: render the mean face and a set of random faces of the model (albedo, Lambert shading,
+grey background) from several views; run the ONNX face detector and landmark model on each
+render; back-project every landmark through the triangle-id buffer to its triangle and
+perspective-correct barycentrics at the landmark's sub-pixel position, which name the same
+surface point on every face of the topology; map those onto the mean face, take the
+per-landmark median over all renders where the landmark falls on the mesh, and snap the
+median to the nearest point of the surface (triangle + barycentrics).
 
-Weights: a landmark whose back-projections scatter over the views is less reliable
-(``w = 1 / (1 + (spread / 0.3 cm)^2)``); the face-oval landmarks lie on the silhouette,
-whose surface point moves with the pose, so their weight is further scaled by
-:data:`OVAL_WEIGHT`. Landmarks never seen on the mesh get weight 0.
+Weights come from how well the embedding explains the detections: project it on every
+rendered face with that render's pose and measure the distance to the detected landmark in
+inter-ocular distances; with ``r`` the root-median-square of those over all renders,
+``w = 1 / (1 + (r / RESIDUAL_SCALE)^2)``. Face-oval landmarks, which follow the silhouette
+and so move over the surface with the pose, and landmarks that MediaPipe places
+inconsistently across identities get low weights by this rule. Landmarks never seen on the
+mesh get weight 0.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from fv_runtime.camera import euler_to_matrix, model_to_screen
-from fv_runtime.detect import NoFaceError, find_faces
+from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, NoFaceError, find_faces
 from fv_runtime.raster import rasterize
 from fv_runtime.render import render_mesh, vertex_normals
 
@@ -34,7 +38,8 @@ N_LANDMARKS = 468
 # MediaPipe's face-oval contour (FACEMESH_FACE_OVAL), the silhouette landmarks.
 FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
              152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
-OVAL_WEIGHT = 0.2
+RESIDUAL_SCALE = 0.02  # a landmark whose reprojection error is 2% of the eye distance gets weight 1/2
+EMBED_FACES = 24  # random faces (besides the mean) whose renders build the default embedding
 DEFAULT_VIEWS = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12), (-35, 0), (35, 0), (-15, 10), (15, -10))
 
 
@@ -49,7 +54,9 @@ class LandmarkEmbedding:
     lm_bary: ``[468, 3] float32`` barycentric coordinates in that triangle.
     lm_weight: ``[468] float32`` fitting weight in [0, 1].
     spread_cm: ``[468] float32`` median distance of the per-view points from their median.
-    views_seen: ``[468] int32`` in how many views the landmark fell on the mesh.
+    views_seen: ``[468] int32`` in how many renders the landmark fell on the mesh.
+    residual_iod: ``[468] float32`` root-median-square reprojection error over all renders, in
+        inter-ocular distances (what the weight is computed from).
     """
 
     lm_vertices: np.ndarray
@@ -57,6 +64,7 @@ class LandmarkEmbedding:
     lm_weight: np.ndarray
     spread_cm: np.ndarray
     views_seen: np.ndarray
+    residual_iod: np.ndarray | None = None
 
 
 def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, focal=1400.0, distance=60.0):
@@ -135,41 +143,79 @@ def _closest_on_triangle(p, a, b, c):
     return a + s * ab + t * ac, np.array([1 - s - t, s, t])
 
 
+def _bary_on_surface(xy, tri, screen, triangles) -> np.ndarray:
+    """Perspective-correct barycentrics ``[3]`` of image point ``xy`` in triangle ``tri``."""
+    corners = triangles[tri]
+    a, b, c = screen[corners, :2].astype(np.float64)
+    m = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
+    l0, l1 = np.linalg.solve(m, np.asarray(xy, np.float64) - c)
+    lam = np.array([l0, l1, 1 - l0 - l1]) / screen[corners, 2]
+    return lam / lam.sum()
+
+
 def build_landmark_embedding(vertices, colours, triangles, detector_session, landmark_session,
-                             views=DEFAULT_VIEWS, size=512) -> LandmarkEmbedding:
-    """Run the method of the module docstring on the mean face ``vertices [n,3]`` (cm),
-    ``colours [n,3]``, ``triangles [t,3]`` with the two ONNX sessions."""
-    samples = [[] for _ in range(N_LANDMARKS)]
-    for yaw, pitch in views:
-        image, screen, _, _ = render_view(vertices, colours, triangles, yaw, pitch, size=size)
-        try:
-            face = find_faces(image, detector_session, landmark_session, image_name=f"view {yaw},{pitch}")[0]
-        except NoFaceError:
-            log.warning("no face detected in the render at yaw %s, pitch %s", yaw, pitch)
-            continue
-        tri_id = rasterize(screen, triangles, size, size).tri_id
-        for k, (x, y, _) in enumerate(face.landmarks + np.float32(0.5)):  # OpenCV pixel indices -> continuous
-            i, j = int(np.floor(y)), int(np.floor(x))
-            if 0 <= i < size and 0 <= j < size and tri_id[i, j] >= 0:
-                samples[k].append(_point_on_surface((x, y), tri_id[i, j], screen, vertices, triangles))
-        log.info("view yaw %+d pitch %+d: %d landmarks on the mesh", yaw, pitch,
+                             views=DEFAULT_VIEWS, size=512, faces=()) -> LandmarkEmbedding:
+    """Run the method of the module docstring.
+
+    Args:
+        vertices, colours: ``[n, 3]`` the mean face (cm) and its albedo; the embedding lives on it.
+        triangles: ``[t, 3]``.
+        detector_session, landmark_session: the two ONNX sessions.
+        views: ``(yaw, pitch)`` degrees of the renders.
+        size: render side in pixels.
+        faces: more ``(vertices, colours)`` in the same topology (other identities and
+            expressions); their renders add samples (as triangle + barycentrics, mapped onto
+            the mean face) and residuals for the weights.
+    """
+    meshes = [(vertices, colours), *faces]
+    samples = [[] for _ in range(N_LANDMARKS)]  # per landmark: points on the mean face
+    observed = []  # (mesh index, screen-space pose, camera, detected [468, 2])
+    for mi, (verts, cols) in enumerate(meshes):
+        for yaw, pitch in views:
+            image, screen, pose, camera = render_view(verts, cols, triangles, yaw, pitch, size=size)
+            try:
+                face = find_faces(image, detector_session, landmark_session, image_name=f"view {yaw},{pitch}")[0]
+            except NoFaceError:
+                log.warning("face %d: no face detected in the render at yaw %s, pitch %s", mi, yaw, pitch)
+                continue
+            detected = face.landmarks[:, :2] + np.float32(0.5)  # OpenCV pixel indices -> continuous
+            observed.append((mi, pose, camera, detected))
+            tri_id = rasterize(screen, triangles, size, size).tri_id
+            for k, (x, y) in enumerate(detected):
+                i, j = int(np.floor(y)), int(np.floor(x))
+                if 0 <= i < size and 0 <= j < size and tri_id[i, j] >= 0:
+                    t = tri_id[i, j]
+                    samples[k].append(_bary_on_surface((x, y), t, screen, triangles) @ vertices[triangles[t]])
+        log.info("face %d of %d: %d views, %d landmarks seen", mi + 1, len(meshes), len(views),
                  sum(1 for s in samples if s))
     seen = np.array([len(s) for s in samples], np.int32)
     if (seen == 0).all():
-        raise EmbeddingError("no landmark was found on any render of the mean face")
+        raise EmbeddingError("no landmark was found on any render of the face")
     median = np.array([np.median(s, axis=0) if s else vertices.mean(0) for s in samples])
     spread = np.array([np.median(np.linalg.norm(np.asarray(s) - m, axis=1)) if s else np.inf
                        for s, m in zip(samples, median)], np.float32)
     tri, bary = closest_surface_points(median, vertices, triangles)
-    weight = np.where(seen > 0, 1.0 / (1.0 + (spread / 0.3) ** 2), 0.0)
-    weight[list(FACE_OVAL)] *= OVAL_WEIGHT
+    residual = _residuals(meshes, observed, triangles[tri], bary)
+    weight = np.where(seen > 0, 1.0 / (1.0 + (residual / RESIDUAL_SCALE) ** 2), 0.0)
     return LandmarkEmbedding(
         lm_vertices=triangles[tri].astype(np.int32),
         lm_bary=bary.astype(np.float32),
         lm_weight=weight.astype(np.float32),
         spread_cm=np.where(np.isfinite(spread), spread, -1).astype(np.float32),
         views_seen=seen,
+        residual_iod=residual.astype(np.float32),
     )
+
+
+def _residuals(meshes, observed, lm_vertices, lm_bary) -> np.ndarray:
+    """Per landmark: the root-median-square distance, in units of the inter-ocular distance,
+    between the embedding projected on each rendered face and the detection on it."""
+    errs = []
+    for mi, pose, camera, detected in observed:
+        points = np.einsum("lk,lkc->lc", lm_bary, meshes[mi][0][lm_vertices].astype(np.float64))
+        iod = np.linalg.norm(detected[RIGHT_EYE_OUTER] - detected[LEFT_EYE_OUTER])
+        errs.append(np.linalg.norm(model_to_screen(points, pose, camera)[:, :2] - detected, axis=1) / iod)
+    return np.sqrt(np.median(np.square(errs), axis=0))
 
 
 MEDIAPIPE_SOURCES = {"face_detector": "face_detection_short_range.tflite", "face_landmarks": "face_landmark.tflite"}
@@ -192,21 +238,32 @@ def mediapipe_sessions(mediapipe_dir, work_dir):
     return tuple(sessions)
 
 
-def embed_model(model, mediapipe_dir):
-    """``model`` (:class:`~fv_export.base_model_file.BaseModelArrays`) with the embedding of
-    its mean face added (and recorded in ``meta["landmark_embedding"]``)."""
+def embed_model(model, mediapipe_dir, n_faces: int = EMBED_FACES, seed: int = 0):
+    """``model`` (:class:`~fv_export.base_model_file.BaseModelArrays`) with the landmark
+    embedding added (and recorded in ``meta["landmark_embedding"]``): built from renders of the
+    mean face and of ``n_faces`` random faces of the model (N(0, 1) identity and albedo, half
+    expression)."""
+    rng = np.random.default_rng(seed)
+    faces = []
+    for _ in range(n_faces):
+        shape, exp, tex = (rng.standard_normal(len(s)) * s for s in (model.shape_std, model.exp_std, model.tex_std))
+        verts = model.mean_shape.reshape(-1) + shape @ model.shape_basis + 0.5 * exp @ model.exp_basis
+        faces.append((verts.reshape(-1, 3), (model.mean_tex.reshape(-1) + tex @ model.tex_basis).reshape(-1, 3)))
     with tempfile.TemporaryDirectory() as tmp:
         det, lms = mediapipe_sessions(mediapipe_dir, tmp)
-        emb = build_landmark_embedding(model.mean_shape, model.mean_tex, model.triangles, det, lms)
+        emb = build_landmark_embedding(model.mean_shape, model.mean_tex, model.triangles, det, lms, faces=faces)
     meta = dict(model.meta)
     seen = emb.spread_cm[emb.spread_cm >= 0]
     meta["landmark_embedding"] = {
         "method": "median back-projection of MediaPipe landmarks over renders of the mean face "
                   "(fv_training.landmark_embedding)",
         "views": [list(v) for v in DEFAULT_VIEWS],
+        "faces": 1 + n_faces,
+        "seed": seed,
         "median_spread_cm": round(float(np.median(seen)), 4) if len(seen) else None,
+        "median_residual_iod": round(float(np.median(emb.residual_iod)), 5),
+        "residual_scale_iod": RESIDUAL_SCALE,
         "unused": int((emb.lm_weight == 0).sum()),
-        "oval_weight": OVAL_WEIGHT,
     }
     return dataclasses.replace(model, lm_vertices=emb.lm_vertices, lm_bary=emb.lm_bary,
                                lm_weight=emb.lm_weight, meta=meta)
