@@ -45,3 +45,17 @@ def test_random_faces_vary_plausibly(model):
         tones.append(face.colours.mean())
         assert np.isfinite(face.vertices).all()
     assert np.std(widths) > 0.1 and np.std(tones) > 0.01
+
+
+def test_default_bundle_can_fit_photos():
+    b = load_bundle()
+    graphs = b.manifest.graphs
+    assert {"face_detector", "face_landmarks", "fit_landmarks", "fit_photo"} <= set(graphs)
+    assert graphs["fit_photo"].role == "grad" and graphs["face_detector"].role == "forward"
+    assert "Apache License" in (b.root / "LICENSE.mediapipe.txt").read_text()
+    assert set(b.manifest.licences) == {"LICENSE.ict-facekit.txt", "LICENSE.mediapipe.txt"}
+    w = b.array("lm_weight")
+    assert w.shape == (468,) and 0 <= w.min() and w.max() <= 1 and (w > 0.3).mean() > 0.5
+    emb = b.manifest.provenance["landmark_embedding"]
+    assert emb["faces"] > 1 and emb["median_residual_iod"] < 0.05
+    assert b.manifest.model["camera"]["focal_factor"] > 0
