@@ -1,0 +1,104 @@
+"""Speed of a whole base fit: the runtime (onnxruntime gradient graphs) against the torch
+reference fitter (autograd over the same losses), the same image and iterations, interleaved.
+
+    python benchmarks/fit_speed.py [IMAGE] [--repeats 5] [--bundle DIR]
+
+Per fitter: wall time of the fit (landmark + photometric stages, after detection), Adam
+iterations per second, and the peak resident memory during the fit (Linux: VmHWM after resetting
+it through /proc/self/clear_refs). For the runtime also the whole ``fv-runtime fit`` path:
+reading the image, detection, fit and writing every output. The default image is the
+repository's example (examples/face.jpg). Not a test: the numbers depend on the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+import torch
+
+import fv_runtime
+from fv_runtime.bundle import load_bundle
+from fv_runtime.fit_outputs import write_fit_outputs
+from fv_runtime.fitting import Fitter
+from fv_runtime.image_io import read_image
+from fv_training.reference_fit import reference_fitter
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "face.jpg"
+
+
+def reset_peak() -> bool:
+    try:
+        Path("/proc/self/clear_refs").write_text("5")
+        return True
+    except OSError:
+        return False
+
+
+def peak_rss_mb() -> float:
+    for line in Path("/proc/self/status").read_text().splitlines():
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("image", nargs="?", default=str(EXAMPLE))
+    p.add_argument("--repeats", type=int, default=5)
+    p.add_argument("--bundle", default=None)
+    args = p.parse_args()
+    bundle = load_bundle(args.bundle)
+    image = read_image(args.image)
+    fitters = {"fv runtime (onnxruntime)": Fitter(bundle), "torch reference (autograd)": reference_fitter(bundle)}
+    face = fitters["fv runtime (onnxruntime)"].find_faces(image)[0]
+    stats = {k: {"fit": [], "iters": [], "rss": []} for k in fitters}
+    whole = []
+    can_reset = reset_peak()
+    with tempfile.TemporaryDirectory() as tmp:
+        for f in fitters.values():  # warm-up: sessions, EGL context, caches
+            f.fit_face(image, face)
+        for r in range(args.repeats):
+            for name, f in fitters.items():
+                reset_peak()
+                t0 = time.perf_counter()
+                result = f.fit_face(image, face)
+                stats[name]["fit"].append(time.perf_counter() - t0)
+                stats[name]["iters"].append(sum(s.iterations for s in result.stages))
+                stats[name]["rss"].append(peak_rss_mb())
+            runtime = fitters["fv runtime (onnxruntime)"]
+            t0 = time.perf_counter()
+            loaded = read_image(args.image)
+            res = runtime.fit_image(loaded)[0]
+            write_fit_outputs(Path(tmp) / f"out{r}", res, loaded.rgb, runtime.model, runtime.config.impl,
+                              runtime.config.texture_size)
+            whole.append(time.perf_counter() - t0)
+    cfg = fitters["fv runtime (onnxruntime)"].config
+    print(f"machine   {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
+          f"{platform.system()} {platform.release()}")
+    print(f"versions  python {platform.python_version()}, fv {fv_runtime.__version__}, numpy {np.__version__}, "
+          f"onnxruntime {ort.__version__}, torch {torch.__version__} ({torch.get_num_threads()} threads), "
+          f"opencv {cv2.__version__}")
+    print(f"image     {args.image} {image.size[0]}x{image.size[1]}; {cfg.landmark_iterations} landmark + "
+          f"{cfg.photo_iterations} photometric iterations, render {cfg.render_size}px, {args.repeats} repeats "
+          f"(interleaved)")
+    base = np.median(stats["torch reference (autograd)"]["fit"])
+    print(f"\n| fitter | fit s (median) | iterations/s | peak RSS MB | speed-up |")
+    print("|---|---|---|---|---|")
+    for name, s in stats.items():
+        med = float(np.median(s["fit"]))
+        rss = f"{max(s['rss']):.0f}" if can_reset else "n/a"
+        print(f"| {name} | {med:.3f} | {np.median(s['iters']) / med:.0f} | {rss} | {base / med:.2f}x |")
+    print(f"\nwhole fv-runtime fit path (read, detect, fit, write outputs): median {np.median(whole):.3f} s, "
+          f"min {np.min(whole):.3f} s (goal < 1.5 s)")
+
+
+if __name__ == "__main__":
+    main()
