@@ -5,7 +5,8 @@ reference fitter (autograd over the same losses), the same image and iterations,
 
 Per fitter: wall time of the fit (landmark + photometric stages, after detection), Adam
 iterations per second, and the peak resident memory during the fit (Linux: VmHWM after resetting
-it through /proc/self/clear_refs). For the runtime also the whole ``fv-runtime fit`` path:
+it through /proc/self/clear_refs; both fitters live in one process, so the growth during the fit
+is the telling column). For the runtime also the whole ``fv-runtime fit`` path:
 reading the image, detection, fit and writing every output. The default image is the
 repository's example (examples/face.jpg). Not a test: the numbers depend on the machine.
 """
@@ -42,9 +43,10 @@ def reset_peak() -> bool:
         return False
 
 
-def peak_rss_mb() -> float:
+def rss_mb(key: str = "VmHWM") -> float:
+    """``VmHWM`` (peak resident set since the last reset) or ``VmRSS`` (now), in MB."""
     for line in Path("/proc/self/status").read_text().splitlines():
-        if line.startswith("VmHWM:"):
+        if line.startswith(key + ":"):
             return int(line.split()[1]) / 1024
     return float("nan")
 
@@ -68,11 +70,12 @@ def main() -> None:
         for r in range(args.repeats):
             for name, f in fitters.items():
                 reset_peak()
+                before = rss_mb("VmRSS")
                 t0 = time.perf_counter()
                 result = f.fit_face(image, face)
                 stats[name]["fit"].append(time.perf_counter() - t0)
                 stats[name]["iters"].append(sum(s.iterations for s in result.stages))
-                stats[name]["rss"].append(peak_rss_mb())
+                stats[name]["rss"].append((rss_mb(), rss_mb() - before))
             runtime = fitters["fv runtime (onnxruntime)"]
             t0 = time.perf_counter()
             loaded = read_image(args.image)
@@ -90,12 +93,13 @@ def main() -> None:
           f"{cfg.photo_iterations} photometric iterations, render {cfg.render_size}px, {args.repeats} repeats "
           f"(interleaved)")
     base = np.median(stats["torch reference (autograd)"]["fit"])
-    print(f"\n| fitter | fit s (median) | iterations/s | peak RSS MB | speed-up |")
-    print("|---|---|---|---|---|")
+    print("\n| fitter | fit s (median) | iterations/s | peak RSS MB (process) | peak growth in the fit MB | speed-up |")
+    print("|---|---|---|---|---|---|")
     for name, s in stats.items():
         med = float(np.median(s["fit"]))
-        rss = f"{max(s['rss']):.0f}" if can_reset else "n/a"
-        print(f"| {name} | {med:.3f} | {np.median(s['iters']) / med:.0f} | {rss} | {base / med:.2f}x |")
+        peak = f"{max(r[0] for r in s['rss']):.0f}" if can_reset else "n/a"
+        growth = f"{max(r[1] for r in s['rss']):.0f}" if can_reset else "n/a"
+        print(f"| {name} | {med:.3f} | {np.median(s['iters']) / med:.0f} | {peak} | {growth} | {base / med:.2f}x |")
     print(f"\nwhole fv-runtime fit path (read, detect, fit, write outputs): median {np.median(whole):.3f} s, "
           f"min {np.min(whole):.3f} s (goal < 1.5 s)")
 
