@@ -74,8 +74,8 @@ def check_mesh(screen: np.ndarray, triangles: np.ndarray) -> tuple[np.ndarray, n
         if lo < 0 or hi >= screen.shape[0]:
             raise ValueError(
                 f"triangles index vertices {lo}..{hi} but screen has {screen.shape[0]} vertices")
-        used = screen[np.unique(triangles)]
-        if not np.all(np.isfinite(used)):
+        finite = np.isfinite(screen).all(axis=1)
+        if not finite.all() and not finite[triangles].all():
             raise ValueError("screen has non-finite coordinates at vertices used by triangles")
     return np.ascontiguousarray(screen, dtype=np.float32), np.ascontiguousarray(triangles)
 

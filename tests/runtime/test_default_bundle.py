@@ -55,7 +55,7 @@ def test_default_bundle_can_fit_photos():
     assert "Apache License" in (b.root / "LICENSE.mediapipe.txt").read_text()
     assert set(b.manifest.licences) == {"LICENSE.ict-facekit.txt", "LICENSE.mediapipe.txt"}
     w = b.array("lm_weight")
-    assert w.shape == (468,) and 0 <= w.min() and w.max() <= 1 and (w > 0.3).mean() > 0.5
+    assert w.shape == (468,) and 0 <= w.min() and 0.3 < w.max() <= 1 and np.median(w) > 0.05
     emb = b.manifest.provenance["landmark_embedding"]
     assert emb["faces"] > 1 and emb["median_residual_iod"] < 0.05
     assert b.manifest.model["camera"]["focal_factor"] > 0

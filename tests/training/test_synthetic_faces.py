@@ -78,3 +78,14 @@ def test_background_is_not_flat():
     bg = sample_background(np.random.default_rng(0), 96)
     assert bg.shape == (96, 96, 3) and bg.dtype == np.uint8
     assert bg.std(axis=(0, 1)).min() > 2
+
+
+def test_render_photo_like_matches_the_given_pose(prior):
+    from fv_training.synthetic_faces import render_photo_like
+
+    face = make_test_face(prior, np.random.default_rng(5), size=128)
+    image, screen = render_photo_like(face.vertices, face.albedo, face.triangles, prior.landmarks, face.pose,
+                                      face.camera, 128, np.random.default_rng(0))
+    np.testing.assert_allclose(screen, model_to_screen(face.vertices, face.pose, face.camera), rtol=1e-5)
+    assert image.shape == (128, 128, 3) and image.dtype == np.uint8
+    assert image[face.mask].std() > 1 and not np.array_equal(image, face.image)  # other light and background

@@ -1,7 +1,9 @@
 """Where the 468 MediaPipe face-mesh landmarks lie on our model's surface.
 
-Method: render the mean face and a set of random faces of the model (albedo, Lambert shading,
-grey background) from several views; run the ONNX face detector and landmark model on each
+Method: render the mean face and a set of random faces of the model from several views (by
+default with Lambert shading on grey; ``fv-train embed`` renders them photo-like, with random
+SH light, a procedural background and eyes and mouth painted behind the mesh's holes, as
+:mod:`fv_training.synthetic_faces` does); run the ONNX face detector and landmark model on each
 render; back-project every landmark through the triangle-id buffer to its triangle and
 perspective-correct barycentrics at the landmark's sub-pixel position, which name the same
 surface point on every face of the topology; map those onto the mean face, take the
@@ -32,13 +34,15 @@ from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, NoFaceError, find
 from fv_runtime.raster import rasterize
 from fv_runtime.render import render_mesh, vertex_normals
 
+from .synthetic_faces import render_photo_like
+
 log = logging.getLogger(__name__)
 
 N_LANDMARKS = 468
 # MediaPipe's face-oval contour (FACEMESH_FACE_OVAL), the silhouette landmarks.
 FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
              152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
-RESIDUAL_SCALE = 0.02  # a landmark whose reprojection error is 2% of the eye distance gets weight 1/2
+RESIDUAL_SCALE = 0.01  # a landmark whose reprojection error is 1% of the eye distance gets weight 1/2
 EMBED_FACES = 24  # random faces (besides the mean) whose renders build the default embedding
 DEFAULT_VIEWS = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12), (-35, 0), (35, 0), (-15, 10), (15, -10))
 
@@ -154,7 +158,7 @@ def _bary_on_surface(xy, tri, screen, triangles) -> np.ndarray:
 
 
 def build_landmark_embedding(vertices, colours, triangles, detector_session, landmark_session,
-                             views=DEFAULT_VIEWS, size=512, faces=()) -> LandmarkEmbedding:
+                             views=DEFAULT_VIEWS, size=512, faces=(), render=None) -> LandmarkEmbedding:
     """Run the method of the module docstring.
 
     Args:
@@ -166,13 +170,16 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
         faces: more ``(vertices, colours)`` in the same topology (other identities and
             expressions); their renders add samples (as triangle + barycentrics, mapped onto
             the mean face) and residuals for the weights.
+        render: ``render(vertices, colours, yaw, pitch, size) -> (image, screen, pose, camera)``;
+            default :func:`render_view` (grey background, Lambert light).
     """
+    render = render or (lambda v, c, yaw, pitch, sz: render_view(v, c, triangles, yaw, pitch, size=sz))
     meshes = [(vertices, colours), *faces]
     samples = [[] for _ in range(N_LANDMARKS)]  # per landmark: points on the mean face
     observed = []  # (mesh index, screen-space pose, camera, detected [468, 2])
     for mi, (verts, cols) in enumerate(meshes):
         for yaw, pitch in views:
-            image, screen, pose, camera = render_view(verts, cols, triangles, yaw, pitch, size=size)
+            image, screen, pose, camera = render(verts, cols, yaw, pitch, size)
             try:
                 face = find_faces(image, detector_session, landmark_session, image_name=f"view {yaw},{pitch}")[0]
             except NoFaceError:
@@ -249,14 +256,20 @@ def embed_model(model, mediapipe_dir, n_faces: int = EMBED_FACES, seed: int = 0)
         shape, exp, tex = (rng.standard_normal(len(s)) * s for s in (model.shape_std, model.exp_std, model.tex_std))
         verts = model.mean_shape.reshape(-1) + shape @ model.shape_basis + 0.5 * exp @ model.exp_basis
         faces.append((verts.reshape(-1, 3), (model.mean_tex.reshape(-1) + tex @ model.tex_basis).reshape(-1, 3)))
+    def render(verts, cols, yaw, pitch, size):  # photo-like: SH light, background, painted eyes and mouth
+        image, _, pose, camera = render_view(verts, cols, model.triangles, yaw, pitch, size=size)
+        image, screen = render_photo_like(verts, cols, model.triangles, model.landmarks_68, pose, camera, size, rng)
+        return image, screen, pose, camera
+
     with tempfile.TemporaryDirectory() as tmp:
         det, lms = mediapipe_sessions(mediapipe_dir, tmp)
-        emb = build_landmark_embedding(model.mean_shape, model.mean_tex, model.triangles, det, lms, faces=faces)
+        emb = build_landmark_embedding(model.mean_shape, model.mean_tex, model.triangles, det, lms, faces=faces,
+                                       render=render)
     meta = dict(model.meta)
     seen = emb.spread_cm[emb.spread_cm >= 0]
     meta["landmark_embedding"] = {
-        "method": "median back-projection of MediaPipe landmarks over renders of the mean face "
-                  "(fv_training.landmark_embedding)",
+        "method": "median back-projection of MediaPipe landmarks over photo-like renders of the mean face and "
+                  "random faces; weights from the reprojection residuals (fv_training.landmark_embedding)",
         "views": [list(v) for v in DEFAULT_VIEWS],
         "faces": 1 + n_faces,
         "seed": seed,

@@ -227,5 +227,21 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
     )
 
 
-__all__ = ["TestFace", "irradiance_range", "make_test_face", "sample_background", "sample_geometry",
-           "sample_light"]
+def render_photo_like(vertices: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, landmarks_68: np.ndarray,
+                      pose: np.ndarray, camera: np.ndarray, size: int, rng: np.random.Generator,
+                      impl: str = "egl") -> tuple[np.ndarray, np.ndarray]:
+    """Render a face as :func:`make_test_face` does (random SH light, procedural background,
+    eyes and mouth painted behind the holes) at a given ``pose [6]`` and ``camera [3]``.
+
+    Returns (``[size, size, 3] uint8`` RGB, screen ``[n, 3]``)."""
+    rotation = euler_to_matrix(pose[:3])
+    screen = model_to_screen(vertices, pose, camera)
+    normals = vertex_normals(vertices, triangles) @ rotation.T.astype(np.float32)
+    colours = np.clip(shade(albedo, normals, sample_light(rng)), 0.0, 1.0).astype(np.float32)
+    background = _paint_holes(sample_background(rng, size), screen[landmarks_68, :2], rng)
+    rgba = render_mesh(screen, triangles, size, size, vertex_colours=colours, background=background, impl=impl)
+    return np.ascontiguousarray(rgba[..., :3]), screen
+
+
+__all__ = ["TestFace", "irradiance_range", "make_test_face", "render_photo_like", "sample_background",
+           "sample_geometry", "sample_light"]

@@ -1,0 +1,176 @@
+"""Accuracy of the runtime's fit on held-out synthetic photos from the ICT prior.
+
+    python benchmarks/fit_accuracy.py [--n 50] [--seed 1000] [--ict DIR] [--bundle DIR]
+                                      [--size 512] [--region narrow|face] [--out results.json]
+
+Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
+``default_rng(seed + i)`` (seeds training never uses). Each is fitted with the runtime
+(:class:`fv_runtime.Fitter`, the sessions of :func:`fv_runtime.fit` kept for all faces, default
+:class:`~fv_runtime.FitConfig`), and compared with its ground truth:
+
+- 3-D error (DESIGN §7, :func:`fv_training.face_metric.face_error_mm`): the ground-truth region
+  (``narrow``: ICT's forehead-to-chin face, vertices 0..6705; ``face``: the whole face area) scaled
+  to 200 mm, the prediction aligned by ICP with one global scale, distances from the ground-truth
+  vertices to the predicted surface; the ICP starts from the corresponding vertices when the
+  bundle has the prior's topology. The baseline is the bundle's mean face.
+- landmark error: the ground-truth projections of the 68 landmark vertices against the fitted
+  model's 68 landmark vertices projected with the fitted pose and camera, in % of the
+  ground-truth outer-eye-corner distance (Multi-PIE 36-45). The mean face row projects the
+  mean face with the same fitted pose and camera.
+
+Faces where no face is detected (or the fit raises) are failures: counted, listed, and left out
+of the averages. Table columns are averages over the fitted faces of the per-face mean, median
+and 95th percentile. Needs no display (EGL headless, numpy fallback). Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import fv_runtime
+import numpy as np
+import onnxruntime as ort
+from fv_runtime import FaceModel, Fitter, NoFaceError
+from fv_runtime.camera import model_to_screen
+from fv_runtime.image_io import as_rgb_image
+from fv_training.face_metric import face_error_mm
+from fv_training.ict_prior import PriorError, load_face_prior
+from fv_training.synthetic_faces import NARROW_FACE_VERTICES, make_test_face
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"
+METHODS = ("fv fit", "mean face")
+
+
+def landmark_error_iod(gt_2d: np.ndarray, pred_2d: np.ndarray) -> float:
+    """Mean distance between ``[68, 2]`` landmark sets in % of the ground truth's 36-45 distance."""
+    iod = float(np.linalg.norm(gt_2d[45] - gt_2d[36]))
+    return float(100.0 * np.linalg.norm(pred_2d - gt_2d, axis=1).mean() / iod)
+
+
+def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, mean_vertices: np.ndarray,
+                  region: np.ndarray, size: int, impl: str) -> dict:
+    """Render, fit and score one face; returns its record (``"failure"`` set when it failed)."""
+    test = make_test_face(prior, np.random.default_rng(seed), size=size, impl=impl)
+    record = {"index": i, "seed": seed, "pose_deg": np.degrees(test.pose[:3]).round(2).tolist()}
+    t0 = time.perf_counter()
+    try:
+        result = fitter.fit_image(as_rgb_image(test.image, f"face{i}"))[0]
+    except NoFaceError as exc:
+        return {**record, "failure": f"no face detected: {exc}"}
+    except Exception as exc:  # noqa: BLE001 - a benchmark reports every failed fit and goes on
+        return {**record, "failure": f"{type(exc).__name__}: {exc}"}
+    record["fit_s"] = time.perf_counter() - t0
+    record["fit_pose_deg"] = np.degrees(result.params["pose"][:3]).round(2).tolist()
+    same_topology = len(result.vertices) == len(test.vertices) and np.array_equal(model.triangles, test.triangles)
+    lm_idx = model.landmarks_68
+    pose, camera = result.params["pose"], result.camera
+    for name, verts in (("fv fit", result.vertices), ("mean face", mean_vertices)):
+        t1 = time.perf_counter()
+        err = face_error_mm(test.vertices, test.triangles, verts, model.triangles, region=region,
+                            correspondence=same_topology)
+        err["metric_s"] = time.perf_counter() - t1
+        err["landmark_iod_pct"] = landmark_error_iod(test.landmarks_2d,
+                                                     model_to_screen(verts[lm_idx], pose, camera)[:, :2])
+        record[name] = err
+    return record
+
+
+def summarise(records: list[dict]) -> dict:
+    """Averages over the fitted faces: ``{method: {mean_mm, median_mm, p95_mm, landmark_iod_pct}}``."""
+    ok = [r for r in records if "failure" not in r]
+    keys = ("mean_mm", "median_mm", "p95_mm", "landmark_iod_pct")
+    out = {m: {k: float(np.mean([r[m][k] for r in ok])) if ok else float("nan") for k in keys} for m in METHODS}
+    out["ratio_fit_to_mean_face"] = out["fv fit"]["mean_mm"] / out["mean face"]["mean_mm"] if ok else float("nan")
+    out["fitted"], out["failures"] = len(ok), len(records) - len(ok)
+    out["median_fit_s"] = float(np.median([r["fit_s"] for r in ok])) if ok else float("nan")
+    out["median_metric_s"] = float(np.median([r[m]["metric_s"] for r in ok for m in METHODS])) if ok else float("nan")
+    out["pose_error_deg"] = (np.mean([np.abs(np.subtract(r["fit_pose_deg"], r["pose_deg"])) for r in ok], 0).round(2)
+                             .tolist() if ok else [])
+    return out
+
+
+def machine_info() -> dict:
+    """Platform, CPU count and the versions that matter."""
+    return {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": ort.__version__,
+            "fv": fv_runtime.__version__}
+
+
+def print_table(info: dict, summary: dict, records: list[dict], args) -> None:
+    """Print the markdown table and the failures."""
+    print(f"\nmachine: {info['platform']} ({info['machine']}), {info['cpu_count']} CPUs; python {info['python']}, "
+          f"numpy {info['numpy']}, onnxruntime {info['onnxruntime']}, fv {info['fv']}")
+    print(f"faces: {len(records)} (seeds {args.seed}..{args.seed + len(records) - 1}), {args.size} px, "
+          f"region {args.region}, bundle {args.bundle or 'default'}\n")
+    print("| method | mean mm | median mm | p95 mm | landmark % IOD |")
+    print("|---|---:|---:|---:|---:|")
+    for m in METHODS:
+        s = summary[m]
+        print(f"| {m} | {s['mean_mm']:.3f} | {s['median_mm']:.3f} | {s['p95_mm']:.3f} | {s['landmark_iod_pct']:.2f} |")
+    print(f"\nfit / mean face (mean mm): {summary['ratio_fit_to_mean_face']:.3f}")
+    print(f"failures: {summary['failures']} of {len(records)}")
+    for r in records:
+        if "failure" in r:
+            print(f"  face {r['index']} (seed {r['seed']}, pose {r['pose_deg']} deg): {r['failure']}")
+    print(f"mean |pose error| (pitch, yaw, roll): {summary['pose_error_deg']} deg")
+    print(f"median fit time: {summary['median_fit_s']:.2f} s; median face_error_mm time: "
+          f"{summary['median_metric_s']:.2f} s")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--n", type=int, default=50, help="number of test faces (default 50)")
+    p.add_argument("--seed", type=int, default=1000, help="face i uses default_rng(seed + i) (default 1000)")
+    p.add_argument("--ict", type=Path, default=DEFAULT_ICT, help=f"ICT FaceKit Light directory (default {DEFAULT_ICT})")
+    p.add_argument("--bundle", default=None, help="bundle directory (default: the embedded one)")
+    p.add_argument("--size", type=int, default=512, help="image side in pixels (default 512)")
+    p.add_argument("--region", choices=("narrow", "face"), default="narrow", help="ground-truth region (default narrow)")
+    p.add_argument("--impl", choices=("egl", "numpy"), default="egl", help="renderer of the test photos")
+    p.add_argument("--out", type=Path, default=None, help="write per-face records and the summary as JSON")
+    args = p.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    if args.n < 1:
+        sys.exit("--n must be at least 1")
+    if not args.ict.is_dir():
+        sys.exit(f"ICT FaceKit Light not found at {args.ict} (give its directory with --ict)")
+    try:
+        prior = load_face_prior(args.ict)
+    except PriorError as exc:
+        sys.exit(f"cannot load the ICT prior: {exc}")
+    fitter = Fitter(args.bundle)
+    model = fitter.model
+    mean_vertices = model.evaluate().vertices
+    region = np.ones(prior.n_vertices, bool)
+    if args.region == "narrow":
+        region[NARROW_FACE_VERTICES:] = False
+    records = []
+    for i in range(args.n):
+        t0 = time.perf_counter()
+        rec = evaluate_face(i, args.seed + i, prior, fitter, model, mean_vertices, region, args.size, args.impl)
+        records.append(rec)
+        if "failure" in rec:
+            print(f"face {i:3d}: FAILED ({rec['failure']})", flush=True)
+        else:
+            print(f"face {i:3d}: fit {rec['fv fit']['mean_mm']:.3f} mm, mean face {rec['mean face']['mean_mm']:.3f} mm, "
+                  f"landmarks {rec['fv fit']['landmark_iod_pct']:.2f} % IOD, fit {rec['fit_s']:.1f} s, "
+                  f"total {time.perf_counter() - t0:.1f} s", flush=True)
+    info, summary = machine_info(), summarise(records)
+    print_table(info, summary, records, args)
+    if args.out is not None:
+        payload = {"machine": info, "options": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
+                   "bundle_sha256": fitter.bundle.sha256, "config": fitter.config.to_dict(),
+                   "summary": summary, "faces": records}
+        args.out.write_text(json.dumps(payload, indent=1))
+        print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
