@@ -248,23 +248,23 @@ class Fitter:
         params = {"shape": np.zeros(d["shape"], np.float32), "exp": np.zeros(d["exp"], np.float32),
                   "pose": self._initial_pose(target, cam)}
         stages = []
-        report, aux = self._landmark_stage(params, target, cam, progress)
+        report, _ = self._landmark_stage(params, target, cam, progress)
         stages.append(report)
         timings[report.name] = report.seconds
         params["tex"] = np.zeros(d["tex"], np.float32)
         params["light"] = ambient_light(1.0)
         if cfg.photo_iterations:
-            report, aux = self._photo_stage(params, crop, target, cam, progress)
+            report, _ = self._photo_stage(params, crop, target, cam, progress)
             stages.append(report)
             timings[report.name] = report.seconds
         fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
-        lm2d = aux[-1] if aux else crop.image_to_crop(detected)
+        lm2d = model_to_screen(self._landmark_points(fitted.vertices), params["pose"], cam_img)[:, :2]
         return FitResult(
             image_name=image.name, image_size=(w, h),
             params={k: np.asarray(v, np.float32).copy() for k, v in params.items()},
             camera=cam_img, vertices=fitted.vertices, colours=fitted.colours,
             landmarks_detected=detected.astype(np.float32),
-            landmarks_fitted=crop.crop_to_image(lm2d).astype(np.float32),
+            landmarks_fitted=lm2d.astype(np.float32),
             landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
             detection_score=float(face.detection.score), presence=float(face.presence),
             stages=tuple(stages), timings=timings, config=cfg.to_dict(), bundle_sha256=self.bundle.sha256,
