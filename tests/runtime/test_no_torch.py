@@ -35,3 +35,16 @@ def test_no_runtime_module_imports_torch_or_onnx():
             "    if m.name != 'fv_runtime.__main__':\n"
             "        importlib.import_module(m.name)\n")
     assert r.returncode == 0, r.stderr
+
+
+def test_fit_without_torch(tmp_path):
+    example = __import__("pathlib").Path(__file__).resolve().parents[2] / "examples" / "face.jpg"
+    code = (
+        "from fv_runtime.cli import main\n"
+        f"assert main(['-q', 'fit', {str(example)!r}, '-o', {str(tmp_path)!r}, '--landmark-iterations', '10',"
+        " '--photo-iterations', '2', '--texture-size', '64']) == 0\n"
+        "assert not [m for m in ('torch', 'onnx') if sys.modules.get(m) is not None]\n"
+    )
+    r = run(code)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "face" / "preview.png").is_file()
