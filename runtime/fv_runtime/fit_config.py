@@ -26,7 +26,8 @@ class FitConfig:
         focal_factor: pinhole focal length as a multiple of the photo's larger side; ``None``
             takes the bundle's (``manifest.model["camera"]["focal_factor"]``).
         landmark_iterations: Adam steps of the landmark stage (shape, exp, pose).
-        rigid_iterations: of those, the first steps that move the pose only.
+        rigid_iterations: of those, the first steps that move the pose only (all of them when
+            there are fewer landmark iterations).
         photo_iterations: Adam steps of the photometric stage (adds tex and light); 0 skips it.
         render_size: side in pixels of the face crop the photometric stage renders.
         max_pixels: face pixels sampled per photometric step (all of them when fewer).
@@ -72,8 +73,6 @@ class FitConfig:
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ConfigError(f"{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {v!r}")
-        if self.rigid_iterations > self.landmark_iterations:
-            raise ConfigError("rigid-iterations cannot exceed landmark-iterations")
         for f in fields(self):
             if f.name.startswith(("lr_", "w_")) or f.name in ("focal_factor", "divergence_factor"):
                 v = getattr(self, f.name)

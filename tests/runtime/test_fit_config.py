@@ -29,7 +29,6 @@ def test_from_options_overrides_only_what_is_given():
     ({"focal_factor": 0.01}, "focal-factor must be between"),
     ({"divergence_factor": 1.0}, "divergence-factor must be greater than 1"),
     ({"impl": "vulkan"}, "impl must be one of egl, numpy"),
-    ({"rigid_iterations": 500}, "rigid-iterations cannot exceed"),
     ({"landmark_iterations": True}, "landmark-iterations must be an integer"),
 ])
 def test_bad_values_name_the_option(options, message):
