@@ -39,12 +39,22 @@ def model_to_camera(vertices: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     return vertices @ euler_to_matrix(pose[:3]).T + pose[3:]
 
 
+def columns(x: torch.Tensor, idx: tuple[int, ...], scale: tuple[float, ...] | None = None) -> torch.Tensor:
+    """``x[:, idx] * scale`` as a matmul with a constant selection matrix: ``[m, k]`` -> ``[m, len(idx)]``.
+
+    Traced graphs use this instead of column indexing: the gradient of an index is a scatter
+    into a zero tensor (one ScatterND per column in ONNX), the gradient of a matmul a matmul."""
+    sel = torch.zeros(x.shape[1], len(idx), dtype=x.dtype)
+    for j, i in enumerate(idx):
+        sel[i, j] = 1.0 if scale is None else scale[j]
+    return x @ sel
+
+
 def camera_to_screen(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``[n, 3]`` camera-frame points -> (``[n, 2]`` image pixels, ``[n]`` positive depth)."""
-    depth = -points[:, 2]
-    f, cx, cy = camera[0], camera[1], camera[2]
-    uv = torch.stack([cx + f * points[:, 0] / depth, cy - f * points[:, 1] / depth], dim=1)
-    return uv, depth
+    depth = columns(points, (2,), (-1.0,))  # [n, 1]
+    uv = camera[1:3] + camera[0] * columns(points, (0, 1), (1.0, -1.0)) / depth
+    return uv, depth.reshape(-1)
 
 
 def linear_offset(coeffs: torch.Tensor, std: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
@@ -78,10 +88,15 @@ def safe_normalize(v: torch.Tensor) -> torch.Tensor:
     return v * torch.rsqrt((v * v).sum(dim=1, keepdim=True) + EPS)
 
 
+def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Row-wise cross product of ``[m, 3]`` tensors (written with :func:`columns`)."""
+    return columns(a, (1, 2, 0)) * columns(b, (2, 0, 1)) - columns(a, (2, 0, 1)) * columns(b, (1, 2, 0))
+
+
 def vertex_normals(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals ``[n, 3]`` of ``vertices [n, 3]``, ``triangles [t, 3]``."""
     a, b, c = vertices[triangles[:, 0]], vertices[triangles[:, 1]], vertices[triangles[:, 2]]
-    face_n = torch.cross(b - a, c - a, dim=1)
+    face_n = cross(b - a, c - a)
     acc = torch.zeros_like(vertices)
     for k in range(3):
         acc = acc.index_add(0, triangles[:, k], face_n)
@@ -90,18 +105,24 @@ def vertex_normals(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Ten
 
 def sh_basis(normals: torch.Tensor) -> torch.Tensor:
     """Real spherical harmonics up to band 2 (Lambertian-convolved, Ramamoorthi & Hanrahan
-    2001 constants folded in) of unit normals ``[p, 3]`` -> ``[p, 9]``."""
-    x, y, z = normals[:, 0], normals[:, 1], normals[:, 2]
+    2001 constants folded in) of unit normals ``[p, 3]`` -> ``[p, 9]``:
+    ``[1, y, z, x, xy, yz, 3z^2 - 1, xz, x^2 - y^2]`` times their constants."""
     a0, a1, a2 = math.pi, 2 * math.pi / 3, math.pi / 4
     c0 = 1 / math.sqrt(4 * math.pi)
     c1 = math.sqrt(3 / (4 * math.pi))
     c2 = 3 * math.sqrt(5 / (12 * math.pi))
-    return torch.stack([
-        torch.full_like(x, a0 * c0),
-        -a1 * c1 * y, a1 * c1 * z, -a1 * c1 * x,
-        a2 * c2 * x * y, -a2 * c2 * y * z, a2 * 0.5 * c2 / math.sqrt(3) * (3 * z * z - 1),
-        -a2 * c2 * x * z, a2 * 0.5 * c2 * (x * x - y * y),
-    ], dim=1)
+    k1, k2, k3 = a1 * c1, a2 * c2, a2 * 0.5 * c2 / math.sqrt(3)
+    linear = columns(normals, (1, 2, 0), (-k1, k1, -k1))
+    # products xy, yz, zz, xz, xx, yy, then the five band-2 terms as their combinations
+    prod = columns(normals, (0, 1, 2, 0, 0, 1)) * columns(normals, (1, 2, 2, 2, 0, 1))
+    mix = torch.zeros(6, 5, dtype=normals.dtype)
+    mix[0, 0], mix[1, 1], mix[2, 2], mix[3, 3] = k2, -k2, 3 * k3, -k2
+    mix[4, 4], mix[5, 4] = a2 * 0.5 * c2, -a2 * 0.5 * c2
+    offset = torch.zeros(5, dtype=normals.dtype)
+    offset[2] = -k3
+    quadratic = prod @ mix + offset
+    constant = torch.full_like(linear[:, :1], a0 * c0)
+    return torch.cat([constant, linear, quadratic], dim=1)
 
 
 def landmark_points(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
@@ -134,24 +155,29 @@ def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pi
     screen, depth = camera_to_screen(cam, camera)
     normals = vertex_normals(cam, triangles)
     corners = triangles[pixel_tri]  # [p, 3]
-    a, b, c = screen[corners[:, 0]], screen[corners[:, 1]], screen[corners[:, 2]]
+    i0, i1, i2 = corners[:, 0], corners[:, 1], corners[:, 2]
+    # one table of per-vertex attributes, gathered once per corner; columns split by matmuls
+    table = torch.cat([screen, depth[:, None], normals, colours], dim=1)  # [n, 9]
+    t0, t1, t2 = table[i0], table[i1], table[i2]  # [p, 9]
+    xy = (0, 1)
+    a, b, c = columns(t0, xy), columns(t1, xy), columns(t2, xy)
+    ones = torch.ones(2, 1, dtype=a.dtype)
 
-    def cross2(u, v):
-        return u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    def cross2(u, v):  # u0 v1 - u1 v0, [p, 1]
+        return (u * columns(v, (1, 0), (1.0, -1.0))) @ ones
 
     area = cross2(b - a, c - a)
     area = torch.where(area.abs() > EPS, area, torch.full_like(area, EPS))
     l0 = cross2(b - pixel_xy, c - pixel_xy) / area
     l1 = cross2(c - pixel_xy, a - pixel_xy) / area
     l2 = 1.0 - l0 - l1
-    inv_z = torch.stack([l0 / depth[corners[:, 0]], l1 / depth[corners[:, 1]], l2 / depth[corners[:, 2]]], dim=1)
-    bary = inv_z / inv_z.sum(dim=1, keepdim=True)
-    # weighted sums written out per corner: onnxruntime's ReduceSum over the middle axis of a
-    # [p, 3, 3] gather was the slowest node of the graph
-    w0, w1, w2 = bary[:, 0:1], bary[:, 1:2], bary[:, 2:3]
-    i0, i1, i2 = corners[:, 0], corners[:, 1], corners[:, 2]
-    albedo = colours[i0] * w0 + colours[i1] * w1 + colours[i2] * w2
-    normal = safe_normalize(normals[i0] * w0 + normals[i1] * w1 + normals[i2] * w2)
+    w0, w1, w2 = l0 / columns(t0, (2,)), l1 / columns(t1, (2,)), l2 / columns(t2, (2,))
+    total = w0 + w1 + w2
+    w0, w1, w2 = w0 / total, w1 / total, w2 / total  # perspective-correct barycentrics, [p, 1] each
+    attrs = (3, 4, 5, 6, 7, 8)  # normal, albedo
+    mixed = columns(t0, attrs) * w0 + columns(t1, attrs) * w1 + columns(t2, attrs) * w2  # [p, 6]
+    normal = safe_normalize(columns(mixed, (0, 1, 2)))
+    albedo = columns(mixed, (3, 4, 5))
     return albedo * (sh_basis(normal) @ light.reshape(3, 9).T)
 
 
