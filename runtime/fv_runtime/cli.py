@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("-o", "--out", metavar="DIR", default="fv-out", help="output folder (default fv-out)")
     _add_bundle(p)
     p.add_argument("--all-faces", action="store_true", help="fit every face found (OUT/<stem>/face1, face2, ...)")
-    p.add_argument("--json", action="store_true", help="print one JSON summary per face to stdout")
+    p.add_argument("--json", action="store_true",
+                   help="print one JSON summary per face (or {image, error} per failed photo) to stdout")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
     defaults = FitConfig()
     for name, (kind, text) in FIT_OPTIONS.items():
@@ -127,6 +128,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         except (ImageError, NoFaceError, ParameterError) as exc:
             log.error("fv-runtime fit: %s: %s", path, exc)
             failures += 1
+            if args.json:
+                print(json.dumps({"image": str(path), "error": str(exc)}), flush=True)
             continue
         for result, d in zip(results, dirs):
             stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)

@@ -82,6 +82,14 @@ def test_user_errors_exit_1_without_traceback(args, message, tmp_path):
     assert not (tmp_path / "o").exists()
 
 
+def test_json_reports_failures_too(photos, tmp_path, capsys):
+    assert main(["-q", "fit", str(photos / "blank.png"), str(photos / "face0.png"), "-o", str(tmp_path), "--json",
+                 *FAST]) == 1
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert lines[0]["image"].endswith("blank.png") and "no face found" in lines[0]["error"]
+    assert lines[1]["image"] == "face0.png" and "error" not in lines[1]
+
+
 def test_failed_image_keeps_an_earlier_output(photos, tmp_path):
     out = tmp_path / "out"
     (out / "blank").mkdir(parents=True)
