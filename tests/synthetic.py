@@ -120,7 +120,8 @@ def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), see
         landmarks_68=np.arange(68, dtype=np.int32) % n,
         **({"lm_vertices": tris[rng.integers(0, len(tris), 12)],
             "lm_bary": rng.dirichlet([2, 2, 2], 12).astype(np.float32),
-            "lm_weight": rng.uniform(0, 1, 12).astype(np.float32)} if embedding else {}),
+            "lm_weight": rng.uniform(0, 1, 12).astype(np.float32),
+            "lm_depth_offset": rng.normal(0, 0.02, 12).astype(np.float32)} if embedding else {}),
         meta={"name": "tiny", "units": "cm", "licence_files": {"LICENSE.test.txt": "test data\n"}},
     )
 

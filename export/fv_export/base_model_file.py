@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 FORMAT = "fv-base-model/1"
-OPTIONAL = ("lm_vertices", "lm_bary", "lm_weight")
+OPTIONAL = ("lm_vertices", "lm_bary", "lm_weight", "lm_depth_offset")
 
 
 class ModelFileError(ValueError):
@@ -38,9 +38,11 @@ class BaseModelArrays:
         tex_std: ``[k]``.
         triangles: ``[t, 3] int32``; uv ``[n_uv, 2]``; tri_uv ``[t, 3] int32``.
         landmarks_68: ``[68] int32`` vertex indices of the Multi-PIE landmarks.
-        lm_vertices, lm_bary, lm_weight: the optional 468-point MediaPipe landmark embedding
-            (``[468, 3] int32`` triangle corners, ``[468, 3]`` barycentrics, ``[468]`` weights),
-            added by ``fv-train embed``; a bundle gets fitting graphs only with it.
+        lm_vertices, lm_bary, lm_weight, lm_depth_offset: the optional 468-point MediaPipe
+            landmark embedding (``[468, 3] int32`` triangle corners, ``[468, 3]`` barycentrics,
+            ``[468]`` weights, ``[468]`` bias of MediaPipe's z against the surface's relative
+            depth in inter-ocular distances), added by ``fv-train embed``; a bundle gets fitting
+            graphs only with it.
         meta: provenance (JSON-ready dict); ``meta["licence_files"]`` maps a notice's file
             name to its text.
     """
@@ -60,6 +62,7 @@ class BaseModelArrays:
     lm_vertices: np.ndarray | None = None
     lm_bary: np.ndarray | None = None
     lm_weight: np.ndarray | None = None
+    lm_depth_offset: np.ndarray | None = None
     meta: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
@@ -75,14 +78,16 @@ class BaseModelArrays:
         for basis in ("shape", "exp", "tex"):
             b, s = getattr(self, f"{basis}_basis"), getattr(self, f"{basis}_std")
             checks.append((f"{basis}_basis", b.ndim == 2 and b.shape[1] == 3 * n and s.shape == (b.shape[0],)))
-        embedding = (self.lm_vertices, self.lm_bary, self.lm_weight)
+        embedding = (self.lm_vertices, self.lm_bary, self.lm_weight, self.lm_depth_offset)
         if any(e is not None for e in embedding):
             if any(e is None for e in embedding):
-                raise ModelFileError("the landmark embedding needs lm_vertices, lm_bary and lm_weight together")
+                raise ModelFileError("the landmark embedding needs lm_vertices, lm_bary, lm_weight and "
+                                     "lm_depth_offset together")
             k = self.lm_vertices.shape[0] if self.lm_vertices.ndim == 2 else -1
             checks += [("lm_vertices", self.lm_vertices.shape == (k, 3) and self.lm_vertices.min() >= 0
                         and self.lm_vertices.max() < n),
-                       ("lm_bary", self.lm_bary.shape == (k, 3)), ("lm_weight", self.lm_weight.shape == (k,))]
+                       ("lm_bary", self.lm_bary.shape == (k, 3)), ("lm_weight", self.lm_weight.shape == (k,)),
+                       ("lm_depth_offset", self.lm_depth_offset.shape == (k,))]
         bad = [name for name, ok in checks if not ok]
         if bad:
             raise ModelFileError(f"base model arrays of inconsistent shape: {', '.join(bad)}")
@@ -128,6 +133,8 @@ class BaseModelArrays:
         meta = json.loads(str(data.pop("meta")))
         if meta.pop("format", None) != FORMAT:
             raise ModelFileError(f"{path} is not in format {FORMAT}")
+        if "lm_vertices" in data and "lm_depth_offset" not in data:  # embedded before the depth bias existed
+            data["lm_depth_offset"] = np.zeros(len(data["lm_vertices"]), np.float32)
         ints = ("triangles", "tri_uv", "landmarks_68", "lm_vertices")
         kw = {k: data[k].astype(np.int32 if k in ints else np.float32) for k in names + list(OPTIONAL)
               if k != "meta" and k in data}

@@ -35,6 +35,7 @@ EMBEDDING_LAYOUT = {
     Names.LM_VERTICES: ("int32", ("n_landmarks", 3)),
     Names.LM_BARY: ("float32", ("n_landmarks", 3)),
     Names.LM_WEIGHT: ("float32", ("n_landmarks",)),
+    Names.LM_DEPTH_OFFSET: ("float32", ("n_landmarks",)),
 }
 #: the default pinhole camera, recorded in the manifest: f = focal_factor * max(width, height)
 DEFAULT_FOCAL_FACTOR = 2.0
@@ -46,6 +47,7 @@ _TENSORS = {
     "pose": (F32, (6,)), "light": (F32, (27,)),
     "pixel_xy": (F32, ("n_pixels", 2)), "pixel_tri": (I32, ("n_pixels",)), "pixel_rgb": (F32, ("n_pixels", 3)),
     "pixel_weight": (F32, ("n_pixels",)), "lm_target": (F32, ("n_landmarks", 2)), "lm_weight": (F32, ("n_landmarks",)),
+    "lm_depth": (F32, ("n_landmarks",)),
     "camera": (F32, (3,)), "loss": (F32, ()), "rendered": (F32, ("n_pixels", 3)),
     "landmarks_2d": (F32, ("n_landmarks", 2)),
 }
@@ -98,8 +100,9 @@ def realistic_inputs(stage: Stage, arrays: dict[str, np.ndarray], rng: np.random
         "shape": shape, "exp": exp, "tex": rng.normal(0, 0.5, dims["tex"]), "pose": pose, "light": light,
         "pixel_xy": xy, "pixel_tri": tri.astype(np.int32), "pixel_rgb": rng.uniform(0, 1, (n_pixels, 3)),
         "pixel_weight": rng.uniform(0.5, 1, n_pixels), "lm_target": rng.uniform(150, 350, (n_lms, 2)),
-        "lm_weight": rng.uniform(0.2, 1, n_lms), "camera": camera,
-        "w_photo": 1.0, "w_lms": rng.uniform(0.5, 2), "w_shape": 0.01, "w_exp": 0.02, "w_tex": 0.03,
+        "lm_weight": rng.uniform(0.2, 1, n_lms), "lm_depth": rng.normal(0, 20, n_lms), "camera": camera,
+        "w_photo": 1.0, "w_lms": rng.uniform(0.5, 2), "w_depth": rng.uniform(0.1, 1), "w_shape": 0.01, "w_exp": 0.02,
+        "w_tex": 0.03,
     }
     out = {}
     for name in stage.params + stage.data:

@@ -130,12 +130,25 @@ def landmark_points(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: 
     return (vertices[lm_vertices] * lm_bary[..., None]).sum(dim=1)
 
 
-def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight) -> tuple[torch.Tensor, torch.Tensor]:
-    """Weighted mean squared pixel distance between projected ``points [L,3]`` and
-    ``lm_target [L,2]`` (weights ``[L]``). Returns (loss scalar, projected ``[L,2]``)."""
-    uv, _ = camera_to_screen(model_to_camera(points, pose), camera)
-    err = ((uv - lm_target) ** 2).sum(dim=1)
-    return (err * lm_weight).sum() / (lm_weight.sum() + EPS), uv
+def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_depth
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Landmark terms of the model's surface points ``points [L, 3]`` (model frame).
+
+    Returns ``(l_2d, l_depth, uv [L, 2])``: ``l_2d`` the weighted mean squared pixel distance
+    to ``lm_target [L, 2]``; ``l_depth`` the weighted mean squared difference between the
+    points' relative depth in pixels, ``f (d - d_mean) / d_mean`` (negative towards the
+    camera), and ``lm_depth [L]`` minus its weighted mean (the MediaPipe landmarks' z, which
+    uses the scale of x); weights ``lm_weight [L]``.
+    """
+    cam = model_to_camera(points, pose)
+    uv, depth = camera_to_screen(cam, camera)
+    total = lm_weight.sum() + EPS
+    l_2d = (((uv - lm_target) ** 2).sum(dim=1) * lm_weight).sum() / total
+    mean_depth = (depth * lm_weight).sum() / total
+    rel = camera[0] * (depth - mean_depth) / mean_depth
+    target = lm_depth - (lm_depth * lm_weight).sum() / total
+    l_depth = ((rel - target) ** 2 * lm_weight).sum() / total
+    return l_2d, l_depth, uv
 
 
 def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:

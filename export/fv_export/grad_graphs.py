@@ -32,17 +32,17 @@ TEXTURE_ARRAYS = ("mean_tex", "tex_basis", "tex_std")
 LANDMARK_ARRAYS = ("lm_vertices", "lm_bary")
 
 
-def landmarks_loss(shape, exp, pose, lm_target, lm_weight, camera, w_lms, w_shape, w_exp,
+def landmarks_loss(shape, exp, pose, lm_target, lm_weight, lm_depth, camera, w_lms, w_depth, w_shape, w_exp,
                    mean_shape, shape_basis, shape_std, exp_basis, exp_std, lm_vertices, lm_bary):
-    """Stage (a): landmarks only. Returns (loss, projected landmarks ``[L, 2]``)."""
+    """Stage (a): landmarks (2-D and relative depth) only. Returns (loss, projected landmarks ``[L, 2]``)."""
     corners = fl.landmark_corners(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std, lm_vertices.long())
     points = (corners * lm_bary[..., None]).sum(dim=1)
-    l_lms, uv = fl.landmark_term(points, pose, camera, lm_target, lm_weight)
-    return w_lms * l_lms + w_shape * fl.l2(shape) + w_exp * fl.l2(exp), uv
+    l_2d, l_depth, uv = fl.landmark_term(points, pose, camera, lm_target, lm_weight, lm_depth)
+    return w_lms * l_2d + w_depth * l_depth + w_shape * fl.l2(shape) + w_exp * fl.l2(exp), uv
 
 
 def photometric_loss(shape, exp, tex, pose, light, pixel_xy, pixel_tri, pixel_rgb, pixel_weight,
-                     lm_target, lm_weight, camera, w_photo, w_lms, w_shape, w_exp, w_tex,
+                     lm_target, lm_weight, lm_depth, camera, w_photo, w_lms, w_depth, w_shape, w_exp, w_tex,
                      mean_shape, shape_basis, shape_std, exp_basis, exp_std, mean_tex, tex_basis, tex_std,
                      triangles, lm_vertices, lm_bary):
     """Stage (b): photometric + landmarks + regularisation. Returns (loss, rendered ``[p, 3]``,
@@ -51,9 +51,10 @@ def photometric_loss(shape, exp, tex, pose, light, pixel_xy, pixel_tri, pixel_rg
     cols = fl.face_colours(tex, mean_tex, tex_basis, tex_std)
     rendered = fl.shade_pixels(verts, cols, pose, light, camera, triangles.long(), pixel_xy, pixel_tri.long())
     l_photo = fl.photometric_term(rendered, pixel_rgb, pixel_weight)
-    l_lms, uv = fl.landmark_term(fl.landmark_points(verts, lm_vertices.long(), lm_bary), pose, camera,
-                                 lm_target, lm_weight)
-    loss = w_photo * l_photo + w_lms * l_lms + w_shape * fl.l2(shape) + w_exp * fl.l2(exp) + w_tex * fl.l2(tex)
+    l_2d, l_depth, uv = fl.landmark_term(fl.landmark_points(verts, lm_vertices.long(), lm_bary), pose, camera,
+                                         lm_target, lm_weight, lm_depth)
+    loss = (w_photo * l_photo + w_lms * l_2d + w_depth * l_depth + w_shape * fl.l2(shape) + w_exp * fl.l2(exp)
+            + w_tex * fl.l2(tex))
     return loss, (rendered, uv)
 
 
@@ -83,15 +84,15 @@ STAGES = {
     "fit_landmarks": Stage(
         name="fit_landmarks", loss=landmarks_loss,
         params=("shape", "exp", "pose"),
-        data=("lm_target", "lm_weight", "camera", "w_lms", "w_shape", "w_exp"),
+        data=("lm_target", "lm_weight", "lm_depth", "camera", "w_lms", "w_depth", "w_shape", "w_exp"),
         arrays=GEOMETRY_ARRAYS + LANDMARK_ARRAYS,
         aux=("landmarks_2d",), dynamic={},
     ),
     "fit_photo": Stage(
         name="fit_photo", loss=photometric_loss,
         params=("shape", "exp", "tex", "pose", "light"),
-        data=("pixel_xy", "pixel_tri", "pixel_rgb", "pixel_weight", "lm_target", "lm_weight", "camera",
-              "w_photo", "w_lms", "w_shape", "w_exp", "w_tex"),
+        data=("pixel_xy", "pixel_tri", "pixel_rgb", "pixel_weight", "lm_target", "lm_weight", "lm_depth", "camera",
+              "w_photo", "w_lms", "w_depth", "w_shape", "w_exp", "w_tex"),
         arrays=GEOMETRY_ARRAYS + TEXTURE_ARRAYS + ("triangles",) + LANDMARK_ARRAYS,
         aux=("rendered", "landmarks_2d"),
         dynamic={"pixel_xy": {0: "n_pixels"}, "pixel_tri": {0: "n_pixels"}, "pixel_rgb": {0: "n_pixels"},

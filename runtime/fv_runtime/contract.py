@@ -267,6 +267,7 @@ class Names:
     LM_VERTICES = "lm_vertices"  # [n_landmarks, 3] int32 corners of each landmark's triangle
     LM_BARY = "lm_bary"  # [n_landmarks, 3] float32 barycentric coordinates in it
     LM_WEIGHT = "lm_weight"  # [n_landmarks] float32 fitting weight in [0, 1]
+    LM_DEPTH_OFFSET = "lm_depth_offset"  # [n_landmarks] float32 MediaPipe z bias, inter-ocular distances
     FACE_DETECTOR = "face_detector"  # MediaPipe short-range BlazeFace, converted
     FACE_LANDMARKS = "face_landmarks"  # MediaPipe 468-point face mesh, converted
     FIT_LANDMARKS = "fit_landmarks"  # grad graph: landmarks + regularisation

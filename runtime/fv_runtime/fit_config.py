@@ -36,6 +36,8 @@ class FitConfig:
         w_lms, w_photo, w_shape, w_exp, w_tex: loss weights (L = w_lms L_lms + w_photo L_photo
             + w_shape |shape|^2 + w_exp |exp|^2 + w_tex |tex|^2).
         w_lms_photo: landmark weight during the photometric stage.
+        w_depth: weight of the landmarks' relative depth (MediaPipe's z) as a multiple of the
+            stage's landmark weight (0 ignores the depth).
         divergence_factor: a stage stops (keeping its best parameters) when the loss stays above
             this multiple of its first value.
         texture_size: side of the written UV texture.
@@ -61,6 +63,7 @@ class FitConfig:
     w_exp: float = 0.1
     w_tex: float = 0.5
     w_lms_photo: float = 0.2
+    w_depth: float = 0.3
     divergence_factor: float = 100.0
     texture_size: int = 512
     impl: str = "egl"

@@ -8,7 +8,7 @@ Steps for each face found by :mod:`fv_runtime.detect`:
 2. the pose starts from ``cv2.solvePnP`` between the landmark embedding on the mean face and
    the detected landmarks;
 3. stage ``fit_landmarks``: pose only for ``rigid_iterations`` steps, then shape, expression
-   and pose;
+   and pose, on the 2-D landmarks and their relative depth (MediaPipe's z);
 4. stage ``fit_photo``: every step rasterizes the current mesh (triangle ids, outside the
    graph), keeps the covered pixels inside the detected face outline and samples up to
    ``max_pixels`` of them; the graph shades them (albedo x SH light) and returns the
@@ -37,7 +37,7 @@ from .adam import Adam
 from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
-from .detect import FaceLandmarks, find_faces
+from .detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
 from .image_io import LoadedImage, as_rgb_image, read_image
@@ -207,6 +207,8 @@ class Fitter:
         self.model = FaceModel(self.bundle)
         a = self.bundle.array
         self.lm_vertices, self.lm_bary, self.lm_weight = a(Names.LM_VERTICES), a(Names.LM_BARY), a(Names.LM_WEIGHT)
+        self.lm_depth_offset = (a(Names.LM_DEPTH_OFFSET) if Names.LM_DEPTH_OFFSET in m.arrays
+                                else np.zeros(len(self.lm_weight), np.float32))
         self.focal_factor = self.config.focal_factor or float(m.model.get("camera", {}).get("focal_factor", 2.0))
 
     # ------------------------------------------------------------------ public
@@ -242,19 +244,22 @@ class Fitter:
         cam_img = self.camera(w, h)
         cam = crop.camera(cam_img)
         target = crop.image_to_crop(detected).astype(np.float32)
+        iod = float(np.linalg.norm(detected[RIGHT_EYE_OUTER] - detected[LEFT_EYE_OUTER]))
+        # MediaPipe's z without its per-landmark bias (learnt with the embedding), in crop pixels
+        depth = ((face.landmarks[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
         timings["crop"] = time.perf_counter() - t0
 
         d = self.model.dims
         params = {"shape": np.zeros(d["shape"], np.float32), "exp": np.zeros(d["exp"], np.float32),
                   "pose": self._initial_pose(target, cam)}
         stages = []
-        report, _ = self._landmark_stage(params, target, cam, progress)
+        report, _ = self._landmark_stage(params, target, depth, cam, progress)
         stages.append(report)
         timings[report.name] = report.seconds
         params["tex"] = np.zeros(d["tex"], np.float32)
         params["light"] = ambient_light(1.0)
         if cfg.photo_iterations:
-            report, _ = self._photo_stage(params, crop, target, cam, progress)
+            report, _ = self._photo_stage(params, crop, target, depth, cam, progress)
             stages.append(report)
             timings[report.name] = report.seconds
         fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
@@ -285,10 +290,12 @@ class Fitter:
                  "pose": np.array([c.lr_angle] * 3 + [c.lr_translation] * 3)}
         return {k: table[k] for k in names}
 
-    def _landmark_stage(self, params, target, cam, progress):
+    def _landmark_stage(self, params, target, depth, cam, progress):
         c = self.config
-        feeds = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "camera": cam,
-                 "w_lms": np.array(c.w_lms, np.float32), "w_shape": np.array(c.w_shape, np.float32), "w_exp": np.array(c.w_exp, np.float32)}
+        feeds = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
+                 "camera": cam, "w_lms": np.array(c.w_lms, np.float32),
+                 "w_depth": np.array(c.w_depth * c.w_lms, np.float32), "w_shape": np.array(c.w_shape, np.float32),
+                 "w_exp": np.array(c.w_exp, np.float32)}
         names = ("shape", "exp", "pose")
 
         def step(p, it):
@@ -316,16 +323,17 @@ class Fitter:
                 light[9 * ch:9 * ch + 9] = ambient_light(float(np.median(rgb[:, ch])) / albedo)[:9]
             params["light"] = light
 
-    def _photo_stage(self, params, crop, target, cam, progress):
+    def _photo_stage(self, params, crop, target, depth, cam, progress):
         c = self.config
         size = c.render_size
         face_mask = self._photo_mask(crop, target)
         self._init_light(params, crop, face_mask, cam)
         rng = np.random.default_rng(c.seed)
         triangles = self.model.triangles
-        const = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "camera": cam,
-                 "w_photo": np.array(c.w_photo, np.float32), "w_lms": np.array(c.w_lms_photo, np.float32),
-                 "w_shape": np.array(c.w_shape, np.float32), "w_exp": np.array(c.w_exp, np.float32), "w_tex": np.array(c.w_tex, np.float32)}
+        const = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
+                 "camera": cam, "w_photo": np.array(c.w_photo, np.float32), "w_lms": np.array(c.w_lms_photo, np.float32),
+                 "w_depth": np.array(c.w_depth * c.w_lms_photo, np.float32), "w_shape": np.array(c.w_shape, np.float32),
+                 "w_exp": np.array(c.w_exp, np.float32), "w_tex": np.array(c.w_tex, np.float32)}
         names = ("shape", "exp", "tex", "pose", "light")
 
         def step(p, it):

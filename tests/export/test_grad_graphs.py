@@ -51,7 +51,8 @@ def data_inputs(arrays, rng, n_pixels):
         "shape": rng.normal(0, 0.5, DIMS["shape"]), "exp": rng.normal(0, 0.5, DIMS["exp"]), "tex": rng.normal(0, 0.5, DIMS["tex"]),
         "pose": pose, "light": light, "pixel_xy": xy, "pixel_tri": tri.astype(np.int32),
         "pixel_rgb": rng.uniform(0, 1, (n_pixels, 3)), "pixel_weight": rng.uniform(0.5, 1, n_pixels),
-        "lm_target": rng.uniform(60, 200, (N_LMS, 2)), "lm_weight": rng.uniform(0.2, 1, N_LMS), "camera": camera,
+        "lm_target": rng.uniform(60, 200, (N_LMS, 2)), "lm_weight": rng.uniform(0.2, 1, N_LMS),
+        "lm_depth": rng.normal(0, 10, N_LMS), "w_depth": np.float32(rng.uniform(0.1, 1)), "camera": camera,
         "w_photo": np.float32(1.0), "w_lms": np.float32(rng.uniform(0.5, 2)), "w_shape": np.float32(0.01),
         "w_exp": np.float32(0.02), "w_tex": np.float32(0.03),
     }

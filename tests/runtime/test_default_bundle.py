@@ -56,6 +56,8 @@ def test_default_bundle_can_fit_photos():
     assert set(b.manifest.licences) == {"LICENSE.ict-facekit.txt", "LICENSE.mediapipe.txt"}
     w = b.array("lm_weight")
     assert w.shape == (468,) and 0 <= w.min() and 0.3 < w.max() <= 1 and np.median(w) > 0.05
+    offset = b.array("lm_depth_offset")
+    assert offset.shape == (468,) and np.isfinite(offset).all() and 0 < np.sqrt((offset ** 2).mean()) < 0.2
     emb = b.manifest.provenance["landmark_embedding"]
     assert emb["faces"] > 1 and emb["median_residual_iod"] < 0.05
     assert b.manifest.model["camera"]["focal_factor"] > 0

@@ -12,6 +12,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 from fv_export.base_model_file import ModelFileError
 from fv_runtime.logs import setup_logging
 
@@ -62,8 +63,8 @@ def _cmd_embed(args: argparse.Namespace) -> int:
     out = args.out or args.model
     _save(model, out)
     w = model.lm_weight
-    log.info("wrote %s: %d landmarks, %d with weight > 0.5, %d unused, in %.1f s", out, len(w),
-             int((w > 0.5).sum()), int((w == 0).sum()), time.perf_counter() - t0)
+    log.info("wrote %s: %d landmarks, median weight %.3f, %d unused, in %.1f s", out, len(w),
+             float(np.median(w)), int((w == 0).sum()), time.perf_counter() - t0)
     return 0
 
 

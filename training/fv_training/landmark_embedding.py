@@ -61,6 +61,9 @@ class LandmarkEmbedding:
     views_seen: ``[468] int32`` in how many renders the landmark fell on the mesh.
     residual_iod: ``[468] float32`` root-median-square reprojection error over all renders, in
         inter-ocular distances (what the weight is computed from).
+    depth_offset_iod: ``[468] float32`` median over all renders of MediaPipe's z minus the
+        embedding's relative depth ``f (d - d_mean) / d_mean`` (both centred), in inter-ocular
+        distances: the detector's depth bias, which the fit subtracts.
     """
 
     lm_vertices: np.ndarray
@@ -69,6 +72,7 @@ class LandmarkEmbedding:
     spread_cm: np.ndarray
     views_seen: np.ndarray
     residual_iod: np.ndarray | None = None
+    depth_offset_iod: np.ndarray | None = None
 
 
 def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, focal=1400.0, distance=60.0):
@@ -186,7 +190,7 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
                 log.warning("face %d: no face detected in the render at yaw %s, pitch %s", mi, yaw, pitch)
                 continue
             detected = face.landmarks[:, :2] + np.float32(0.5)  # OpenCV pixel indices -> continuous
-            observed.append((mi, pose, camera, detected))
+            observed.append((mi, pose, camera, detected, face.landmarks[:, 2].astype(np.float64)))
             tri_id = rasterize(screen, triangles, size, size).tri_id
             for k, (x, y) in enumerate(detected):
                 i, j = int(np.floor(y)), int(np.floor(x))
@@ -202,7 +206,7 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
     spread = np.array([np.median(np.linalg.norm(np.asarray(s) - m, axis=1)) if s else np.inf
                        for s, m in zip(samples, median)], np.float32)
     tri, bary = closest_surface_points(median, vertices, triangles)
-    residual = _residuals(meshes, observed, triangles[tri], bary)
+    residual, depth_offset = _residuals(meshes, observed, triangles[tri], bary)
     weight = np.where(seen > 0, 1.0 / (1.0 + (residual / RESIDUAL_SCALE) ** 2), 0.0)
     return LandmarkEmbedding(
         lm_vertices=triangles[tri].astype(np.int32),
@@ -211,18 +215,23 @@ def build_landmark_embedding(vertices, colours, triangles, detector_session, lan
         spread_cm=np.where(np.isfinite(spread), spread, -1).astype(np.float32),
         views_seen=seen,
         residual_iod=residual.astype(np.float32),
+        depth_offset_iod=depth_offset.astype(np.float32),
     )
 
 
-def _residuals(meshes, observed, lm_vertices, lm_bary) -> np.ndarray:
-    """Per landmark: the root-median-square distance, in units of the inter-ocular distance,
-    between the embedding projected on each rendered face and the detection on it."""
-    errs = []
-    for mi, pose, camera, detected in observed:
+def _residuals(meshes, observed, lm_vertices, lm_bary) -> tuple[np.ndarray, np.ndarray]:
+    """Per landmark, over all renders, in inter-ocular distances: the root-median-square
+    distance between the embedding projected on each rendered face and the detection, and the
+    median bias of the detection's z against the embedding's relative depth."""
+    errs, depth_bias = [], []
+    for mi, pose, camera, detected, z in observed:
         points = np.einsum("lk,lkc->lc", lm_bary, meshes[mi][0][lm_vertices].astype(np.float64))
         iod = np.linalg.norm(detected[RIGHT_EYE_OUTER] - detected[LEFT_EYE_OUTER])
-        errs.append(np.linalg.norm(model_to_screen(points, pose, camera)[:, :2] - detected, axis=1) / iod)
-    return np.sqrt(np.median(np.square(errs), axis=0))
+        screen = model_to_screen(points, pose, camera)
+        errs.append(np.linalg.norm(screen[:, :2] - detected, axis=1) / iod)
+        rel = camera[0] * (screen[:, 2] - screen[:, 2].mean()) / screen[:, 2].mean()
+        depth_bias.append((z - z.mean() - rel) / iod)
+    return np.sqrt(np.median(np.square(errs), axis=0)), np.median(depth_bias, axis=0)
 
 
 MEDIAPIPE_SOURCES = {"face_detector": "face_detection_short_range.tflite", "face_landmarks": "face_landmark.tflite"}
@@ -275,8 +284,9 @@ def embed_model(model, mediapipe_dir, n_faces: int = EMBED_FACES, seed: int = 0)
         "seed": seed,
         "median_spread_cm": round(float(np.median(seen)), 4) if len(seen) else None,
         "median_residual_iod": round(float(np.median(emb.residual_iod)), 5),
+        "depth_offset_rms_iod": round(float(np.sqrt(np.mean(emb.depth_offset_iod ** 2))), 5),
         "residual_scale_iod": RESIDUAL_SCALE,
         "unused": int((emb.lm_weight == 0).sum()),
     }
     return dataclasses.replace(model, lm_vertices=emb.lm_vertices, lm_bary=emb.lm_bary,
-                               lm_weight=emb.lm_weight, meta=meta)
+                               lm_weight=emb.lm_weight, lm_depth_offset=emb.depth_offset_iod, meta=meta)
