@@ -53,8 +53,9 @@ def test_embedding_of_the_default_model_reprojects_onto_detections(tmp_path):
     face = model.evaluate()
     emb = build_landmark_embedding(face.vertices, face.colours, model.triangles, *sessions,
                                    views=((0, 0), (-20, 0), (20, 0), (0, 10)), size=384)
-    assert (emb.views_seen > 0).mean() > 0.95
-    assert emb.depth_offset_iod.shape == (468,) and np.abs(emb.depth_offset_iod).max() < 0.5  # a few fall in the eye and mouth openings or off the forehead
+    assert (emb.views_seen > 0).mean() > 0.95  # a few fall in the eye and mouth openings or off the forehead
+    offset = emb.depth_offset_iod
+    assert offset.shape == (468,) and np.isfinite(offset).all() and np.sqrt((offset ** 2).mean()) < 0.2
     image, _, pose, camera = render_view(face.vertices, face.colours, model.triangles, 10, -5, size=384)
     detected = find_faces(image, *sessions)[0].landmarks[:, :2]
     points = np.einsum("lk,lkc->lc", emb.lm_bary, face.vertices[emb.lm_vertices])
