@@ -9,7 +9,7 @@ source scripts/venv.sh
 make_venv .venv-runtime
 install_egl
 .venv-runtime/bin/pip install -q .
-.venv-runtime/bin/fv-runtime info | head -6
+.venv-runtime/bin/fv-runtime info
 .venv-runtime/bin/fv-runtime fit examples/face.jpg -o out/fit
 .venv-runtime/bin/fv-runtime sample -n 4 --seed 0 -o out/samples
 echo "fitted examples/face.jpg -> out/fit/face/ (open mesh.obj in Blender or MeshLab; see preview.png)"

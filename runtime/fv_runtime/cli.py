@@ -154,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
     except USER_ERRORS as exc:
         log.error("fv-runtime %s: error: %s", args.command, exc)
         return 1
+    except BrokenPipeError:  # the reader went away (``fv-runtime info | head``): not an error of ours
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as exc:
         log.error("fv-runtime %s: error: %s", args.command, exc)
         return 1

@@ -85,3 +85,10 @@ def test_damaged_bundle_is_reported(bundle_copy):
 def test_usage_error_exits_2():
     r = run_cli("sample")
     assert r.returncode == 2 and "-o/--out" in r.stderr
+
+
+def test_info_into_a_closed_pipe_is_not_an_error():
+    proc = subprocess.run(f"set -o pipefail; {sys.executable} -m fv_runtime info | true", shell=True,
+                          capture_output=True, text=True, executable="/bin/bash")
+    assert proc.returncode == 0, proc.stderr
+    assert "Broken pipe" not in proc.stderr and "Traceback" not in proc.stderr
