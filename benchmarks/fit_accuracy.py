@@ -37,7 +37,7 @@ from pathlib import Path
 import fv_runtime
 import numpy as np
 import onnxruntime as ort
-from fv_runtime import FaceModel, Fitter, NoFaceError
+from fv_runtime import FaceModel, FitConfig, Fitter, NoFaceError
 from fv_runtime.camera import model_to_screen
 from fv_runtime.image_io import as_rgb_image
 from fv_training.face_metric import face_error_mm
@@ -134,6 +134,8 @@ def main() -> None:
     p.add_argument("--size", type=int, default=512, help="image side in pixels (default 512)")
     p.add_argument("--region", choices=("narrow", "face"), default="narrow", help="ground-truth region (default narrow)")
     p.add_argument("--impl", choices=("egl", "numpy"), default="egl", help="renderer of the test photos")
+    p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                   help="override a FitConfig field, e.g. --set w_depth=0.1 (repeatable)")
     p.add_argument("--out", type=Path, default=None, help="write per-face records and the summary as JSON")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -145,7 +147,14 @@ def main() -> None:
         prior = load_face_prior(args.ict)
     except PriorError as exc:
         sys.exit(f"cannot load the ICT prior: {exc}")
-    fitter = Fitter(args.bundle)
+    overrides = {}
+    for item in args.set:
+        key, _, value = item.partition("=")
+        key = key.replace("-", "_")
+        field = FitConfig.__dataclass_fields__.get(key)
+        kind = {"int": int, "str": str}.get(str(field.type), float) if field else str
+        overrides[key] = kind(value)
+    fitter = Fitter(args.bundle, FitConfig.from_options(**overrides))
     model = fitter.model
     mean_vertices = model.evaluate().vertices
     region = np.ones(prior.n_vertices, bool)
