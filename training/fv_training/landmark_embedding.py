@@ -92,13 +92,7 @@ def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, foca
 
 def _point_on_surface(xy, tri, screen, vertices, triangles):
     """The model-frame surface point under image point ``xy [2]`` in triangle ``tri``."""
-    corners = triangles[tri]
-    a, b, c = screen[corners, :2].astype(np.float64)
-    m = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
-    l0, l1 = np.linalg.solve(m, np.asarray(xy, np.float64) - c)
-    lam = np.array([l0, l1, 1 - l0 - l1]) / screen[corners, 2]
-    lam /= lam.sum()
-    return lam @ vertices[corners]
+    return _bary_on_surface(xy, tri, screen, triangles) @ vertices[triangles[tri]]
 
 
 def closest_surface_points(points, vertices, triangles):
