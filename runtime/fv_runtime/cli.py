@@ -20,14 +20,15 @@ from .model import FaceModel, ParameterError
 log = logging.getLogger("fv_runtime")
 
 USER_ERRORS = (BundleError, ConfigError, ParameterError, ImageError, NoFaceError)
-#: fit options on the command line: name -> (type, help)
+#: fit options on the command line: FitConfig field -> (type, metavar, help)
 FIT_OPTIONS = {
-    "landmark_iterations": (int, "Adam steps of the landmark stage"),
-    "photo_iterations": (int, "Adam steps of the photometric stage (0 skips it)"),
-    "render_size": (int, "side in pixels of the face crop the photometric stage renders"),
-    "focal_factor": (float, "focal length as a multiple of the photo's larger side (default: the bundle's)"),
-    "seed": (int, "seed of the pixel sampling"),
-    "texture_size": (int, "side of the written UV texture"),
+    "landmark_iterations": (int, "N", "Adam steps of the landmark stage"),
+    "photo_iterations": (int, "N", "Adam steps of the photometric stage (0 skips it)"),
+    "render_size": (int, "PX", "side in pixels of the face crop the photometric stage renders"),
+    "focal_factor": (float, "F", "focal length as a multiple of the photo's larger side (default: the bundle's)"),
+    "w_depth": (float, "W", "weight of the landmarks' depth (MediaPipe z) relative to their 2-D position; 0 ignores it"),
+    "seed": (int, "N", "seed of the pixel sampling"),
+    "texture_size": (int, "PX", "side of the written UV texture"),
 }
 
 
@@ -54,9 +55,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="print one JSON summary per face (or {image, error} per failed photo) to stdout")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
     defaults = FitConfig()
-    for name, (kind, text) in FIT_OPTIONS.items():
+    for name, (kind, metavar, text) in FIT_OPTIONS.items():
         default = getattr(defaults, name)
-        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None,
+        p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None, metavar=metavar,
                        help=f"{text} (default {default})" if default is not None else text)
 
     p = sub.add_parser("info", help="print a bundle's dimensions, provenance and sizes")
