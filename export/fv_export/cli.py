@@ -1,4 +1,5 @@
-"""The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``."""
+"""The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``,
+``fv-export faceverse MODEL.npy -o BUNDLE``."""
 
 from __future__ import annotations
 
@@ -30,6 +31,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
                    help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
                         "model (needs a model with a landmark embedding, see fv-train embed)")
+    p = sub.add_parser("faceverse", help="bundle a FaceVerse model file (.npy, versions 0 to 4) from its authors")
+    p.add_argument("model", type=Path, help="FaceVerse model file (.npy)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
+    p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
+    p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    p.add_argument("--unit-cm", type=float, default=None, metavar="CM",
+                   help="centimetres per unit of the file (default: by version, 0.1 for v3/v4, 10 for v0-v2)")
+    p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
+                   help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
+                        "model (needs a file with MediaPipe keypoints: FaceVerse v3 or v4)")
     return parser
 
 
@@ -43,11 +54,31 @@ def _cmd_base(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_faceverse(args: argparse.Namespace) -> int:
+    from .faceverse_import import import_faceverse
+
+    out = args.out
+    if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
+        raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
+    model = import_faceverse(args.model, unit_cm=args.unit_cm)
+    if args.mediapipe is not None and not model.has_embedding:
+        raise ExportError(f"{model.meta['name']} has no MediaPipe keypoints (only FaceVerse v3 and v4 do): "
+                          "drop --mediapipe to write a bundle without fitting graphs")
+    write_base_bundle(model, out, seed=args.seed, mediapipe_dir=args.mediapipe)
+    if model.has_embedding:
+        what = "with fitting graphs" + (" and detectors" if args.mediapipe is not None else
+                                        " (no detectors: pass --mediapipe DIR for fv-runtime fit)")
+    else:
+        what = "without fitting graphs (the file has no MediaPipe keypoints: fv-runtime fit cannot use it)"
+    log.info("wrote bundle %s from %s (dims %s) %s", out, model.meta["name"], model.dims(), what)
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        return {"base": _cmd_base}[args.command](args)
+        return {"base": _cmd_base, "faceverse": _cmd_faceverse}[args.command](args)
     except (ModelFileError, ExportError, BundleError, OSError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1
