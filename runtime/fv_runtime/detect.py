@@ -39,6 +39,9 @@ N_LANDMARKS = 468
 KEYPOINT_NAMES = ("right_eye", "left_eye", "nose_tip", "mouth", "right_ear_tragion", "left_ear_tragion")
 #: mesh landmarks that set the crop rotation when re-cropping from landmarks (outer eye corners).
 RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
+#: MediaPipe's face-oval contour (FACEMESH_FACE_OVAL): the silhouette landmarks, in order.
+FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
+             152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 DETECTOR_OUTPUTS = ("regressors", "classificators")
 LANDMARK_OUTPUTS = ("conv2d_21", "conv2d_31")
 SCORE_CLIP = 100.0

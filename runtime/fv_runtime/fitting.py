@@ -37,7 +37,7 @@ from .adam import Adam
 from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
-from .detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
+from .detect import FACE_OVAL, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
 from .image_io import LoadedImage, as_rgb_image, read_image
@@ -47,9 +47,6 @@ from .sh import ambient_light
 
 log = logging.getLogger(__name__)
 
-#: MediaPipe's face-oval contour: the outline that bounds the photometric mask.
-FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
-             152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 CROP_MARGIN = 1.5  # crop side / larger extent of the landmarks
 MIN_PIXELS = 50
 DIVERGED_STEPS = 3  # steps in a row above the divergence threshold (Adam's first steps may overshoot)

@@ -39,9 +39,6 @@ from .synthetic_faces import render_photo_like
 log = logging.getLogger(__name__)
 
 N_LANDMARKS = 468
-# MediaPipe's face-oval contour (FACEMESH_FACE_OVAL), the silhouette landmarks.
-FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
-             152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
 RESIDUAL_SCALE = 0.01  # a landmark whose reprojection error is 1% of the eye distance gets weight 1/2
 EMBED_FACES = 24  # random faces (besides the mean) whose renders build the default embedding
 DEFAULT_VIEWS = ((0, 0), (-20, 0), (20, 0), (0, -12), (0, 12), (-35, 0), (35, 0), (-15, 10), (15, -10))
