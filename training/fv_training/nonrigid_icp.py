@@ -35,6 +35,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .face_metric import umeyama
+
 log = logging.getLogger(__name__)
 
 REJECT_DISTANCE = 1
@@ -178,19 +180,10 @@ def rigid_align(src: np.ndarray, dst: np.ndarray, scale: bool = True) -> Similar
     d = np.asarray(dst, np.float64)
     if s.ndim != 2 or s.shape[1] != 3 or s.shape != d.shape or len(s) < 3:
         raise ValueError(f"rigid_align needs src and dst [k >= 3, 3] of one shape, got {s.shape} and {d.shape}")
-    ms, md = s.mean(0), d.mean(0)
-    sc, dc = s - ms, d - md
-    cov = dc.T @ sc / len(s)
-    u, sig, vt = np.linalg.svd(cov)
-    sign = np.ones(3)
-    if np.linalg.det(u) * np.linalg.det(vt) < 0:
-        sign[2] = -1.0
-    rot = (u * sign) @ vt
-    var = (sc**2).sum() / len(s)
-    if var <= 0:
+    if ((s - s.mean(0)) ** 2).sum() <= 0:
         raise ValueError("rigid_align: the source points coincide")
-    c = float((sig * sign).sum() / var) if scale else 1.0
-    return SimilarityTransform(c, rot, md - c * ms @ rot.T)
+    c, rot, t = umeyama(s, d, with_scale=scale)
+    return SimilarityTransform(c, rot, t)
 
 
 def mesh_edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
