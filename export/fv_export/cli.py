@@ -18,24 +18,35 @@ from .onnx_graphs import ExportError
 log = logging.getLogger("fv_export")
 
 
+def _bundle_command(sub, name: str, help_text: str, model_help: str) -> argparse.ArgumentParser:
+    """A subcommand that reads one model file and writes a bundle: the arguments they share."""
+    p = sub.add_parser(name, help=help_text)
+    p.add_argument("model", type=Path, help=model_help)
+    p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
+    p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
+    p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    return p
+
+
+def _check_out(args: argparse.Namespace) -> Path:
+    """The bundle directory to write; refuses a non-empty non-bundle directory without ``--force``."""
+    out = args.out
+    if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
+        raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
+    return out
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="fv-export", description="Export fv models to ONNX bundles.")
     parser.add_argument("-v", "--verbose", action="store_true")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
-    p = sub.add_parser("base", help="bundle a base model file written by fv-train base")
-    p.add_argument("model", type=Path, help="base model file (.npz)")
-    p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
-    p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
-    p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    p = _bundle_command(sub, "base", "bundle a base model file written by fv-train base", "base model file (.npz)")
     p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
                    help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
                         "model (needs a model with a landmark embedding, see fv-train embed)")
-    p = sub.add_parser("faceverse", help="bundle a FaceVerse model file (.npy, versions 0 to 4) from its authors")
-    p.add_argument("model", type=Path, help="FaceVerse model file (.npy)")
-    p.add_argument("-o", "--out", type=Path, required=True, help="bundle directory to write")
-    p.add_argument("--force", action="store_true", help="replace an existing directory that is not a bundle")
-    p.add_argument("--seed", type=int, default=0, help="seed of the parity and storage checks (default 0)")
+    p = _bundle_command(sub, "faceverse", "bundle a FaceVerse model file (.npy, versions 0 to 4) from its authors",
+                        "FaceVerse model file (.npy)")
     p.add_argument("--unit-cm", type=float, default=None, metavar="CM",
                    help="centimetres per unit of the file (default: by version, 0.1 for v3/v4, 10 for v0-v2)")
     p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
@@ -45,9 +56,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_base(args: argparse.Namespace) -> int:
-    out = args.out
-    if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
-        raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
+    out = _check_out(args)
     model = BaseModelArrays.load(args.model)
     write_base_bundle(model, out, seed=args.seed, mediapipe_dir=args.mediapipe)
     log.info("wrote bundle %s (dims %s)", out, model.dims())
@@ -57,9 +66,7 @@ def _cmd_base(args: argparse.Namespace) -> int:
 def _cmd_faceverse(args: argparse.Namespace) -> int:
     from .faceverse_import import import_faceverse
 
-    out = args.out
-    if out.exists() and any(out.iterdir()) and not (out / MANIFEST_NAME).is_file() and not args.force:
-        raise ExportError(f"{out} exists and is not a bundle; pass --force to replace it")
+    out = _check_out(args)
     model = import_faceverse(args.model, unit_cm=args.unit_cm)
     if args.mediapipe is not None and not model.has_embedding:
         raise ExportError(f"{model.meta['name']} has no MediaPipe keypoints (only FaceVerse v3 and v4 do): "
