@@ -246,21 +246,24 @@ class _Border:
         return out
 
 
-def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True) -> tuple[float, np.ndarray, np.ndarray]:
-    """Least-squares similarity ``dst ~ s R src + t`` between ``[k, 3]`` point sets.
+def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
+            weights: np.ndarray | None = None) -> tuple[float, np.ndarray, np.ndarray]:
+    """Least-squares similarity ``dst ~ s R src + t`` between ``[k, 3]`` point sets, optionally
+    weighted per point (``weights [k] >= 0``, not all zero).
 
     Returns ``(s, R [3, 3], t [3])`` (``s = 1`` when ``with_scale`` is false), float64.
     """
     src, dst = np.asarray(src, np.float64), np.asarray(dst, np.float64)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
+    p = np.full(len(src), 1.0 / len(src)) if weights is None else np.asarray(weights, np.float64) / np.sum(weights)
+    mu_s, mu_d = p @ src, p @ dst
     xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
+    cov = (xd * p[:, None]).T @ xs
     u, sig, vt = np.linalg.svd(cov)
     fix = np.eye(3)
     if np.linalg.det(u) * np.linalg.det(vt) < 0:
         fix[2, 2] = -1.0
     rot = u @ fix @ vt
-    var_s = (xs ** 2).sum() / len(src)
+    var_s = float(p @ (xs ** 2).sum(1))
     s = float((sig * np.diag(fix)).sum() / var_s) if with_scale and var_s > 0 else 1.0
     return s, rot, mu_d - s * rot @ mu_s
 

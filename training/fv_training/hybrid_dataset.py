@@ -190,7 +190,7 @@ def sample_to_bytes(sample) -> bytes:
         else:
             arrays[f.name] = np.asarray(value)
     buf = io.BytesIO()
-    np.savez(buf, kind=np.asarray(_kind_of(sample)), **arrays)
+    np.savez_compressed(buf, kind=np.asarray(_kind_of(sample)), **arrays)
     return buf.getvalue()
 
 
