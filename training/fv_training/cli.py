@@ -1,7 +1,11 @@
 """The ``fv-train`` command line.
 
-``fv-train base``: build the PCA base model file; ``fv-train embed``: add the 468-point
-MediaPipe landmark embedding to it (needed for fitting bundles).
+- ``fv-train base``: build the PCA base model file (from the ICT prior, or
+  ``--from-registered`` from a registered hybrid dataset: the paper's model);
+- ``fv-train embed``: add the 468-point MediaPipe landmark embedding to it (needed for
+  fitting bundles);
+- ``fv-train synth coarse|detailed``: synthesize the hybrid dataset (resumable);
+- ``fv-train register``: register the template to a dataset or to the user's own scans.
 """
 
 from __future__ import annotations
@@ -17,13 +21,44 @@ from fv_export.base_model_file import ModelFileError
 from fv_runtime.logs import setup_logging
 
 from .base_model import BaseBuildConfig, BuildConfigError, build_base_model
+from .coarse_capture import CoarseConfig, CoarseConfigError
+from .detailed_scan import DetailedConfig, DetailedConfigError
+from .hybrid_dataset import DatasetError
 from .ict_prior import PriorError, load_face_prior
 from .landmark_embedding import EmbeddingError
+from .paper_base_model import PaperBaseConfig, PaperBaseError
+from .registration import RegisterConfig, RegistrationError
 
 log = logging.getLogger("fv_training")
 
 DEFAULT_PRIOR = Path("../shared/data/ict-facekit-light")
 DEFAULT_MEDIAPIPE = Path("../shared/data/mediapipe")
+
+
+def add_dataclass_options(parser: argparse.ArgumentParser, cls, skip: tuple[str, ...] = ()) -> None:
+    """One ``--field-name`` option per scalar field of the dataclass ``cls`` (default ``None`` =
+    not given; the dataclass's own default applies). Booleans take ``yes``/``no``."""
+    import dataclasses
+
+    def boolean(text: str) -> bool:
+        if text.lower() in ("1", "yes", "true", "on"):
+            return True
+        if text.lower() in ("0", "no", "false", "off"):
+            return False
+        raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
+
+    for f in dataclasses.fields(cls):
+        if f.name in skip or isinstance(f.default, (tuple, list)) or f.default is dataclasses.MISSING:
+            continue
+        kind = {bool: boolean, int: int, float: float, str: str}[type(f.default)]
+        parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None,
+                            help=f"(default {f.default})")
+
+
+def _options(args: argparse.Namespace, cls) -> dict:
+    import dataclasses
+
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(cls) if hasattr(args, f.name)}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -35,14 +70,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
                    help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
     p.add_argument("-o", "--out", type=Path, required=True, help="output model file (.npz)")
-    for name, default in BaseBuildConfig.__dataclass_fields__.items():
-        p.add_argument(f"--{name.replace('_', '-')}", type=int, default=None,
-                       help=f"(default {default.default})")
+    p.add_argument("--from-registered", nargs=2, type=Path, metavar=("COARSE_REG", "DETAILED_REG"),
+                   help="build the paper's model from registered coarse and detailed datasets "
+                        "(fv-train register) instead of sampling the ICT prior")
+    p.add_argument("--ablation", action="store_true",
+                   help="with --from-registered: the 'w/o coarse' model (shape from the detailed set only)")
+    add_dataclass_options(p, BaseBuildConfig)
+    add_dataclass_options(p, PaperBaseConfig, skip=("n_tex", "n_exp"))  # shared with the ICT build
     p = sub.add_parser("embed", help="add the 468-point landmark embedding to a base model file")
     p.add_argument("model", type=Path, help="base model file (.npz), rewritten in place unless -o")
     p.add_argument("--mediapipe", type=Path, default=DEFAULT_MEDIAPIPE,
                    help=f"folder with the MediaPipe .tflite models (default {DEFAULT_MEDIAPIPE})")
     p.add_argument("-o", "--out", type=Path, default=None, help="output model file (default: the input)")
+
+    p = sub.add_parser("synth", help="synthesize the hybrid dataset (resumable: rerun to continue)")
+    synth = p.add_subparsers(dest="dataset", metavar="DATASET")
+    synth.required = True
+    for name, cls, what in (("coarse", CoarseConfig, "neutral RGB-D captures fused into point clouds"),
+                            ("detailed", DetailedConfig, "dense scans in 21 expressions")):
+        q = synth.add_parser(name, help=what)
+        q.add_argument("-o", "--out", type=Path, required=True, help="dataset folder")
+        q.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
+                       help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
+        add_dataclass_options(q, cls)
+
+    p = sub.add_parser("register", help="register the template to a dataset or to your own scans")
+    p.add_argument("inputs", type=Path, nargs="+", metavar="INPUT",
+                   help="a coarse or detailed dataset folder, or scan files (PLY, OBJ, OFF, STL)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="registered dataset folder")
+    p.add_argument("--bundle", type=Path, default=None,
+                   help="bundle with the template, its landmark embedding and the face detector "
+                        "(default: the embedded default bundle)")
+    p.add_argument("--landmarks", type=Path, nargs="+", default=None,
+                   help="for scan files: one landmark file per scan (468 MediaPipe or 68 Multi-PIE "
+                        "points, x y z per line or a JSON list), in the scan's frame")
+    p.add_argument("--workers", type=int, default=1, help="processes registering in parallel (default 1)")
+    p.add_argument("--limit", type=int, default=None, help="register only the first N samples of a dataset")
+    add_dataclass_options(p, RegisterConfig)
     return parser
 
 
@@ -69,13 +133,21 @@ def _cmd_embed(args: argparse.Namespace) -> int:
 
 
 def _cmd_base(args: argparse.Namespace) -> int:
-    options = {k: getattr(args, k) for k in BaseBuildConfig.__dataclass_fields__}
-    config = BaseBuildConfig.from_options(**options)
     if args.out.suffix != ".npz":
         raise BuildConfigError(f"output {args.out} must end in .npz")
     t0 = time.perf_counter()
     prior = load_face_prior(args.prior)
-    model = build_base_model(prior, config)
+    if args.from_registered:
+        from .hybrid_dataset import open_dataset
+        from .paper_base_model import build_paper_base_model
+
+        config = PaperBaseConfig.from_options(**_options(args, PaperBaseConfig))
+        coarse, detailed = (open_dataset(d, "registered") for d in args.from_registered)
+        model = build_paper_base_model(coarse, detailed, prior, config, ablation=args.ablation)
+    else:
+        if args.ablation:
+            raise BuildConfigError("--ablation needs --from-registered")
+        model = build_base_model(prior, BaseBuildConfig.from_options(**_options(args, BaseBuildConfig)))
     _save(model, args.out)
     for basis, table in model.meta["explained_variance"].items():
         log.info("explained variance %-5s %s", basis, ", ".join(f"{k}: {100 * v:.2f}%" for k, v in table))
@@ -83,12 +155,52 @@ def _cmd_base(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_synth(args: argparse.Namespace) -> int:
+    if args.dataset == "coarse":
+        from .coarse_capture import synth_coarse as synth
+
+        config = CoarseConfig.from_options(**_options(args, CoarseConfig))
+    else:
+        from .detailed_scan import synth_detailed as synth
+
+        config = DetailedConfig.from_options(**_options(args, DetailedConfig))
+    stats = synth(args.out, load_face_prior(args.prior), config)
+    log.info("%s dataset %s: %d samples (%d written now, %d already there) in %.1f s", args.dataset, args.out,
+             stats["total"], stats["written"], stats["skipped"], stats["seconds"])
+    return 0
+
+
+def _cmd_register(args: argparse.Namespace) -> int:
+    from .registration import register_dataset, register_scan_files
+
+    if not args.verbose:  # one detector line per frame and view would drown the progress lines
+        logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)
+    config = RegisterConfig.from_options(**_options(args, RegisterConfig))
+    if args.workers < 1:
+        raise RegistrationError(f"--workers must be at least 1, got {args.workers}")
+    if len(args.inputs) == 1 and args.inputs[0].is_dir():
+        if args.landmarks:
+            raise RegistrationError("--landmarks goes with scan files, not with a dataset folder")
+        summary = register_dataset(args.inputs[0], args.out, config, args.bundle, args.workers, args.limit)
+    else:
+        summary = register_scan_files(args.inputs, args.out, config, args.bundle, args.landmarks)
+    for split, row in summary["splits"].items():
+        log.info("registered %s: %d samples, error vs ground truth %.3f mm mean, p95 %.3f mm (median over samples)",
+                 split, row["n"], row["error_mean_mm"], row["error_p95_mm_median"])
+    if summary.get("failures"):
+        log.warning("%d sample(s) failed; see %s", len(summary["failures"]), args.out / "failures.json")
+        return 1
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
+    commands = {"base": _cmd_base, "embed": _cmd_embed, "synth": _cmd_synth, "register": _cmd_register}
     try:
-        return {"base": _cmd_base, "embed": _cmd_embed}[args.command](args)
-    except (BuildConfigError, PriorError, ModelFileError, OSError, EmbeddingError) as exc:
+        return commands[args.command](args)
+    except (BuildConfigError, PriorError, ModelFileError, OSError, EmbeddingError, CoarseConfigError,
+            DetailedConfigError, DatasetError, PaperBaseError, RegistrationError, ValueError) as exc:
         log.error("fv-train %s: error: %s", args.command, exc)
         return 1
 
