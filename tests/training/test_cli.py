@@ -1,0 +1,37 @@
+"""The ``fv-train`` command line: user mistakes give one clear message and exit 1."""
+
+from __future__ import annotations
+
+import pytest
+
+from fv_training.cli import main
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["synth", "detailed", "-o", "{tmp}/d", "--n-train", "0", "--n-test", "0"], "n-train"),
+    (["synth", "coarse", "-o", "{tmp}/c", "--n", "0"], "n"),
+    (["register", "{tmp}/missing.ply", "-o", "{tmp}/r"], "no such file"),
+    (["register", "{tmp}", "-o", "{tmp}/r"], "not a dataset folder"),
+    (["register", "{tmp}/x.ply", "-o", "{tmp}/r", "--min-landmarks", "1"], "min-landmarks"),
+    (["base", "-o", "{tmp}/m.npz", "--ablation", "--prior", "{tmp}"], ""),
+])
+def test_user_mistakes_exit_1_with_a_message(argv, message, tmp_path, caplog):
+    argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(argv) == 1
+    errors = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert len(errors) == 1 and message in errors[0]
+    assert not (tmp_path / "r").exists() and not (tmp_path / "m.npz").exists()
+
+
+def test_synth_then_resume_reports_the_skipped_samples(tmp_path, caplog):
+    from test_registration import ICT
+
+    if ICT is None:
+        pytest.skip("the ICT prior (../shared/data) is not available")
+    argv = ["synth", "detailed", "-o", str(tmp_path / "d"), "--prior", str(ICT), "--n-train", "1", "--n-test", "0",
+            "--grid-width", "64", "--grid-height", "80", "--texture-size", "64", "--pore-resolution", "128"]
+    assert main(argv) == 0
+    assert len(list((tmp_path / "d/samples").glob("*.npz"))) == 21
+    caplog.clear()
+    assert main(argv) == 0
+    assert any("21 already there" in r.getMessage() for r in caplog.records)
