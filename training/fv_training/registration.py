@@ -41,7 +41,7 @@ from fv_runtime.raster import rasterize
 from .hybrid_dataset import CoarseCapture, DetailedScan, Registration
 from .identity_variation import NARROW_FACE_VERTICES
 from .landmark_embedding import _bary_on_surface, render_view
-from .face_metric import TriangleGrid, umeyama
+from .face_metric import umeyama
 from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template, vertex_normals
 
 log = logging.getLogger(__name__)
@@ -264,10 +264,12 @@ SCAN_VIEWS = ((0.0, 0.0), (-15.0, 0.0), (15.0, 0.0), (0.0, -10.0), (0.0, 10.0))
 
 
 def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, template: Template,
-                   name: str, size: int = 512, views=SCAN_VIEWS) -> tuple[np.ndarray, np.ndarray]:
+                   name: str, size: int = 512, views=SCAN_VIEWS,
+                   impl: str = "egl") -> tuple[np.ndarray, np.ndarray]:
     """3-D landmarks of a coloured mesh facing +z: detected on renderings from a few views
     around the front, each lifted through its triangle-id buffer onto the surface, then the
-    per-landmark median over the views. Returns (``[468, 3]``, ``[468] bool`` valid)."""
+    per-landmark median over the views (``impl``: the rasterizer, ``"egl"`` falling back to
+    ``"numpy"``). Returns (``[468, 3]``, ``[468] bool`` valid)."""
     v = np.asarray(vertices, np.float64)
     extent = float(np.linalg.norm(v.max(0) - v.min(0)))
     distance = 3.0 * extent  # the face fills about half the image at focal 1.4 size
@@ -279,7 +281,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
             xy = template.detect(rgb, f"{name} (yaw {yaw:g}, pitch {pitch:g})")
         except RegistrationError:
             continue
-        raster = rasterize(screen, triangles.astype(np.int32), size, size, impl="numpy")
+        raster = rasterize(screen, triangles.astype(np.int32), size, size, impl=impl)
         out = np.full((len(xy), 3), np.nan)
         for k, (x, y) in enumerate(xy):
             i, j = int(np.floor(y)), int(np.floor(x))
@@ -409,13 +411,17 @@ def ground_truth_error(vertices: np.ndarray, gt_vertices: np.ndarray,
     topology). Returns (mean, 95th percentile, ``[NARROW_FACE_VERTICES]`` distances).
 
     With the template ``triangles``, the distance to the true *surface* instead (insensitive to
-    sliding along it)."""
+    sliding along it): point-to-plane at the nearest true vertex, which is exact on flat parts
+    and cheap (an exact point-to-triangle query costs more than the registration)."""
+    from scipy.spatial import cKDTree
+
     v = np.asarray(vertices, np.float64)[:NARROW_FACE_VERTICES]
     gt = np.asarray(gt_vertices, np.float64)
     if triangles is None:
         d = 10.0 * np.linalg.norm(v - gt[:NARROW_FACE_VERTICES], axis=1)
     else:
-        d = 10.0 * TriangleGrid(gt, triangles).query(v)[0]
+        _, j = cKDTree(gt).query(v)
+        d = 10.0 * np.abs(np.einsum("ij,ij->i", v - gt[j], vertex_normals(gt, triangles)[j]))
     return float(d.mean()), float(np.percentile(d, 95)), d
 
 
