@@ -169,3 +169,14 @@ def find_mediapipe_dir() -> Path | None:
         if candidate and all((Path(candidate) / m).is_file() for m in MEDIAPIPE_MODELS):
             return Path(candidate)
     return None
+
+
+def find_ict_prior_dir() -> Path | None:
+    """The real ICT prior for the tests that need it: ``$FV_ICT_DIR``, else
+    ``shared/data/ict-facekit-light`` in or beside the repository; None when absent."""
+    repo = Path(__file__).resolve().parents[1]
+    for c in (os.environ.get("FV_ICT_DIR"), repo / "shared/data/ict-facekit-light",
+              repo.parent / "shared/data/ict-facekit-light"):
+        if c and (Path(c) / "ict_face_model.npz").is_file():
+            return Path(c)
+    return None

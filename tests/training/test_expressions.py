@@ -1,8 +1,6 @@
 """The 21 scan expressions: names, weights, identity-aware offsets (synthetic prior; the checks
 of what the expressions look like need the real ICT prior and skip without it)."""
 
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,17 +15,7 @@ from fv_training.expressions import (
     transfer_jacobians,
 )
 from fv_training.ict_prior import load_face_prior
-from synthetic import write_synthetic_prior
-
-
-def find_ict_prior_dir() -> Path | None:
-    """``$FV_ICT_DIR``, else ``shared/data/ict-facekit-light`` in or beside the repository."""
-    repo = Path(__file__).resolve().parents[2]
-    for c in (os.environ.get("FV_ICT_DIR"), repo / "shared/data/ict-facekit-light",
-              repo.parent / "shared/data/ict-facekit-light"):
-        if c and (Path(c) / "ict_face_model.npz").is_file():
-            return Path(c)
-    return None
+from synthetic import find_ict_prior_dir, write_synthetic_prior
 
 
 @pytest.fixture(scope="module")

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,18 +10,9 @@ import pytest
 from fv_training.hybrid_dataset import open_dataset
 from fv_training.registration import (
     RegisterConfig, RegistrationError, Template, lift_with_depth, read_landmark_file, read_scan,
-    register_capture, register_dataset, register_scan, register_scan_files, robust_similarity,
+    register_dataset, register_scan, register_scan_files, robust_similarity,
 )
-
-
-def find_ict_prior_dir() -> Path | None:
-    """``$FV_ICT_DIR``, else ``shared/data/ict-facekit-light`` in or beside the repository."""
-    repo = Path(__file__).resolve().parents[2]
-    for c in (os.environ.get("FV_ICT_DIR"), repo / "shared/data/ict-facekit-light",
-              repo.parent / "shared/data/ict-facekit-light"):
-        if c and (Path(c) / "ict_face_model.npz").is_file():
-            return Path(c)
-    return None
+from synthetic import find_ict_prior_dir
 
 
 ICT = find_ict_prior_dir()

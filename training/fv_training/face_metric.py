@@ -268,8 +268,8 @@ def umeyama(src: np.ndarray, dst: np.ndarray, with_scale: bool = True,
     return s, rot, mu_d - s * rot @ mu_s
 
 
-def _rotation(omega: np.ndarray) -> np.ndarray:
-    """Rodrigues: rotation vector ``[3]`` -> ``[3, 3]``."""
+def rotvec_to_matrix(omega: np.ndarray) -> np.ndarray:
+    """Rodrigues: rotation vector ``[3]`` -> ``[3, 3]`` (float64)."""
     angle = float(np.linalg.norm(omega))
     if angle < 1e-15:
         return np.eye(3)
@@ -290,7 +290,7 @@ def _plane_step(x, y, n, with_scale):
     h += 1e-9 * np.trace(h) * np.eye(len(h))
     delta = -np.linalg.solve(h, jac.T @ res)
     ds = 1.0 + (delta[6] if with_scale else 0.0)
-    r = _rotation(delta[:3])
+    r = rotvec_to_matrix(delta[:3])
     return ds, r, c + delta[3:6] - ds * r @ c
 
 

@@ -235,6 +235,16 @@ def lift_with_depth(lm_xy: np.ndarray, depth: np.ndarray, rgb_intrinsics, depth_
     return out, valid
 
 
+def _median_landmarks(per_view: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Per-landmark median of ``[k, 3]`` estimates (NaN = not seen) over views: (``[k, 3]``,
+    ``[k] bool`` seen at least once)."""
+    stack = np.stack(per_view)
+    valid = np.isfinite(stack[..., 0]).any(0)
+    out = np.zeros((stack.shape[1], 3))
+    out[valid] = np.nanmedian(stack[:, valid], axis=0)
+    return out, valid
+
+
 def capture_landmarks(capture: CoarseCapture, template: Template, config: RegisterConfig) -> tuple[np.ndarray, np.ndarray]:
     """3-D landmarks of a coarse capture in its cloud's frame: the per-landmark median over the
     frames where it was detected and lifted. Returns (``[468, 3]``, ``[468] bool`` valid)."""
@@ -252,11 +262,7 @@ def capture_landmarks(capture: CoarseCapture, template: Template, config: Regist
         per_frame.append(pts)
     if not per_frame:
         raise RegistrationError(f"{capture.name}: no face found in any of its {len(capture.rgb)} frames")
-    stack = np.stack(per_frame)
-    valid = np.isfinite(stack[..., 0]).any(0)
-    out = np.zeros((stack.shape[1], 3))
-    out[valid] = np.nanmedian(stack[:, valid], axis=0)
-    return out, valid
+    return _median_landmarks(per_frame)
 
 
 SCAN_VIEWS = ((0.0, 0.0), (-15.0, 0.0), (15.0, 0.0), (0.0, -10.0), (0.0, 10.0))
@@ -291,11 +297,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
         per_view.append(out)
     if not per_view:
         raise RegistrationError(f"no face found on any rendering of {name}")
-    stack = np.stack(per_view)
-    valid = np.isfinite(stack[..., 0]).any(0)
-    out = np.zeros((stack.shape[1], 3))
-    out[valid] = np.nanmedian(stack[:, valid], axis=0)
-    return out, valid
+    return _median_landmarks(per_view)
 
 
 # ------------------------------------------------------------------ alignment and base fit

@@ -50,7 +50,7 @@ import torch
 
 from fv_export.base_model_file import BaseModelArrays
 
-from .face_metric import TriangleGrid, _Border, closest_on_triangles
+from .face_metric import TriangleGrid, _Border, closest_on_triangles, rotvec_to_matrix
 from .ict_prior import FacePrior
 from .identity_variation import NARROW_FACE_VERTICES
 
@@ -265,15 +265,6 @@ def sample_surface(vertices: np.ndarray, triangles: np.ndarray, n: int, rng: np.
     return ((1 - r1)[:, None] * a[pick] + (r1 * (1 - r2))[:, None] * b[pick] + (r1 * r2)[:, None] * c[pick])
 
 
-def _rodrigues_np(omega: np.ndarray) -> np.ndarray:
-    angle = float(np.linalg.norm(omega))
-    if angle < 1e-15:
-        return np.eye(3)
-    k = omega / angle
-    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + np.sin(angle) * kx + (1 - np.cos(angle)) * kx @ kx
-
-
 def rodrigues(omega: torch.Tensor) -> torch.Tensor:
     """Rotation vector ``[3]`` -> ``[3, 3]`` (differentiable, also at zero)."""
     theta2 = (omega * omega).sum()
@@ -366,7 +357,7 @@ def _rigid_plane_step(x: np.ndarray, p: np.ndarray, n: np.ndarray) -> tuple[np.n
     h = jac.T @ jac
     h += 1e-9 * np.trace(h) * np.eye(6)
     delta = -np.linalg.solve(h, jac.T @ res)
-    r = _rodrigues_np(delta[:3])
+    r = rotvec_to_matrix(delta[:3])
     return r, c + delta[3:] - r @ c
 
 
@@ -517,7 +508,7 @@ def plane_jacobian(pairs: Pairs, coef: np.ndarray, pose: _Pose, with_scale: bool
 
 def _update(coef: np.ndarray, pose: _Pose, delta: np.ndarray, n_coef: int, with_scale: bool
             ) -> tuple[np.ndarray, _Pose]:
-    rot = _rodrigues_np(delta[n_coef:n_coef + 3]) @ pose.rotation
+    rot = rotvec_to_matrix(delta[n_coef:n_coef + 3]) @ pose.rotation
     scale = pose.scale * float(np.exp(delta[n_coef + 6])) if with_scale else pose.scale
     return coef + delta[:n_coef], _Pose(rot, pose.translation + delta[n_coef + 3:n_coef + 6], scale, pose.centre)
 
