@@ -13,7 +13,8 @@ from fv_training.cli import main
     (["register", "{tmp}/missing.ply", "-o", "{tmp}/r"], "no such file"),
     (["register", "{tmp}", "-o", "{tmp}/r"], "not a dataset folder"),
     (["register", "{tmp}/x.ply", "-o", "{tmp}/r", "--min-landmarks", "1"], "min-landmarks"),
-    (["base", "-o", "{tmp}/m.npz", "--ablation", "--prior", "{tmp}"], ""),
+    (["base", "-o", "{tmp}/m.npz", "--ablation", "--prior", "{tmp}"], "--ablation needs --from-registered"),
+    (["base", "-o", "{tmp}/m.npz", "--prior", "{tmp}"], "lacks"),
 ])
 def test_user_mistakes_exit_1_with_a_message(argv, message, tmp_path, caplog):
     argv = [a.replace("{tmp}", str(tmp_path)) for a in argv]

@@ -135,6 +135,8 @@ def _cmd_embed(args: argparse.Namespace) -> int:
 def _cmd_base(args: argparse.Namespace) -> int:
     if args.out.suffix != ".npz":
         raise BuildConfigError(f"output {args.out} must end in .npz")
+    if args.ablation and not args.from_registered:
+        raise BuildConfigError("--ablation needs --from-registered")
     t0 = time.perf_counter()
     prior = load_face_prior(args.prior)
     if args.from_registered:
@@ -145,8 +147,6 @@ def _cmd_base(args: argparse.Namespace) -> int:
         coarse, detailed = (open_dataset(d, "registered") for d in args.from_registered)
         model = build_paper_base_model(coarse, detailed, prior, config, ablation=args.ablation)
     else:
-        if args.ablation:
-            raise BuildConfigError("--ablation needs --from-registered")
         model = build_base_model(prior, BaseBuildConfig.from_options(**_options(args, BaseBuildConfig)))
     _save(model, args.out)
     for basis, table in model.meta["explained_variance"].items():
