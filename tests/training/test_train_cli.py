@@ -25,8 +25,9 @@ def test_user_mistakes_exit_1_with_a_message(argv, message, tmp_path, caplog):
 
 
 def test_synth_then_resume_reports_the_skipped_samples(tmp_path, caplog):
-    from test_registration import ICT
+    from synthetic import find_ict_prior_dir
 
+    ICT = find_ict_prior_dir()
     if ICT is None:
         pytest.skip("the ICT prior (../shared/data) is not available")
     argv = ["synth", "detailed", "-o", str(tmp_path / "d"), "--prior", str(ICT), "--n-train", "1", "--n-test", "0",
