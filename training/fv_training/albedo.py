@@ -252,21 +252,28 @@ class _Canvas:
 
     def polyline_dist(self, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Distance to a polyline and the arc-length fraction (0..1) of the nearest point."""
-        seg = np.diff(pts, axis=0)
-        lens = np.linalg.norm(seg, axis=1)
-        cum = np.concatenate([[0.0], np.cumsum(lens)]) / max(lens.sum(), 1e-9)
-        best_d = best_s = None
-        for i in range(len(seg)):
-            du, dv = self.u - pts[i, 0], self.v - pts[i, 1]
-            t = np.clip((du * seg[i, 0] + dv * seg[i, 1]) / max(lens[i] ** 2, 1e-12), 0.0, 1.0)
-            d = np.hypot(du - t * seg[i, 0], dv - t * seg[i, 1])
-            s = cum[i] + t * (cum[i + 1] - cum[i])
-            if best_d is None:
-                best_d, best_s = d, s
-            else:
-                closer = d < best_d
-                best_d, best_s = np.where(closer, d, best_d), np.where(closer, s, best_s)
+        best_d, best_s = polyline_distance(self.u, self.v, pts)
         return best_d.astype(np.float32), best_s.astype(np.float32)
+
+
+def polyline_distance(u: np.ndarray, v: np.ndarray, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Distance of the points ``(u, v)`` (arrays of one shape) to the polyline ``pts [k, 2]``, and
+    the arc-length fraction (0..1) of the nearest polyline point: two arrays of that shape."""
+    seg = np.diff(pts, axis=0)
+    lens = np.linalg.norm(seg, axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(lens)]) / max(lens.sum(), 1e-9)
+    best_d = best_s = None
+    for i in range(len(seg)):
+        du, dv = u - pts[i, 0], v - pts[i, 1]
+        t = np.clip((du * seg[i, 0] + dv * seg[i, 1]) / max(lens[i] ** 2, 1e-12), 0.0, 1.0)
+        d = np.hypot(du - t * seg[i, 0], dv - t * seg[i, 1])
+        s = cum[i] + t * (cum[i + 1] - cum[i])
+        if best_d is None:
+            best_d, best_s = d, s
+        else:
+            closer = d < best_d
+            best_d, best_s = np.where(closer, d, best_d), np.where(closer, s, best_s)
+    return best_d, best_s
 
 
 def _sample_points(rng, n: int, centres: np.ndarray, sigmas: np.ndarray, probs) -> np.ndarray:

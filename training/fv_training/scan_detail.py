@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass
 import cv2
 import numpy as np
 
-from .albedo import UVLayout
+from .albedo import UVLayout, polyline_distance
 from .ict_prior import FacePrior
 
 WRINKLE_TYPES = ("forehead", "glabella", "crow", "nasolabial")
@@ -163,12 +163,6 @@ def _ricker(delta: np.ndarray, sigma: float) -> np.ndarray:
     return (1.0 - q) * np.exp(-0.5 * q)
 
 
-def _taper(x: np.ndarray, half: float, soft: float) -> np.ndarray:
-    """1 inside ``|x| < half - soft``, smoothly 0 beyond ``half``."""
-    t = np.clip((half - np.abs(x)) / soft, 0.0, 1.0)
-    return t * t * (3.0 - 2.0 * t)
-
-
 def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Distance of points to segment ``a``-``b`` and the segment parameter in [0, 1]."""
     d = b - a
@@ -176,20 +170,10 @@ def _segment_distance(px: np.ndarray, py: np.ndarray, a: np.ndarray, b: np.ndarr
     return np.hypot(px - a[0] - t * d[0], py - a[1] - t * d[1]), t
 
 
-def _polyline_distance(px, py, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Distance to a polyline ``[k, 2]`` and the arc fraction (0..1) of the nearest point."""
-    lens = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(lens)]) / max(lens.sum(), 1e-12)
-    best_d, best_s = None, None
-    for i in range(len(pts) - 1):
-        d, t = _segment_distance(px, py, pts[i], pts[i + 1])
-        s = cum[i] + t * (cum[i + 1] - cum[i])
-        if best_d is None:
-            best_d, best_s = d, s
-        else:
-            closer = d < best_d
-            best_d, best_s = np.where(closer, d, best_d), np.where(closer, s, best_s)
-    return best_d, best_s
+def _taper(x: np.ndarray, half: float, soft: float) -> np.ndarray:
+    """1 inside ``|x| < half - soft``, smoothly 0 beyond ``half``."""
+    t = np.clip((half - np.abs(x)) / soft, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
 
 
 @dataclass(frozen=True)
@@ -266,7 +250,7 @@ class PersonDetail:
         c = 0.5 * (a + b) + np.array([outward * p.nasolabial_bulge, 0.0])  # bows outward
         s = np.linspace(0.0, 1.0, 12)[:, None]
         pts = (1 - s) ** 2 * a + 2 * s * (1 - s) * c + s ** 2 * b  # quadratic Bezier
-        dist, arc = _polyline_distance(x, y, pts)
+        dist, arc = polyline_distance(x, y, pts)
         return _ricker(dist, p.nasolabial_width) * _taper(arc - 0.5, 0.5, 0.25)
 
     def wrinkle_fields(self, uv: np.ndarray) -> dict[str, tuple[np.ndarray, np.ndarray]]:
