@@ -50,6 +50,10 @@ ROLL_DEG = 3.0
 DRIFT_CM = 1.0
 
 
+GRAZING_RAMP_DEG = SensorConfig.grazing_end_deg - SensorConfig.grazing_start_deg
+"""Width of the per-pixel grazing-angle threshold's range below ``grazing_deg``."""
+
+
 class CoarseConfigError(ValueError):
     """A coarse-synthesis option is out of range."""
 
@@ -86,17 +90,18 @@ class CoarseConfig:
     distance_max: float = 80.0
     yaw_deg: float = 25.0
     pitch_deg: float = 10.0
-    depth_width: int = 320
-    depth_height: int = 240
-    depth_focal: float = 290.0
-    rgb_width: int = 640
-    rgb_height: int = 480
-    rgb_focal: float = 525.0
-    noise_mm: float = 1.5
-    step_mm: float = 2.0
-    speckle: float = 0.002
-    grazing_deg: float = 78.0
-    rgb_noise: float = 2.0
+    # the sensor's options: their defaults are SensorConfig's (one place for each)
+    depth_width: int = SensorConfig.depth_width
+    depth_height: int = SensorConfig.depth_height
+    depth_focal: float = SensorConfig.depth_focal
+    rgb_width: int = SensorConfig.rgb_width
+    rgb_height: int = SensorConfig.rgb_height
+    rgb_focal: float = SensorConfig.rgb_focal
+    noise_mm: float = SensorConfig.noise_mm
+    step_mm: float = SensorConfig.step_mm
+    speckle: float = SensorConfig.speckle
+    grazing_deg: float = SensorConfig.grazing_end_deg
+    rgb_noise: float = SensorConfig.rgb_noise
     voxel_mm: float = 1.5
     icp_iterations: int = 15
     albedo_resolution: int = 256
@@ -144,7 +149,8 @@ class CoarseConfig:
                             depth_focal=float(self.depth_focal), rgb_width=self.rgb_width,
                             rgb_height=self.rgb_height, rgb_focal=float(self.rgb_focal),
                             noise_mm=float(self.noise_mm), step_mm=float(self.step_mm),
-                            speckle=float(self.speckle), grazing_start_deg=float(self.grazing_deg) - 18.0,
+                            speckle=float(self.speckle),
+                            grazing_start_deg=float(self.grazing_deg) - GRAZING_RAMP_DEG,
                             grazing_end_deg=float(self.grazing_deg), rgb_noise=float(self.rgb_noise))
 
     def fusion(self) -> FusionConfig:
