@@ -121,6 +121,11 @@ def test_register_a_detailed_scan(prior, template):
     assert reg.meta["surface_error_mean_mm"] < 1.5
     assert reg.meta["nicp_residuals_cm"][-1] < 0.05
     assert np.all((reg.colors >= 0) & (reg.colors <= 1)) and reg.colors.std() > 0.01
+    # step 5, up-sampling in UV: the dense registration follows the scan much closer than the
+    # template-resolution one
+    assert reg.displacement.shape == (256, 256) and reg.displacement.dtype == np.float16
+    assert np.isfinite(reg.displacement).mean() > 0.3 and reg.meta["detail_matched"] > 0.8
+    assert reg.meta["scan_distance_detail_mm"] < 0.4 * reg.meta["scan_distance_mm"]
 
 
 @needs_ict
@@ -144,6 +149,23 @@ def test_register_a_coarse_capture_and_resume(prior, template, tmp_path):
     assert json.loads((tmp_path / "reg/summary.json").read_text())["samples"] == 2
 
 
+def _check_detail_files(folder, reg, template):
+    """The up-sampled mesh (with UV) and the 16-bit displacement map of a user scan."""
+    import cv2
+
+    from fv_runtime.meshio import read_obj
+    from fv_training.registration import DISPLACEMENT_STEP_MM, DISPLACEMENT_ZERO
+
+    grid = template.uv_grid(reg.displacement.shape[0])
+    dense = read_obj(folder / f"{reg.name}_detail.obj")
+    assert dense["vertices"].shape == (grid.n_vertices, 3) and dense["uv"].shape == (grid.n_vertices, 2)
+    png = cv2.imread(str(folder / f"{reg.name}_displacement.png"), cv2.IMREAD_UNCHANGED)
+    assert png.dtype == np.uint16 and png.shape == reg.displacement.shape
+    mm = (grid.from_map(png).astype(np.float64) - DISPLACEMENT_ZERO) * DISPLACEMENT_STEP_MM
+    assert np.allclose(mm, np.nan_to_num(grid.from_map(reg.displacement).astype(np.float64)), atol=2e-3)
+    assert np.abs(mm).max() > 0.01  # a real scan is not the registration
+
+
 @needs_ict
 def test_register_user_scans(prior, template, tmp_path):
     import trimesh
@@ -162,6 +184,7 @@ def test_register_user_scans(prior, template, tmp_path):
     assert "cloud.ply" in next(iter(summary["failures"])) and "--landmarks" in next(iter(summary["failures"].values()))
     assert (tmp_path / "out/meshes/mesh.obj").is_file() and not (tmp_path / "out/meshes/cloud.obj").exists()
     reg = open_dataset(tmp_path / "out", "registered").load("mesh")
+    _check_detail_files(tmp_path / "out/meshes", reg, template)
     assert reg.source_kind == "user" and np.isnan(reg.error_mean)
     from fv_training.registration import ground_truth_error
 

@@ -133,6 +133,9 @@ class Registration:
         error_mean: mean distance to the ground truth correspondences, mm (NaN without one).
         error_p95: 95th percentile of that distance, mm (NaN without ground truth).
         meta: JSON-friendly record (stage residuals, timings, settings).
+        displacement: ``[R, R] float16`` the sample's fine detail in the template's UV layout:
+            mm along the normal of the up-sampled registration, NaN where the UV grid has no
+            vertex (:mod:`fv_training.uv_upsampling`); ``[0, 0]`` when not computed.
     """
 
     name: str
@@ -146,10 +149,12 @@ class Registration:
     error_mean: float = float("nan")
     error_p95: float = float("nan")
     meta: dict = field(default_factory=dict)
+    displacement: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float16))
 
 
 SAMPLE_TYPES = {"coarse": CoarseCapture, "detailed": DetailedScan, "registered": Registration}
 _IMAGE_FIELDS = {"rgb", "texture"}  # stored PNG-encoded (lossless, several times smaller)
+_LATER_FIELDS = {"displacement"}  # fields added after the first datasets: their default when absent
 
 
 def _encode_images(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -227,6 +232,9 @@ def load_sample(path: Path | str, kind: str | None = None):
                     a = npz[f.name]
                     values[f.name] = a.item() if a.ndim == 0 else a
             except KeyError:
+                if f.name in _LATER_FIELDS:  # added later: older files lack it
+                    values[f.name] = f.default_factory()
+                    continue
                 raise DatasetError(f"{path}: the {file_kind} sample lacks {f.name!r}") from None
     return cls(**values)
 

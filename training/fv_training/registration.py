@@ -17,6 +17,9 @@ Every sample goes through the same steps:
    alternating with the similarity.
 4. **Non-rigid ICP** (:mod:`fv_training.nonrigid_icp`) of the (fitted) template to the sample's
    points, with the landmark term.
+5. **Up-sampling in UV** (detailed and user scans, :mod:`fv_training.uv_upsampling`): the
+   registration resampled on the UV texel grid (``uv_size``) and moved along its normals onto
+   the scan, which gives the scan's fine detail as a displacement map in the template's UV.
 
 The result is a :class:`~fv_training.hybrid_dataset.Registration` in the template topology, in
 the sample's frame, with colours sampled from the sample and the error against the ground
@@ -43,6 +46,7 @@ from .identity_variation import NARROW_FACE_VERTICES
 from .landmark_embedding import _bary_on_surface, render_view
 from .face_metric import umeyama
 from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template, vertex_normals
+from .uv_upsampling import DetailConfig, DetailResult, UVGrid, build_uv_grid, refine_detail
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +82,10 @@ class RegisterConfig:
             bounding-box diagonal.
         render_size: size of the frontal rendering of a scan for landmark detection.
         color_neighbours: sample points averaged for a registered vertex's colour.
+        uv_size: side of the UV grid of step 5 (texels; 256 spaces the dense vertices about
+            1.3 mm apart on the default template, like the synthesized scans); 0 skips step 5.
+        detail_smoothness: membrane weight of step 5 (larger: smoother, less scanner noise).
+        detail_max_mm: step 5 rejects matches farther than this along the normal.
     """
 
     min_landmarks: int = 60
@@ -96,6 +104,9 @@ class RegisterConfig:
     nicp_max_distance: float = 0.05
     render_size: int = 512
     color_neighbours: int = 4
+    uv_size: int = 256
+    detail_smoothness: float = 0.5
+    detail_max_mm: float = 3.0
 
     def __post_init__(self) -> None:
         if self.min_landmarks < 3:
@@ -114,6 +125,12 @@ class RegisterConfig:
             self.nicp_config()
         except ValueError as exc:
             raise RegistrationError(f"NICP schedule: {exc}") from None
+        if self.uv_size != 0 and not 8 <= self.uv_size <= 4096:
+            raise RegistrationError(f"uv-size must be 0 (no up-sampling) or in [8, 4096], got {self.uv_size}")
+        try:
+            self.detail_config()
+        except ValueError as exc:
+            raise RegistrationError(str(exc)) from None
 
     @staticmethod
     def from_options(**options) -> RegisterConfig:
@@ -123,6 +140,9 @@ class RegisterConfig:
     def nicp_config(self) -> NICPConfig:
         return NICPConfig(stiffness=self.nicp_stiffness, landmark_weights=self.nicp_landmark_weights,
                           iterations=self.nicp_iterations, max_distance=self.nicp_max_distance)
+
+    def detail_config(self) -> DetailConfig:
+        return DetailConfig(smoothness=self.detail_smoothness, max_height_mm=self.detail_max_mm)
 
 
 @dataclass(frozen=True)
@@ -174,6 +194,9 @@ class Template:
         exp = a(Names.EXP_BASIS).astype(np.float64) * a(Names.EXP_STD).astype(np.float64)[:, None]
         self.basis = np.concatenate([shape, exp])
         self.n_shape = len(shape)
+        # the face area (ICT's narrow face, the first vertices) where a template has it
+        self.face_region = np.arange(self.n_vertices) < (NARROW_FACE_VERTICES if self.n_vertices > NARROW_FACE_VERTICES
+                                                          else self.n_vertices)
 
     @property
     def n_vertices(self) -> int:
@@ -186,6 +209,15 @@ class Template:
         if key not in cache:
             cache[key] = prepare_template(self.vertices, self.triangles, config)
         return cache[key]
+
+    def uv_grid(self, size: int) -> UVGrid:
+        """The dense UV-grid mesh of the face area at ``size`` texels (cached)."""
+        cache = self.__dict__.setdefault("_uv_grid", {})
+        if size not in cache:
+            a = self.bundle.array
+            cache[size] = build_uv_grid(self.vertices, self.triangles, a(Names.UV), a(Names.TRI_UV), size,
+                                        self.face_region)
+        return cache[size]
 
     def detect(self, rgb: np.ndarray, name: str) -> np.ndarray:
         """468 landmarks ``[468, 2] float64`` in continuous pixel coordinates (pixel centres at
@@ -469,6 +501,47 @@ def register_points(template: Template, points: np.ndarray, normals: np.ndarray 
     return result.vertices, record
 
 
+def surface_distance_mm(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """``[k]`` distance (mm) of ``points [k, 3]`` to a mesh: point-to-plane at the nearest vertex."""
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(vertices).query(points)
+    return 10.0 * np.abs(np.einsum("ij,ij->i", points - vertices[j], vertex_normals(vertices, triangles)[j]))
+
+
+def add_detail(template: Template, registered: np.ndarray, points: np.ndarray, normals: np.ndarray,
+               config: RegisterConfig) -> tuple[DetailResult | None, dict]:
+    """Step 5: up-sample ``registered [n, 3]`` in UV and move it onto the scan (``points [k, 3]``,
+    unit ``normals [k, 3]``). Returns the result (``None`` when ``uv_size`` is 0) and a record
+    with the scan's distance to the registration before and after (over the scan points within
+    two grid spacings of a matched dense vertex)."""
+    if not config.uv_size:
+        return None, {}
+    from scipy.spatial import cKDTree
+
+    t0 = time.perf_counter()
+    grid = template.uv_grid(config.uv_size)
+    detail = refine_detail(grid, registered, points, normals, config.detail_config())
+    base = grid.upsample(registered)
+    spacing = float(np.median(np.linalg.norm(base[grid.edges[:, 0]] - base[grid.edges[:, 1]], axis=1)))
+    dist, j = cKDTree(detail.vertices).query(points)
+    near = points[detail.matched[j] & (dist < 2.0 * spacing)]  # the scan where the dense mesh is
+    record = {"uv_size": config.uv_size, "detail_vertices": grid.n_vertices,
+              "detail_matched": float(detail.matched.mean()),
+              "scan_distance_mm": float(surface_distance_mm(near, base, grid.triangles).mean()) if len(near) else np.nan,
+              "scan_distance_detail_mm": (float(surface_distance_mm(near, detail.vertices, grid.triangles).mean())
+                                          if len(near) else np.nan),
+              "seconds_detail": time.perf_counter() - t0}
+    return detail, record
+
+
+def displacement_map(template: Template, detail: DetailResult | None, size: int) -> np.ndarray:
+    """``[R, R] float16`` the displacement map of ``detail`` (``[0, 0]`` without one)."""
+    if detail is None:
+        return np.zeros((0, 0), np.float16)
+    return template.uv_grid(size).to_map(detail.displacement_mm).astype(np.float16)
+
+
 def register_capture(capture: CoarseCapture, template: Template, config: RegisterConfig) -> Registration:
     """Register the template to a coarse capture's fused cloud."""
     t0 = time.perf_counter()
@@ -505,15 +578,19 @@ def register_scan(scan: DetailedScan, template: Template, config: RegisterConfig
                                config.render_size)
     t1 = time.perf_counter()
     v = scan.vertices.astype(np.float64)
-    verts, record = register_points(template, v, vertex_normals(v, scan.triangles), lm, valid, config,
-                                    config.base_fit_detailed, triangles=scan.triangles)
+    normals = vertex_normals(v, scan.triangles)
+    verts, record = register_points(template, v, normals, lm, valid, config, config.base_fit_detailed,
+                                    triangles=scan.triangles)
     record["seconds_landmarks"] = t1 - t0
+    detail, detail_record = add_detail(template, verts, v, normals, config)
+    record.update(detail_record)
     mean, p95, _ = ground_truth_error(verts, scan.gt_vertices)
     record.update(_error_meta(verts, scan.gt_vertices, template.triangles))
     return Registration(name=scan.name, source_kind="detailed", vertices=verts.astype(np.float32),
                         colors=sample_colors(v, colors, verts, config.color_neighbours),
                         landmarks=lm.astype(np.float32), identity=scan.identity, expression=int(scan.expression),
-                        split=scan.split, error_mean=mean, error_p95=p95, meta={**record, "config": asdict(config)})
+                        split=scan.split, error_mean=mean, error_p95=p95, meta={**record, "config": asdict(config)},
+                        displacement=displacement_map(template, detail, config.uv_size))
 
 
 # ------------------------------------------------------------------ user scans
@@ -601,18 +678,50 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
     verts, record = register_points(template, vertices, normals, lm, valid, config, config.base_fit_user,
                                     triangles=triangles,
                                     landmark_set=lm_set)
+    detail = None
+    if normals is not None:  # a point cloud has no normals to move the dense mesh along
+        detail, detail_record = add_detail(template, verts, vertices, normals, config)
+        record.update(detail_record)
     return Registration(name=name, source_kind="user", vertices=verts.astype(np.float32),
                         colors=(sample_colors(vertices, colors, verts, config.color_neighbours) if colors is not None
                                 else np.zeros_like(verts, np.float32)),
                         landmarks=lm.astype(np.float32), identity=name, meta={**record, "source": str(path),
-                                                                               "config": asdict(config)})
+                                                                               "config": asdict(config)},
+                        displacement=displacement_map(template, detail, config.uv_size))
+
+
+#: the displacement PNG: uint16, DISPLACEMENT_ZERO means 0, one step is DISPLACEMENT_STEP_MM.
+DISPLACEMENT_ZERO, DISPLACEMENT_STEP_MM = 32768, 0.001
+
+
+def write_detail_files(folder: Path, reg: Registration, template: Template, source: str) -> None:
+    """``folder/NAME_detail.obj`` (the up-sampled, displaced registration with its UV-grid
+    texture coordinates) and ``folder/NAME_displacement.png`` (16-bit grey in the template's UV
+    layout: DISPLACEMENT_ZERO + mm / DISPLACEMENT_STEP_MM; mid-grey where there is none)."""
+    import cv2
+
+    from fv_runtime.atomic import write_bytes_atomic, write_text_atomic
+    from fv_runtime.meshio import obj_text
+
+    grid = template.uv_grid(reg.displacement.shape[0])
+    dense = grid.displace(reg.vertices, reg.displacement)
+    uv = grid.uv()
+    write_text_atomic(folder / f"{reg.name}_detail.obj",
+                      obj_text(dense, grid.triangles, uv=uv, tri_uv=grid.triangles,
+                               header=f"fv registration of {source}, up-sampled in UV with its detail"))
+    d = np.nan_to_num(reg.displacement.astype(np.float64))
+    png = np.clip(np.round(DISPLACEMENT_ZERO + d / DISPLACEMENT_STEP_MM), 0, 65535).astype(np.uint16)
+    ok, buf = cv2.imencode(".png", png)
+    if not ok:
+        raise RegistrationError("could not PNG-encode the displacement map")
+    write_bytes_atomic(folder / f"{reg.name}_displacement.png", buf.tobytes())
 
 
 def register_scan_files(paths, out_dir, config: RegisterConfig, bundle=None, landmark_files=None) -> dict:
     """Register the template to each of the user's scan files; write the registrations as a
     "registered" dataset in ``out_dir`` and each as ``out_dir/meshes/NAME.obj`` (template
-    topology, vertex colours). A scan that fails is reported and skipped; nothing half-written
-    is left. Returns the summary of :func:`register_dataset` (no ground truth: errors NaN)."""
+    topology, vertex colours), with its detail files (:func:`write_detail_files`) when the scan is a
+    mesh. A scan that fails is reported and skipped; nothing half-written is left. Returns the summary of :func:`register_dataset` (no ground truth: errors NaN)."""
     import json
 
     from fv_runtime.atomic import write_text_atomic
@@ -647,6 +756,8 @@ def register_scan_files(paths, out_dir, config: RegisterConfig, bundle=None, lan
         write_text_atomic(Path(out_dir) / "meshes" / f"{reg.name}.obj",
                           obj_text(reg.vertices, template.triangles, colours=reg.colors,
                                    header=f"fv registration of {path.name} (template topology)"))
+        if reg.displacement.size:
+            write_detail_files(Path(out_dir) / "meshes", reg, template, path.name)
         writer.write(reg)
         log.info("registered %s: %d landmarks, NICP residual %.3f mm", path, reg.meta["landmarks_valid"],
                  10 * reg.meta["nicp_residuals_cm"][-1])
@@ -751,7 +862,9 @@ def summarize_registrations(reg_dir) -> dict:
     for r in reg:
         groups.setdefault(r.split, []).append((r.error_mean, r.error_p95, r.meta.get("seconds_nicp", 0.0),
                                                r.meta.get("surface_error_mean_mm", np.nan),
-                                               r.meta.get("surface_error_p95_mm", np.nan)))
+                                               r.meta.get("surface_error_p95_mm", np.nan),
+                                               r.meta.get("scan_distance_mm", np.nan),
+                                               r.meta.get("scan_distance_detail_mm", np.nan)))
     out = {"samples": sum(len(g) for g in groups.values()), "splits": {}}
     for split, rows in sorted(groups.items()):
         a = np.asarray(rows, np.float64)
@@ -761,4 +874,7 @@ def summarize_registrations(reg_dir) -> dict:
                                 "surface_error_mean_mm": float(np.nanmean(a[:, 3])),
                                 "surface_error_p95_mm_median": float(np.nanmedian(a[:, 4])),
                                 "seconds_nicp_mean": float(a[:, 2].mean())}
+        if np.isfinite(a[:, 5]).any():  # step 5 ran: how far the scan is from the registration, before and after
+            out["splits"][split].update(scan_distance_mm=float(np.nanmean(a[:, 5])),
+                                        scan_distance_detail_mm=float(np.nanmean(a[:, 6])))
     return out
