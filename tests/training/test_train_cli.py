@@ -37,3 +37,27 @@ def test_synth_then_resume_reports_the_skipped_samples(tmp_path, caplog):
     caplog.clear()
     assert main(argv) == 0
     assert any("21 already there" in r.getMessage() for r in caplog.records)
+
+
+def test_every_dataclass_option_has_its_docstring_as_help():
+    import dataclasses
+
+    from fv_training.base_model import BaseBuildConfig
+    from fv_training.cli import attribute_docs
+    from fv_training.coarse_capture import CoarseConfig
+    from fv_training.detailed_scan import DetailedConfig
+    from fv_training.paper_base_model import PaperBaseConfig
+    from fv_training.registration import RegisterConfig
+
+    for cls in (BaseBuildConfig, PaperBaseConfig, CoarseConfig, DetailedConfig, RegisterConfig):
+        docs = attribute_docs(cls)
+        assert not [f.name for f in dataclasses.fields(cls) if not docs.get(f.name)], cls.__name__
+        assert not any("``" in text for text in docs.values())
+    assert attribute_docs(RegisterConfig)["uv_size"].startswith("side of the UV grid of step 5")
+
+
+def test_register_help_shows_the_option_descriptions(capsys):
+    with pytest.raises(SystemExit):
+        main(["register", "--help"])
+    out = " ".join(capsys.readouterr().out.split())
+    assert "--uv-size UV_SIZE side of the UV grid" in out and "(default 256)" in out

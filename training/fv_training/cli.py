@@ -47,12 +47,47 @@ def add_dataclass_options(parser: argparse.ArgumentParser, cls, skip: tuple[str,
             return False
         raise argparse.ArgumentTypeError(f"expected yes or no, got {text!r}")
 
+    docs = attribute_docs(cls)
     for f in dataclasses.fields(cls):
         if f.name in skip or isinstance(f.default, (tuple, list)) or f.default is dataclasses.MISSING:
             continue
         kind = {bool: boolean, int: int, float: float, str: str}[type(f.default)]
+        text = docs.get(f.name, "").replace("%", "%%")
         parser.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None,
-                            help=f"(default {f.default})")
+                            help=f"{text} (default {f.default})".lstrip())
+
+
+def attribute_docs(cls) -> dict[str, str]:
+    """``{field: description}`` from the ``Attributes:`` section of ``cls``'s docstring (entries
+    ``name: text`` or ``a, b: text``, continued on more indented lines), markup stripped."""
+    import inspect
+    import re
+
+    lines = inspect.cleandoc(cls.__doc__ or "").splitlines()
+    try:
+        start = next(i for i, line in enumerate(lines) if line.strip() == "Attributes:") + 1
+    except StopIteration:
+        return {}
+    docs: dict[str, str] = {}
+    names: list[str] = []
+    indent = None
+    for line in lines[start:]:
+        if not line.strip():
+            continue
+        level = len(line) - len(line.lstrip())
+        indent = level if indent is None else indent
+        if level < indent:
+            break
+        entry = re.match(r"\s*([a-z_0-9]+(?:, [a-z_0-9]+)*):\s*(.*)", line) if level == indent else None
+        if entry:
+            names = entry.group(1).split(", ")
+            for n in names:
+                docs[n] = entry.group(2)
+        else:
+            for n in names:
+                docs[n] += " " + line.strip()
+    return {k: re.sub(r":\w+:`~?([^`]+)`|``([^`]+)``", lambda m: m.group(1) or m.group(2), v).strip()
+            for k, v in docs.items()}
 
 
 def _options(args: argparse.Namespace, cls) -> dict:
