@@ -2,6 +2,7 @@
 
     python benchmarks/fit_accuracy.py [--n 50] [--seed 1000] [--ict DIR] [--bundle DIR]
                                       [--size 512] [--region narrow|face] [--out results.json]
+                                      [--landmarks detected|oracle] [--set NAME=VALUE ...]
 
 Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
 ``default_rng(seed + i)`` (seeds training never uses). Each is fitted with the runtime
@@ -18,6 +19,11 @@ Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
   ground-truth outer-eye-corner distance (Multi-PIE 36-45). The mean face row projects the
   mean face with the same fitted pose and camera.
 
+``--landmarks oracle`` replaces the detected landmarks by the ground truth (the projections of
+the bundle's landmark embedding on the true surface, with their true relative depth), which
+separates the detector's error from the fitter's: the face is still detected, and the fit still
+sees the photo.
+
 Faces where no face is detected (or the fit raises) are failures: counted, listed, and left out
 of the averages. Table columns are averages over the fitted faces of the per-face mean, median
 and 95th percentile. Needs no display (EGL headless, numpy fallback). Not a test.
@@ -26,6 +32,7 @@ and 95th percentile. Needs no display (EGL headless, numpy fallback). Not a test
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import logging
 import os
@@ -38,7 +45,8 @@ import fv_runtime
 import numpy as np
 import onnxruntime as ort
 from fv_runtime import FaceModel, FitConfig, Fitter, NoFaceError
-from fv_runtime.camera import model_to_screen
+from fv_runtime.camera import model_to_camera, model_to_screen
+from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
 from fv_runtime.image_io import as_rgb_image
 from fv_training.face_metric import face_error_mm
 from fv_training.ict_prior import PriorError, load_face_prior
@@ -55,14 +63,32 @@ def landmark_error_iod(gt_2d: np.ndarray, pred_2d: np.ndarray) -> float:
     return float(100.0 * np.linalg.norm(pred_2d - gt_2d, axis=1).mean() / iod)
 
 
+def oracle_landmarks(test, fitter: Fitter, face):
+    """``face`` with its 468 landmarks replaced by the ground truth: the embedding's points on the
+    true surface projected with the true pose (x, y in OpenCV pixel indices, as the detector
+    gives them) and their relative depth in the detector's convention (pixels, negative towards
+    the camera, plus the embedding's per-landmark depth offset that the fitter removes)."""
+    points = (test.vertices[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
+    xy = model_to_screen(points, test.pose, test.camera)[:, :2]
+    depth = -model_to_camera(points, test.pose)[:, 2]
+    iod = float(np.linalg.norm(xy[RIGHT_EYE_OUTER] - xy[LEFT_EYE_OUTER]))
+    z = test.camera[0] * (depth - depth.mean()) / depth.mean() + fitter.lm_depth_offset * iod
+    return dataclasses.replace(face, landmarks=np.c_[xy - 0.5, z].astype(np.float32))
+
+
 def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, mean_vertices: np.ndarray,
-                  region: np.ndarray, size: int, impl: str) -> dict:
-    """Render, fit and score one face; returns its record (``"failure"`` set when it failed)."""
+                  region: np.ndarray, size: int, impl: str, oracle: bool = False) -> dict:
+    """Render, fit and score one face; returns its record (``"failure"`` set when it failed).
+    ``oracle``: fit to the ground-truth landmarks (:func:`oracle_landmarks`)."""
     test = make_test_face(prior, np.random.default_rng(seed), size=size, impl=impl)
     record = {"index": i, "seed": seed, "pose_deg": np.degrees(test.pose[:3]).round(2).tolist()}
     t0 = time.perf_counter()
     try:
-        result = fitter.fit_image(as_rgb_image(test.image, f"face{i}"))[0]
+        image = as_rgb_image(test.image, f"face{i}")
+        if oracle:
+            result = fitter.fit_face(image, oracle_landmarks(test, fitter, fitter.find_faces(image)[0]))
+        else:
+            result = fitter.fit_image(image)[0]
     except NoFaceError as exc:
         return {**record, "failure": f"no face detected: {exc}"}
     except Exception as exc:  # noqa: BLE001 - a benchmark reports every failed fit and goes on
@@ -109,7 +135,7 @@ def print_table(info: dict, summary: dict, records: list[dict], args) -> None:
     print(f"\nmachine: {info['platform']} ({info['machine']}), {info['cpu_count']} CPUs; python {info['python']}, "
           f"numpy {info['numpy']}, onnxruntime {info['onnxruntime']}, fv {info['fv']}")
     print(f"faces: {len(records)} (seeds {args.seed}..{args.seed + len(records) - 1}), {args.size} px, "
-          f"region {args.region}, bundle {args.bundle or 'default'}\n")
+          f"region {args.region}, bundle {args.bundle or 'default'}, {args.landmarks} landmarks\n")
     print("| method | mean mm | median mm | p95 mm | landmark % IOD |")
     print("|---|---:|---:|---:|---:|")
     for m in METHODS:
@@ -134,6 +160,9 @@ def main() -> None:
     p.add_argument("--size", type=int, default=512, help="image side in pixels (default 512)")
     p.add_argument("--region", choices=("narrow", "face"), default="narrow", help="ground-truth region (default narrow)")
     p.add_argument("--impl", choices=("egl", "numpy"), default="egl", help="renderer of the test photos")
+    p.add_argument("--landmarks", choices=("detected", "oracle"), default="detected",
+                   help="fit to the detected landmarks (default) or to the ground truth's (separates the "
+                        "detector's error from the fitter's)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FitConfig field, e.g. --set w_depth=0.1 (repeatable)")
     p.add_argument("--out", type=Path, default=None, help="write per-face records and the summary as JSON")
@@ -163,7 +192,8 @@ def main() -> None:
     records = []
     for i in range(args.n):
         t0 = time.perf_counter()
-        rec = evaluate_face(i, args.seed + i, prior, fitter, model, mean_vertices, region, args.size, args.impl)
+        rec = evaluate_face(i, args.seed + i, prior, fitter, model, mean_vertices, region, args.size, args.impl,
+                            oracle=args.landmarks == "oracle")
         records.append(rec)
         if "failure" in rec:
             print(f"face {i:3d}: FAILED ({rec['failure']})", flush=True)
