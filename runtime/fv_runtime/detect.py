@@ -42,6 +42,10 @@ RIGHT_EYE_OUTER, LEFT_EYE_OUTER = 33, 263
 #: MediaPipe's face-oval contour (FACEMESH_FACE_OVAL): the silhouette landmarks, in order.
 FACE_OVAL = (10, 338, 297, 332, 284, 251, 389, 356, 454, 323, 361, 288, 397, 365, 379, 378, 400, 377,
              152, 148, 176, 149, 150, 136, 172, 58, 132, 93, 234, 127, 162, 21, 54, 103, 67, 109)
+#: the eye contours (subject's right, then left), each from the outer corner, the inner corner
+#: fourth (the Multi-PIE eye order), and the inner lip contour, as mesh landmarks.
+EYE_CONTOURS = ((33, 160, 158, 133, 153, 144), (263, 387, 385, 362, 380, 373))
+INNER_LIPS = (78, 191, 80, 81, 82, 13, 312, 311, 310, 415, 308, 324, 318, 402, 317, 14, 87, 178, 88, 95)
 DETECTOR_OUTPUTS = ("regressors", "classificators")
 LANDMARK_OUTPUTS = ("conv2d_21", "conv2d_31")
 SCORE_CLIP = 100.0

@@ -72,16 +72,22 @@ class LandmarkEmbedding:
     depth_offset_iod: np.ndarray | None = None
 
 
-def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, focal=1400.0, distance=60.0):
+BACKGROUND_GREY = 110  # of :func:`render_view`
+
+
+def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, focal=1400.0, distance=60.0,
+                background: np.ndarray | None = None):
     """Render the face from a view: returns (``[size,size,3] uint8`` RGB, screen ``[n,3]``,
-    pose ``[6]``, camera ``[3]``)."""
+    pose ``[6]``, camera ``[3]``). ``background``: ``[size, size, 3] uint8`` behind the face
+    (plain grey when ``None``)."""
     pose = np.array([np.radians(pitch_deg), np.radians(yaw_deg), 0, 0, 0, -distance], np.float64)
     centre = vertices.mean(axis=0)
     pose[3:] = -euler_to_matrix(pose[:3]) @ centre + np.array([0, 0, -distance])
     camera = np.array([focal, size / 2, size / 2])
     screen = model_to_screen(vertices, pose, camera)
     cam_normals = vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T
-    background = np.full((size, size, 3), 110, np.uint8)
+    if background is None:
+        background = np.full((size, size, 3), BACKGROUND_GREY, np.uint8)
     rgba = render_mesh(screen, triangles, size, size, vertex_colours=np.clip(colours, 0, 1),
                        normals=cam_normals.astype(np.float32), light_dir=(0.3, 0.4, 1.0), background=background)
     return rgba[..., :3].copy(), screen, pose, camera

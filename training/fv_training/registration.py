@@ -6,13 +6,16 @@ Every sample goes through the same steps:
    images of the sample: on every RGB frame of a coarse capture, each landmark lifted to 3-D
    through the frame's depth (median over a small window, moved into the cloud's frame by the
    fusion's frame pose, then the median over frames); on a frontal rendering of a scan, each
-   landmark lifted through the rendering's triangle-id buffer onto the scan surface. Landmarks
-   may also be given (user scans).
+   landmark lifted through the rendering's triangle-id buffer onto the scan surface (detected
+   twice per rendering, the second time with eyes and a mouth painted behind the scan's holes:
+   3.77 against 4.18 mm 3-D landmark error on 8 detailed scans). Landmarks may also be given
+   (user scans).
 2. **Similarity alignment** of the template's embedded landmarks (:class:`LandmarkSet`: the
    bundle's ``lm_vertices``/``lm_bary``) to the 3-D landmarks: weighted Umeyama, re-solved twice without the landmarks
    whose residual exceeds three times the median.
-3. **Base-model fit** (optional; the paper's order for detailed scans, "fit the base model
-   first with the 3D landmarks", which measured worse here, so it is off by default): shape and expression coefficients of the bundle's PCA model by ridge regression
+3. **Base-model fit** (the paper's order for detailed scans, "fit the base model first with
+   the 3D landmarks"; on by default for detailed scans and user scans, off for coarse captures,
+   where it measured worse): shape and expression coefficients of the bundle's PCA model by ridge regression
    on the landmarks, then a few rounds on closest-point correspondences of the whole surface,
    alternating with the similarity.
 4. **Non-rigid ICP** (:mod:`fv_training.nonrigid_icp`) of the (fitted) template to the sample's
@@ -43,7 +46,7 @@ from fv_runtime.raster import rasterize
 
 from .hybrid_dataset import CoarseCapture, DetailedScan, Registration
 from .identity_variation import NARROW_FACE_VERTICES
-from .landmark_embedding import _bary_on_surface, render_view
+from .landmark_embedding import BACKGROUND_GREY, _bary_on_surface, render_view
 from .face_metric import umeyama
 from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template, vertex_normals
 from .uv_upsampling import DetailConfig, DetailResult, UVGrid, build_uv_grid, refine_detail
@@ -67,8 +70,9 @@ class RegisterConfig:
         max_depth_spread: a lifted landmark is dropped when the depths in its window spread
             more than this (cm; a depth edge).
         base_fit_coarse: fit the base model before NICP for coarse captures.
-        base_fit_detailed: the same for detailed scans (the paper's order; off by default
-            because it measured worse here: 3.70 against 3.33 mm correspondence error).
+        base_fit_detailed: the same for detailed scans (the paper's order: 3.19 against 3.30 mm
+            correspondence error and 0.48 against 0.60 mm surface error on 8 detailed scans;
+            for coarse captures it measured worse, 3.75 against 2.95 mm on 12).
         base_fit_user: the same for the user's scans.
         base_fit_rounds: closest-point rounds of the base-model fit.
         base_fit_sigma: expected residual of the base-model fit (cm): the coefficients' prior
@@ -93,7 +97,7 @@ class RegisterConfig:
     depth_window: int = 2
     max_depth_spread: float = 1.0
     base_fit_coarse: bool = False
-    base_fit_detailed: bool = False
+    base_fit_detailed: bool = True
     base_fit_user: bool = True
     base_fit_rounds: int = 3
     base_fit_sigma: float = 0.1
@@ -302,12 +306,19 @@ SCAN_VIEWS = ((0.0, 0.0), (-15.0, 0.0), (15.0, 0.0), (0.0, -10.0), (0.0, 10.0))
 
 
 def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, template: Template,
-                   name: str, size: int = 512, views=SCAN_VIEWS,
-                   impl: str = "egl") -> tuple[np.ndarray, np.ndarray]:
+                   name: str, size: int = 512, views=SCAN_VIEWS, impl: str = "egl",
+                   paint_holes: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """3-D landmarks of a coloured mesh facing +z: detected on renderings from a few views
     around the front, each lifted through its triangle-id buffer onto the surface, then the
     per-landmark median over the views (``impl``: the rasterizer, ``"egl"`` falling back to
-    ``"numpy"``). Returns (``[468, 3]``, ``[468] bool`` valid)."""
+    ``"numpy"``). With ``paint_holes``, each view is detected twice: the second time with eyes
+    and a mouth interior painted behind the mesh where the first detection put them (a scan's
+    eyes and mouth are holes, which the detector has never seen on a face). Returns
+    (``[468, 3]``, ``[468] bool`` valid)."""
+    from fv_runtime.detect import EYE_CONTOURS, INNER_LIPS
+
+    from .synthetic_faces import paint_eyes_and_mouth
+
     v = np.asarray(vertices, np.float64)
     extent = float(np.linalg.norm(v.max(0) - v.min(0)))
     distance = 3.0 * extent  # the face fills about half the image at focal 1.4 size
@@ -315,8 +326,16 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
     for yaw, pitch in views:
         rgb, screen, _, _ = render_view(v.astype(np.float32), colors, triangles, yaw, pitch, size=size,
                                         focal=1.4 * size, distance=distance)
+        label = f"{name} (yaw {yaw:g}, pitch {pitch:g})"
         try:
-            xy = template.detect(rgb, f"{name} (yaw {yaw:g}, pitch {pitch:g})")
+            xy = template.detect(rgb, label)
+            if paint_holes:
+                background = paint_eyes_and_mouth(np.full_like(rgb, BACKGROUND_GREY),
+                                                  [xy[list(e)] for e in EYE_CONTOURS], xy[list(INNER_LIPS)],
+                                                  np.random.default_rng(0))
+                rgb, _, _, _ = render_view(v.astype(np.float32), colors, triangles, yaw, pitch, size=size,
+                                           focal=1.4 * size, distance=distance, background=background)
+                xy = template.detect(rgb, label)
         except RegistrationError:
             continue
         raster = rasterize(screen, triangles.astype(np.int32), size, size, impl=impl)

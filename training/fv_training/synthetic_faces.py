@@ -147,14 +147,28 @@ def sample_background(rng: np.random.Generator, size: int) -> np.ndarray:
 
 
 def _paint_holes(background: np.ndarray, lm2d: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Paint eyes (sclera, iris, pupil) and a dark mouth interior behind the face's holes."""
+    """Paint eyes (sclera, iris, pupil) and a dark mouth interior behind the face's holes, from
+    the 68 Multi-PIE landmarks ``lm2d [68, 2]`` (continuous pixels)."""
+    return paint_eyes_and_mouth(background, [lm2d[list(eye)] for eye in _EYES], lm2d[list(_INNER_MOUTH)], rng)
+
+
+def paint_eyes_and_mouth(background: np.ndarray, eyes: list[np.ndarray], mouth: np.ndarray,
+                         rng: np.random.Generator) -> np.ndarray:
+    """Paint eyes and a mouth interior into a copy of ``background [H, W, 3] uint8``.
+
+    Args:
+        eyes: per eye, its contour ``[6, 2]`` (continuous pixels) starting at one corner, the
+            opposite corner fourth (the Multi-PIE eye order).
+        mouth: ``[k, 2]`` the inner lip contour.
+        rng: the iris colour.
+    """
     img = background.copy()
     shift = 16  # sub-pixel drawing: coordinates in 1/16 pixel
     iris = np.array([rng.uniform(40, 110), rng.uniform(25, 80), rng.uniform(15, 60)])
     if rng.random() < 0.25:  # light eyes
         iris = np.array([rng.uniform(60, 110), rng.uniform(90, 130), rng.uniform(110, 160)])
-    for eye in _EYES:
-        pts = lm2d[list(eye)] - 0.5  # continuous -> OpenCV pixel indices
+    for eye in eyes:
+        pts = np.asarray(eye, np.float64) - 0.5  # continuous -> OpenCV pixel indices
         centre = pts.mean(0)
         grown = centre + 1.4 * (pts - centre)
         width = float(np.linalg.norm(pts[3] - pts[0]))
@@ -162,7 +176,7 @@ def _paint_holes(background: np.ndarray, lm2d: np.ndarray, rng: np.random.Genera
         for radius, colour in ((0.26, iris), (0.11, (15, 12, 12))):
             cv2.circle(img, tuple(int(v) for v in np.round(centre * shift)), round(radius * width * shift),
                        tuple(float(c) for c in colour), -1, cv2.LINE_AA, shift=4)
-    mouth = lm2d[list(_INNER_MOUTH)] - 0.5
+    mouth = np.asarray(mouth, np.float64) - 0.5
     centre = mouth.mean(0)
     cv2.fillPoly(img, [np.round((centre + 1.5 * (mouth - centre)) * shift).astype(np.int32)],
                  (45, 18, 20), cv2.LINE_AA, shift=4)
@@ -243,5 +257,5 @@ def render_photo_like(vertices: np.ndarray, albedo: np.ndarray, triangles: np.nd
     return np.ascontiguousarray(rgba[..., :3]), screen
 
 
-__all__ = ["TestFace", "irradiance_range", "make_test_face", "render_photo_like", "sample_background",
+__all__ = ["TestFace", "irradiance_range", "make_test_face", "paint_eyes_and_mouth", "render_photo_like", "sample_background",
            "sample_geometry", "sample_light"]
