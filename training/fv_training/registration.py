@@ -199,8 +199,7 @@ class Template:
         self.basis = np.concatenate([shape, exp])
         self.n_shape = len(shape)
         # the face area (ICT's narrow face, the first vertices) where a template has it
-        self.face_region = np.arange(self.n_vertices) < (NARROW_FACE_VERTICES if self.n_vertices > NARROW_FACE_VERTICES
-                                                          else self.n_vertices)
+        self.face_region = np.arange(self.n_vertices) < min(NARROW_FACE_VERTICES, self.n_vertices)
 
     @property
     def n_vertices(self) -> int:
@@ -542,9 +541,8 @@ def add_detail(template: Template, registered: np.ndarray, points: np.ndarray, n
     grid = template.uv_grid(config.uv_size)
     detail = refine_detail(grid, registered, points, normals, config.detail_config())
     base = grid.upsample(registered)
-    spacing = float(np.median(np.linalg.norm(base[grid.edges[:, 0]] - base[grid.edges[:, 1]], axis=1)))
     dist, j = cKDTree(detail.vertices).query(points)
-    near = points[detail.matched[j] & (dist < 2.0 * spacing)]  # the scan where the dense mesh is
+    near = points[detail.matched[j] & (dist < 2.0 * grid.spacing(base))]  # the scan where the dense mesh is
     record = {"uv_size": config.uv_size, "detail_vertices": grid.n_vertices,
               "detail_matched": float(detail.matched.mean()),
               "scan_distance_mm": float(surface_distance_mm(near, base, grid.triangles).mean()) if len(near) else np.nan,

@@ -81,6 +81,10 @@ class UVGrid:
         """Inverse of :meth:`to_map`: the values at the dense vertices."""
         return np.asarray(image)[self.texel[:, 0], self.texel[:, 1]]
 
+    def spacing(self, dense: np.ndarray) -> float:
+        """Median edge length of the dense mesh with vertices ``dense [m, 3]``."""
+        return float(np.median(np.linalg.norm(dense[self.edges[:, 0]] - dense[self.edges[:, 1]], axis=1)))
+
     def uv(self) -> np.ndarray:
         """``[m, 2] float64`` the dense vertices' texture coordinates (texel centres, v up)."""
         return np.stack([(self.texel[:, 1] + 0.5) / self.size, 1.0 - (self.texel[:, 0] + 0.5) / self.size], 1)
@@ -256,8 +260,7 @@ def refine_detail(grid: UVGrid, registered: np.ndarray, points: np.ndarray, norm
     base = grid.upsample(registered)
     normal = vertex_normals(base, grid.triangles)
     m = len(base)
-    edges = grid.edges
-    spacing = float(np.median(np.linalg.norm(base[edges[:, 0]] - base[edges[:, 1]], axis=1)))
+    spacing = grid.spacing(base)
     tree = cKDTree(np.asarray(points, np.float64))
     pts, nrm = np.asarray(points, np.float64), np.asarray(normals, np.float64)
     d = np.zeros(m)
