@@ -456,6 +456,14 @@ def sample_colors(points: np.ndarray, colors: np.ndarray, vertices: np.ndarray, 
     return ((colors[idx] * wt[..., None]).sum(1) / wt.sum(1, keepdims=True)).astype(np.float32)
 
 
+def surface_distance_mm(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """``[k]`` distance (mm) of ``points [k, 3]`` to a mesh: point-to-plane at the nearest vertex."""
+    from scipy.spatial import cKDTree
+
+    _, j = cKDTree(vertices).query(points)
+    return 10.0 * np.abs(np.einsum("ij,ij->i", points - vertices[j], vertex_normals(vertices, triangles)[j]))
+
+
 def ground_truth_error(vertices: np.ndarray, gt_vertices: np.ndarray,
                        triangles: np.ndarray | None = None) -> tuple[float, float, np.ndarray]:
     """Registration error over the narrow face, mm: the distance of every registered vertex to
@@ -465,15 +473,12 @@ def ground_truth_error(vertices: np.ndarray, gt_vertices: np.ndarray,
     With the template ``triangles``, the distance to the true *surface* instead (insensitive to
     sliding along it): point-to-plane at the nearest true vertex, which is exact on flat parts
     and cheap (an exact point-to-triangle query costs more than the registration)."""
-    from scipy.spatial import cKDTree
-
     v = np.asarray(vertices, np.float64)[:NARROW_FACE_VERTICES]
     gt = np.asarray(gt_vertices, np.float64)
     if triangles is None:
         d = 10.0 * np.linalg.norm(v - gt[:NARROW_FACE_VERTICES], axis=1)
     else:
-        _, j = cKDTree(gt).query(v)
-        d = 10.0 * np.abs(np.einsum("ij,ij->i", v - gt[j], vertex_normals(gt, triangles)[j]))
+        d = surface_distance_mm(v, gt, triangles)
     return float(d.mean()), float(np.percentile(d, 95)), d
 
 
@@ -517,14 +522,6 @@ def register_points(template: Template, points: np.ndarray, normals: np.ndarray 
     record.update(nicp_residuals_cm=list(result.stage_residuals), nicp_valid=list(result.stage_valid),
                   seconds_align=t1 - t0, seconds_nicp=time.perf_counter() - t1)
     return result.vertices, record
-
-
-def surface_distance_mm(points: np.ndarray, vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """``[k]`` distance (mm) of ``points [k, 3]`` to a mesh: point-to-plane at the nearest vertex."""
-    from scipy.spatial import cKDTree
-
-    _, j = cKDTree(vertices).query(points)
-    return 10.0 * np.abs(np.einsum("ij,ij->i", points - vertices[j], vertex_normals(vertices, triangles)[j]))
 
 
 def add_detail(template: Template, registered: np.ndarray, points: np.ndarray, normals: np.ndarray,
