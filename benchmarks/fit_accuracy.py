@@ -19,6 +19,10 @@ Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
   ground-truth outer-eye-corner distance (Multi-PIE 36-45). The mean face row projects the
   mean face with the same fitted pose and camera.
 
+The landmarks the fit is given (MediaPipe's, moved by the bundle's landmark refiner when it has
+one; ``--set refine_landmarks=false`` turns it off) are also scored against their ground truth,
+weighted as the fit weighs them.
+
 ``--landmarks oracle`` replaces the detected landmarks by the ground truth (the projections of
 the bundle's landmark embedding on the true surface, with their true relative depth), which
 separates the detector's error from the fitter's: the face is still detected, and the fit still
@@ -45,11 +49,12 @@ import fv_runtime
 import numpy as np
 import onnxruntime as ort
 from fv_runtime import FaceModel, FitConfig, Fitter, NoFaceError
-from fv_runtime.camera import model_to_camera, model_to_screen
-from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
+from fv_runtime.camera import model_to_screen
 from fv_runtime.image_io import as_rgb_image
 from fv_training.face_metric import face_error_mm
 from fv_training.ict_prior import PriorError, load_face_prior
+from fv_training.landmark_refiner import landmark_error
+from fv_training.refiner_data import truth_landmarks
 from fv_training.synthetic_faces import NARROW_FACE_VERTICES, make_test_face
 
 REPO = Path(__file__).resolve().parents[1]
@@ -63,17 +68,18 @@ def landmark_error_iod(gt_2d: np.ndarray, pred_2d: np.ndarray) -> float:
     return float(100.0 * np.linalg.norm(pred_2d - gt_2d, axis=1).mean() / iod)
 
 
-def oracle_landmarks(test, fitter: Fitter, face):
-    """``face`` with its 468 landmarks replaced by the ground truth: the embedding's points on the
+def true_landmarks(test, fitter: Fitter) -> np.ndarray:
+    """``[468, 3]`` the ground truth of the detector's landmarks: the embedding's points on the
     true surface projected with the true pose (x, y in OpenCV pixel indices, as the detector
     gives them) and their relative depth in the detector's convention (pixels, negative towards
     the camera, plus the embedding's per-landmark depth offset that the fitter removes)."""
-    points = (test.vertices[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
-    xy = model_to_screen(points, test.pose, test.camera)[:, :2]
-    depth = -model_to_camera(points, test.pose)[:, 2]
-    iod = float(np.linalg.norm(xy[RIGHT_EYE_OUTER] - xy[LEFT_EYE_OUTER]))
-    z = test.camera[0] * (depth - depth.mean()) / depth.mean() + fitter.lm_depth_offset * iod
-    return dataclasses.replace(face, landmarks=np.c_[xy - 0.5, z].astype(np.float32))
+    return truth_landmarks(test.vertices, test.pose, test.camera, fitter.lm_vertices, fitter.lm_bary,
+                           fitter.lm_depth_offset)
+
+
+def oracle_landmarks(test, fitter: Fitter, face):
+    """``face`` with its 468 landmarks replaced by :func:`true_landmarks`."""
+    return dataclasses.replace(face, landmarks=true_landmarks(test, fitter).astype(np.float32))
 
 
 def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, mean_vertices: np.ndarray,
@@ -94,6 +100,10 @@ def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, me
     except Exception as exc:  # noqa: BLE001 - a benchmark reports every failed fit and goes on
         return {**record, "failure": f"{type(exc).__name__}: {exc}"}
     record["fit_s"] = time.perf_counter() - t0
+    # the 468 points the fit was given (MediaPipe's, refined or not) against their ground truth
+    given = result.landmarks_detected - 0.5  # continuous -> OpenCV indices
+    record["input_landmark_iod_pct"] = float(landmark_error(given[None], true_landmarks(test, fitter)[None],
+                                                            fitter.lm_weight)[0])
     record["fit_pose_deg"] = np.degrees(result.params["pose"][:3]).round(2).tolist()
     same_topology = len(result.vertices) == len(test.vertices) and np.array_equal(model.triangles, test.triangles)
     lm_idx = model.landmarks_68
@@ -116,6 +126,7 @@ def summarise(records: list[dict]) -> dict:
     out = {m: {k: float(np.mean([r[m][k] for r in ok])) if ok else float("nan") for k in keys} for m in METHODS}
     out["ratio_fit_to_mean_face"] = out["fv fit"]["mean_mm"] / out["mean face"]["mean_mm"] if ok else float("nan")
     out["fitted"], out["failures"] = len(ok), len(records) - len(ok)
+    out["input_landmark_iod_pct"] = float(np.mean([r["input_landmark_iod_pct"] for r in ok])) if ok else float("nan")
     out["median_fit_s"] = float(np.median([r["fit_s"] for r in ok])) if ok else float("nan")
     out["median_metric_s"] = float(np.median([r[m]["metric_s"] for r in ok for m in METHODS])) if ok else float("nan")
     out["pose_error_deg"] = (np.mean([np.abs(np.subtract(r["fit_pose_deg"], r["pose_deg"])) for r in ok], 0).round(2)
@@ -142,6 +153,8 @@ def print_table(info: dict, summary: dict, records: list[dict], args) -> None:
         s = summary[m]
         print(f"| {m} | {s['mean_mm']:.3f} | {s['median_mm']:.3f} | {s['p95_mm']:.3f} | {s['landmark_iod_pct']:.2f} |")
     print(f"\nfit / mean face (mean mm): {summary['ratio_fit_to_mean_face']:.3f}")
+    print(f"landmarks given to the fit (refiner {'on' if args.refiner else 'off'}) vs their ground truth: "
+          f"{summary['input_landmark_iod_pct']:.2f} % IOD (weighted as the fit weighs them)")
     print(f"failures: {summary['failures']} of {len(records)}")
     for r in records:
         if "failure" in r:
@@ -181,9 +194,11 @@ def main() -> None:
         key, _, value = item.partition("=")
         key = key.replace("-", "_")
         field = FitConfig.__dataclass_fields__.get(key)
-        kind = {"int": int, "str": str}.get(str(field.type), float) if field else str
+        kind = {"int": int, "str": str, "bool": lambda v: v.lower() in ("1", "true", "yes")}.get(
+            str(field.type), float) if field else str
         overrides[key] = kind(value)
     fitter = Fitter(args.bundle, FitConfig.from_options(**overrides))
+    args.refiner = fitter.refines_landmarks
     model = fitter.model
     mean_vertices = model.evaluate().vertices
     region = np.ones(prior.n_vertices, bool)

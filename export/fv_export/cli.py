@@ -1,5 +1,5 @@
 """The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``,
-``fv-export faceverse MODEL.npy -o BUNDLE``."""
+``fv-export faceverse MODEL.npy -o BUNDLE``, ``fv-export refiner REFINER.pt --bundle BUNDLE``."""
 
 from __future__ import annotations
 
@@ -52,7 +52,23 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
                    help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
                         "model (needs a file with MediaPipe keypoints: FaceVerse v3 or v4)")
+    p = sub.add_parser("refiner", help="add a trained landmark refiner (fv-train refiner) to a bundle")
+    p.add_argument("weights", type=Path, help="refiner weights (refiner.pt of fv-train refiner)")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
     return parser
+
+
+def _cmd_refiner(args: argparse.Namespace) -> int:
+    from .refiner_graph import add_refiner_graph, load_refiner
+
+    net, report = load_refiner(args.weights)
+    keep = ("n_train", "n_val", "val_detected_weighted", "data", "train")
+    provenance = {k: report[k] for k in keep if k in report}
+    if report.get("epochs"):
+        provenance["val_refined_weighted"] = report["epochs"][-1]["val_refined_weighted"]
+    add_refiner_graph(net, args.bundle, provenance=provenance)
+    log.info("added the landmark refiner of %s to %s", args.weights, args.bundle)
+    return 0
 
 
 def _cmd_base(args: argparse.Namespace) -> int:
@@ -85,7 +101,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        return {"base": _cmd_base, "faceverse": _cmd_faceverse}[args.command](args)
+        return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner}[args.command](args)
     except (ModelFileError, ExportError, BundleError, OSError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1

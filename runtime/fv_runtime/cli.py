@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary per face (or {image, error} per failed photo) to stdout")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
+    p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
+                   help="fit to MediaPipe's landmarks as they are, without the bundle's landmark refiner")
     defaults = FitConfig()
     for name, (kind, metavar, text) in FIT_OPTIONS.items():
         default = getattr(defaults, name)
@@ -103,7 +105,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .image_io import expand_inputs, read_image, unique_stems
     from .progress import FitProgress
 
-    config = FitConfig.from_options(impl=args.impl, **{k: getattr(args, k) for k in FIT_OPTIONS})
+    config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks,
+                                    **{k: getattr(args, k) for k in FIT_OPTIONS})
     paths = expand_inputs(args.images)
     fitter = Fitter(args.bundle, config)
     out_root = Path(args.out)

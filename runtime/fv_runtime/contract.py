@@ -272,6 +272,7 @@ class Names:
     FACE_LANDMARKS = "face_landmarks"  # MediaPipe 468-point face mesh, converted
     FIT_LANDMARKS = "fit_landmarks"  # grad graph: landmarks + regularisation
     FIT_PHOTO = "fit_photo"  # grad graph: photometric + landmarks + regularisation
+    LANDMARK_REFINER = "landmark_refiner"  # optional: MediaPipe's points -> the embedding's (fv_runtime.refine)
     # coefficient name -> (basis, std, dims symbol)
     COEFFICIENTS = {
         "shape": ("shape_basis", "shape_std", "n_shape"),

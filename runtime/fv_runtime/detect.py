@@ -418,6 +418,23 @@ def crop_to_image_points(points: np.ndarray, crop: FaceCrop) -> np.ndarray:
     return out
 
 
+def image_to_crop_points(points: np.ndarray, crop: FaceCrop) -> np.ndarray:
+    """Image-pixel points to crop pixels, the inverse of :func:`crop_to_image_points`.
+
+    Args:
+        points: ``[n, 2 or 3]``; a third column (depth in image pixels) is scaled like x and y.
+
+    Returns:
+        ``[n, 2 or 3] float64``.
+    """
+    pts = np.asarray(points, np.float64)
+    out = pts.copy()
+    out[:, :2] = _apply_affine(np.asarray(crop.matrix, np.float64), pts[:, :2])
+    if pts.shape[1] > 2:
+        out[:, 2:] = pts[:, 2:] * crop.scale
+    return out
+
+
 def detect_landmarks(image_rgb: np.ndarray, crop: FaceCrop, session,
                      border: str = "replicate") -> tuple[np.ndarray, float]:
     """468 face-mesh landmarks inside a crop.

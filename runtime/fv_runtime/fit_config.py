@@ -41,6 +41,8 @@ class FitConfig:
         divergence_factor: a stage stops (keeping its best parameters) when the loss stays above
             this multiple of its first value.
         texture_size: side of the written UV texture.
+        refine_landmarks: run the bundle's landmark refiner (:mod:`fv_runtime.refine`) on
+            MediaPipe's points before fitting, when the bundle has one.
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
     """
 
@@ -66,6 +68,7 @@ class FitConfig:
     w_depth: float = 0.3
     divergence_factor: float = 100.0
     texture_size: int = 512
+    refine_landmarks: bool = True
     impl: str = "egl"
 
     def __post_init__(self) -> None:
@@ -90,6 +93,8 @@ class FitConfig:
             raise ConfigError(f"focal-factor must be between 0.1 and 50, got {self.focal_factor!r}")
         if self.divergence_factor <= 1:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
+        if not isinstance(self.refine_landmarks, bool):
+            raise ConfigError(f"refine-landmarks must be true or false, got {self.refine_landmarks!r}")
         if self.impl not in IMPLS:
             raise ConfigError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
 

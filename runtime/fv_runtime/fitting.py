@@ -38,6 +38,7 @@ from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
 from .detect import FACE_OVAL, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
+from .refine import refine_landmarks
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
 from .image_io import LoadedImage, as_rgb_image, read_image
@@ -210,12 +211,23 @@ class Fitter:
 
     # ------------------------------------------------------------------ public
     def find_faces(self, image: LoadedImage, all_faces: bool = False) -> list[FaceLandmarks]:
-        """Detect the faces of ``image`` (raises :class:`~fv_runtime.detect.NoFaceError`)."""
+        """Detect the faces of ``image`` and their landmarks, refined when :attr:`refines_landmarks`
+        (raises :class:`~fv_runtime.detect.NoFaceError`)."""
         missing = [g for g in DETECTION_GRAPHS if g not in self.bundle.manifest.graphs]
         if missing:
             raise BundleError(f"bundle {self.bundle.root} has no face detection graphs ({', '.join(missing)})")
-        return find_faces(image.rgb, self.bundle.session(Names.FACE_DETECTOR),
-                          self.bundle.session(Names.FACE_LANDMARKS), all_faces, image_name=image.name)
+        faces = find_faces(image.rgb, self.bundle.session(Names.FACE_DETECTOR),
+                           self.bundle.session(Names.FACE_LANDMARKS), all_faces, image_name=image.name)
+        if self.refines_landmarks:
+            session = self.bundle.session(Names.LANDMARK_REFINER)
+            faces = [refine_landmarks(image.rgb, face, session) for face in faces]
+        return faces
+
+    @property
+    def refines_landmarks(self) -> bool:
+        """Whether :meth:`find_faces` runs the bundle's landmark refiner (the config asks for it
+        and the bundle has one)."""
+        return self.config.refine_landmarks and Names.LANDMARK_REFINER in self.bundle.manifest.graphs
 
     def fit_image(self, image: LoadedImage, all_faces: bool = False,
                   progress: Progress | None = None) -> list[FitResult]:
@@ -269,7 +281,8 @@ class Fitter:
             landmarks_fitted=lm2d.astype(np.float32),
             landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
             detection_score=float(face.detection.score), presence=float(face.presence),
-            stages=tuple(stages), timings=timings, config=cfg.to_dict(), bundle_sha256=self.bundle.sha256,
+            stages=tuple(stages), timings=timings,
+            config={**cfg.to_dict(), "refine_landmarks": self.refines_landmarks}, bundle_sha256=self.bundle.sha256,
         )
 
     # ------------------------------------------------------------------ stages

@@ -5,7 +5,9 @@
 - ``fv-train embed``: add the 468-point MediaPipe landmark embedding to it (needed for
   fitting bundles);
 - ``fv-train synth coarse|detailed``: synthesize the hybrid dataset (resumable);
-- ``fv-train register``: register the template to a dataset or to the user's own scans.
+- ``fv-train register``: register the template to a dataset or to the user's own scans;
+- ``fv-train refiner``: train the landmark refiner on synthetic photos (``fv-export refiner``
+  adds it to a bundle).
 """
 
 from __future__ import annotations
@@ -26,7 +28,9 @@ from .detailed_scan import DetailedConfig, DetailedConfigError
 from .hybrid_dataset import DatasetError
 from .ict_prior import PriorError, load_face_prior
 from .landmark_embedding import EmbeddingError
+from .landmark_refiner import RefinerTrainConfig
 from .paper_base_model import PaperBaseConfig, PaperBaseError
+from .refiner_data import RefinerDataConfig
 from .registration import RegisterConfig, RegistrationError
 
 log = logging.getLogger("fv_training")
@@ -142,6 +146,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--workers", type=int, default=1, help="processes registering in parallel (default 1)")
     p.add_argument("--limit", type=int, default=None, help="register only the first N samples of a dataset")
     add_dataclass_options(p, RegisterConfig)
+
+    p = sub.add_parser("refiner", help="train the landmark refiner on synthetic photos (resumable data)")
+    p.add_argument("-o", "--out", type=Path, required=True,
+                   help="folder of the data shards (data/), the weights (refiner.pt) and report.json")
+    p.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
+                   help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
+    p.add_argument("--bundle", type=Path, default=None,
+                   help="bundle whose detector and landmark embedding it learns (default: the embedded one)")
+    add_dataclass_options(p, RefinerDataConfig)
+    add_dataclass_options(p, RefinerTrainConfig, skip=("seed",))
     return parser
 
 
@@ -228,10 +242,39 @@ def _cmd_register(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_refiner(args: argparse.Namespace) -> int:
+    import dataclasses
+    import json
+
+    from fv_runtime.bundle import load_bundle
+    from fv_runtime.contract import Names
+
+    from .landmark_refiner import save_refiner, train_refiner
+    from .refiner_data import build_refiner_data, load_refiner_data
+
+    logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)
+    given = lambda cls: {k: v for k, v in _options(args, cls).items() if v is not None}  # noqa: E731
+    data_cfg, train_cfg = RefinerDataConfig(**given(RefinerDataConfig)), RefinerTrainConfig(**given(RefinerTrainConfig))
+    bundle = load_bundle(args.bundle)
+    if Names.LM_WEIGHT not in bundle.manifest.arrays:
+        raise EmbeddingError(f"bundle {bundle.root} has no landmark embedding to learn")
+    shards = build_refiner_data(args.out / "data", args.prior, bundle.root, data_cfg)
+    data = load_refiner_data(shards)
+    log.info("refiner data: %d samples of %d identities", len(data["identity"]), len(np.unique(data["identity"])))
+    model, report = train_refiner(data, bundle.array(Names.LM_WEIGHT), train_cfg)
+    report.update(data=dataclasses.asdict(data_cfg), train=dataclasses.asdict(train_cfg), bundle_sha256=bundle.sha256)
+    save_refiner(model, args.out / "refiner.pt", report)
+    (args.out / "report.json").write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    log.info("wrote %s: validation landmark error %.2f %% IOD weighted (MediaPipe %.2f %%)", args.out / "refiner.pt",
+             report["epochs"][-1]["val_refined_weighted"], report["val_detected_weighted"])
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
-    commands = {"base": _cmd_base, "embed": _cmd_embed, "synth": _cmd_synth, "register": _cmd_register}
+    commands = {"base": _cmd_base, "embed": _cmd_embed, "synth": _cmd_synth, "register": _cmd_register,
+                "refiner": _cmd_refiner}
     try:
         return commands[args.command](args)
     except (BuildConfigError, PriorError, ModelFileError, OSError, EmbeddingError, CoarseConfigError,

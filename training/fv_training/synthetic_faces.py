@@ -201,6 +201,20 @@ def _place(vertices: np.ndarray, rotation: np.ndarray, focal: float, size: int, 
     return translation(distance)
 
 
+def sample_pose(vertices: np.ndarray, rng: np.random.Generator, size: int,
+                focal_factor: float = 2.0) -> tuple[np.ndarray, np.ndarray]:
+    """A random pose of the test-photo distribution (see the module docstring) for a face of
+    ``vertices [n, 3]`` in a ``size``-pixel image.
+
+    Returns (``pose [6]``, ``camera [3]`` ``(f, cx, cy)``)."""
+    angles = np.radians([rng.uniform(-PITCH_DEG, PITCH_DEG), rng.uniform(-YAW_DEG, YAW_DEG),
+                         rng.uniform(-ROLL_DEG, ROLL_DEG)])
+    focal = float(focal_factor) * size
+    translation = _place(vertices, euler_to_matrix(angles), focal, size, rng.uniform(*FILL_RANGE),
+                         rng.uniform(-0.06, 0.06, 2) * size)
+    return np.r_[angles, translation], np.array([focal, size / 2, size / 2])
+
+
 def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, focal_factor: float = 2.0,
                    impl: str = "egl") -> TestFace:
     """Draw and render one held-out test face (see the module docstring).
@@ -217,14 +231,8 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
     if not focal_factor > 0:
         raise ValueError(f"focal_factor must be positive, got {focal_factor!r}")
     vertices, id_coeffs, exp_weights = sample_geometry(prior, rng)
-    angles = np.radians([rng.uniform(-PITCH_DEG, PITCH_DEG), rng.uniform(-YAW_DEG, YAW_DEG),
-                         rng.uniform(-ROLL_DEG, ROLL_DEG)])
-    rotation = euler_to_matrix(angles)
-    focal = float(focal_factor) * size
-    translation = _place(vertices, rotation, focal, size, rng.uniform(*FILL_RANGE),
-                         rng.uniform(-0.06, 0.06, 2) * size)
-    pose = np.r_[angles, translation]
-    camera = np.array([focal, size / 2, size / 2])
+    pose, camera = sample_pose(vertices, rng, size, focal_factor)
+    rotation = euler_to_matrix(pose[:3])
     vuv = prior.vertex_uv()
     albedo = generate_vertex_albedo(vuv, vuv[prior.landmarks], 1, int(rng.integers(0, 2**31 - 1)))[0]
     light = sample_light(rng)
@@ -243,19 +251,24 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
 
 def render_photo_like(vertices: np.ndarray, albedo: np.ndarray, triangles: np.ndarray, landmarks_68: np.ndarray,
                       pose: np.ndarray, camera: np.ndarray, size: int, rng: np.random.Generator,
-                      impl: str = "egl") -> tuple[np.ndarray, np.ndarray]:
+                      impl: str = "egl", background: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Render a face as :func:`make_test_face` does (random SH light, procedural background,
     eyes and mouth painted behind the holes) at a given ``pose [6]`` and ``camera [3]``.
+
+    ``background``: ``[size, size, 3] uint8`` to paint the holes on instead of a new
+    :func:`sample_background` (which takes most of the time).
 
     Returns (``[size, size, 3] uint8`` RGB, screen ``[n, 3]``)."""
     rotation = euler_to_matrix(pose[:3])
     screen = model_to_screen(vertices, pose, camera)
     normals = vertex_normals(vertices, triangles) @ rotation.T.astype(np.float32)
     colours = np.clip(shade(albedo, normals, sample_light(rng)), 0.0, 1.0).astype(np.float32)
-    background = _paint_holes(sample_background(rng, size), screen[landmarks_68, :2], rng)
+    if background is None:
+        background = sample_background(rng, size)
+    background = _paint_holes(background, screen[landmarks_68, :2], rng)
     rgba = render_mesh(screen, triangles, size, size, vertex_colours=colours, background=background, impl=impl)
     return np.ascontiguousarray(rgba[..., :3]), screen
 
 
 __all__ = ["TestFace", "irradiance_range", "make_test_face", "paint_eyes_and_mouth", "render_photo_like", "sample_background",
-           "sample_geometry", "sample_light"]
+           "sample_geometry", "sample_light", "sample_pose"]
