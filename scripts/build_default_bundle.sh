@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
 # Rebuild the embedded default bundle from the ICT prior and the MediaPipe models in
 # ../shared/data (needs the training extras: `pip install -e .[train]`). Same seed and
-# versions -> same sha256s.
+# versions -> same sha256s for the base bundle; the landmark refiner (the last two steps, about
+# an hour on 2 cores; its synthetic data resumes) is seeded but its weights are not checked
+# for bit-exactness across machines.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PRIOR=${PRIOR:-../shared/data/ict-facekit-light}
@@ -10,5 +12,8 @@ SEED=${SEED:-0}
 mkdir -p build
 fv-train base --prior "$PRIOR" --seed "$SEED" -o build/base_model.npz
 fv-train embed build/base_model.npz --mediapipe "$MEDIAPIPE"
-fv-export base build/base_model.npz -o runtime/fv_runtime/data/default_bundle --seed "$SEED" --mediapipe "$MEDIAPIPE"
+BUNDLE=runtime/fv_runtime/data/default_bundle
+fv-export base build/base_model.npz -o "$BUNDLE" --seed "$SEED" --mediapipe "$MEDIAPIPE"
+fv-train refiner -o build/refiner --prior "$PRIOR" --bundle "$BUNDLE" ${REFINER_OPTIONS:-}
+fv-export refiner build/refiner/refiner.pt --bundle "$BUNDLE"
 fv-runtime info

@@ -52,6 +52,23 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
     assert "map_Kd texture.png" in mtl and "mtllib mesh.mtl" in (out / "face0" / "mesh.obj").read_text()[:500]
 
 
+def test_no_refine_fits_mediapipes_landmarks(photos, tmp_path):
+    from fv_runtime.bundle import load_bundle
+    from fv_runtime.contract import Names
+
+    has_refiner = Names.LANDMARK_REFINER in load_bundle(None).manifest.graphs
+    results = {}
+    for flag in ([], ["--no-refine"]):
+        out = tmp_path / ("plain" if flag else "default")
+        assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), *FAST, *flag]) == 0
+        params = json.loads((out / "face0" / "params.json").read_text())
+        results[bool(flag)] = params, json.loads((out / "face0" / "landmarks.json").read_text())["detected"]
+    assert results[True][0]["config"]["refine_landmarks"] is False
+    assert results[False][0]["config"]["refine_landmarks"] is has_refiner
+    moved = np.abs(np.subtract(results[False][1], results[True][1])).max()
+    assert (moved > 0.01) if has_refiner else moved == 0
+
+
 def test_a_folder_with_bad_files_fits_the_good_ones_and_fails(photos, tmp_path, caplog):
     out = tmp_path / "out"
     assert main(["fit", str(photos), "-o", str(out), *FAST]) == 1

@@ -21,7 +21,8 @@ flipped, shifted and with its channels permuted. Randomness comes from
 
 Samples are written in shards (``shard_00000.npz`` ...) so that a build resumes; each shard holds
 ``patch``, ``detected``, ``truth``, ``identity`` ``[n] int32`` and ``pose`` ``[n, 6]``;
-``config.json`` records the settings and the bundle, and a resumed build must match them.
+``config.json`` records the settings and the sha256 of the embedding and detector files, and a
+resumed build must match them.
 """
 
 from __future__ import annotations
@@ -163,7 +164,10 @@ def build_refiner_data(out: Path | str, prior_dir: Path | str, bundle_dir: Path 
     out.mkdir(parents=True, exist_ok=True)
     bundle = load_bundle(bundle_dir)
     settings = {k: v for k, v in asdict(cfg).items() if k not in ("workers", "impl")}
-    settings["bundle_sha256"] = bundle.sha256
+    m = bundle.manifest  # what the samples depend on: the embedding and the detector, not the rest
+    settings["sources_sha256"] = {n: m.files[m.arrays[n].file] for n in (Names.LM_VERTICES, Names.LM_BARY,
+                                                                          Names.LM_DEPTH_OFFSET)}
+    settings["sources_sha256"].update({n: m.files[m.graphs[n].file] for n in (Names.FACE_DETECTOR, Names.FACE_LANDMARKS)})
     stamp = out / CONFIG_FILE
     if stamp.exists():
         before = json.loads(stamp.read_text(encoding="utf-8"))

@@ -43,6 +43,7 @@ from fv_runtime.bundle import Bundle, load_bundle
 from fv_runtime.contract import Names
 from fv_runtime.detect import NoFaceError, find_faces
 from fv_runtime.raster import rasterize
+from fv_runtime.refine import refine_landmarks
 
 from .hybrid_dataset import CoarseCapture, DetailedScan, Registration
 from .identity_variation import NARROW_FACE_VERTICES
@@ -90,6 +91,8 @@ class RegisterConfig:
             1.3 mm apart on the default template, like the synthesized scans); 0 skips step 5.
         detail_smoothness: membrane weight of step 5 (larger: smoother, less scanner noise).
         detail_max_mm: step 5 rejects matches farther than this along the normal.
+        refine_landmarks: move the detected 2-D landmarks with the bundle's landmark refiner
+            (when it has one) before lifting them.
     """
 
     min_landmarks: int = 60
@@ -111,6 +114,7 @@ class RegisterConfig:
     uv_size: int = 256
     detail_smoothness: float = 0.5
     detail_max_mm: float = 3.0
+    refine_landmarks: bool = True
 
     def __post_init__(self) -> None:
         if self.min_landmarks < 3:
@@ -222,14 +226,17 @@ class Template:
                                         self.face_region)
         return cache[size]
 
-    def detect(self, rgb: np.ndarray, name: str) -> np.ndarray:
+    def detect(self, rgb: np.ndarray, name: str, refine: bool = True) -> np.ndarray:
         """468 landmarks ``[468, 2] float64`` in continuous pixel coordinates (pixel centres at
-        +0.5) of the best face in ``rgb``; raises RegistrationError when there is none."""
+        +0.5) of the best face in ``rgb``, moved by the bundle's landmark refiner when it has one
+        and ``refine``; raises RegistrationError when there is no face."""
         try:
             face = find_faces(rgb, self.bundle.session(Names.FACE_DETECTOR),
                               self.bundle.session(Names.FACE_LANDMARKS), image_name=name)[0]
         except NoFaceError as exc:
             raise RegistrationError(str(exc)) from None
+        if refine and Names.LANDMARK_REFINER in self.bundle.manifest.graphs:
+            face = refine_landmarks(rgb, face, self.bundle.session(Names.LANDMARK_REFINER))
         return face.landmarks[:, :2].astype(np.float64) + 0.5
 
 
@@ -286,7 +293,7 @@ def capture_landmarks(capture: CoarseCapture, template: Template, config: Regist
     per_frame = []
     for j in range(len(capture.rgb)):
         try:
-            xy = template.detect(capture.rgb[j], f"{capture.name} frame {j}")
+            xy = template.detect(capture.rgb[j], f"{capture.name} frame {j}", config.refine_landmarks)
         except RegistrationError:
             continue
         pts, ok = lift_with_depth(xy, capture.depth[j], capture.rgb_intrinsics, capture.depth_intrinsics,
@@ -306,13 +313,14 @@ SCAN_VIEWS = ((0.0, 0.0), (-15.0, 0.0), (15.0, 0.0), (0.0, -10.0), (0.0, 10.0))
 
 def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, template: Template,
                    name: str, size: int = 512, views=SCAN_VIEWS, impl: str = "egl",
-                   paint_holes: bool = True) -> tuple[np.ndarray, np.ndarray]:
+                   paint_holes: bool = True, refine: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """3-D landmarks of a coloured mesh facing +z: detected on renderings from a few views
     around the front, each lifted through its triangle-id buffer onto the surface, then the
     per-landmark median over the views (``impl``: the rasterizer, ``"egl"`` falling back to
     ``"numpy"``). With ``paint_holes``, each view is detected twice: the second time with eyes
     and a mouth interior painted behind the mesh where the first detection put them (a scan's
-    eyes and mouth are holes, which the detector has never seen on a face). Returns
+    eyes and mouth are holes, which the detector has never seen on a face). ``refine``: the
+    bundle's landmark refiner moves the final detections (:meth:`Template.detect`). Returns
     (``[468, 3]``, ``[468] bool`` valid)."""
     from fv_runtime.detect import EYE_CONTOURS, INNER_LIPS
 
@@ -327,14 +335,14 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
                                         focal=1.4 * size, distance=distance)
         label = f"{name} (yaw {yaw:g}, pitch {pitch:g})"
         try:
-            xy = template.detect(rgb, label)
+            xy = template.detect(rgb, label, refine and not paint_holes)
             if paint_holes:
                 background = paint_eyes_and_mouth(np.full_like(rgb, BACKGROUND_GREY),
                                                   [xy[list(e)] for e in EYE_CONTOURS], xy[list(INNER_LIPS)],
                                                   np.random.default_rng(0))
                 rgb, _, _, _ = render_view(v.astype(np.float32), colors, triangles, yaw, pitch, size=size,
                                            focal=1.4 * size, distance=distance, background=background)
-                xy = template.detect(rgb, label)
+                xy = template.detect(rgb, label, refine)
         except RegistrationError:
             continue
         raster = rasterize(screen, triangles.astype(np.int32), size, size, impl=impl)
@@ -589,7 +597,7 @@ def register_scan(scan: DetailedScan, template: Template, config: RegisterConfig
     t0 = time.perf_counter()
     colors = texture_colors(scan.uv, scan.texture)
     lm, valid = mesh_landmarks(scan.vertices, scan.triangles.astype(np.int64), colors, template, scan.name,
-                               config.render_size)
+                               config.render_size, refine=config.refine_landmarks)
     t1 = time.perf_counter()
     v = scan.vertices.astype(np.float64)
     normals = vertex_normals(v, scan.triangles)
@@ -687,7 +695,8 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
         what = "a point cloud" if triangles is None else "a mesh without colours"
         raise RegistrationError(f"{path} is {what}: landmarks cannot be detected on it; give them with --landmarks")
     else:
-        lm, valid = mesh_landmarks(vertices, triangles, colors, template, name, config.render_size)
+        lm, valid = mesh_landmarks(vertices, triangles, colors, template, name, config.render_size,
+                                   refine=config.refine_landmarks)
     normals = vertex_normals(vertices, triangles) if triangles is not None else None
     verts, record = register_points(template, vertices, normals, lm, valid, config, config.base_fit_user,
                                     triangles=triangles,
