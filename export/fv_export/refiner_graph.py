@@ -4,8 +4,8 @@
 (trained by :mod:`fv_training.landmark_refiner`; run by :mod:`fv_runtime.refine`). On the
 192 x 192 crop of MediaPipe's second landmark pass:
 
-- a convolutional trunk: a 4 x 4 stride-4 stem, then stride-2 stages of two 3 x 3 convolutions; feature maps of 48, 24,
-  12 and 6 pixels (batch norm, ReLU);
+- a convolutional trunk: a 4 x 4 stride-4 stem, then three stages of two 3 x 3 convolutions
+  (the first of stride 2); feature maps of 48, 24, 12 and 6 pixels (batch norm, ReLU);
 - per landmark, the 24- and 12-pixel maps bilinearly sampled at MediaPipe's point
   (``grid_sample``), a learnt landmark code, the pooled global feature and the point itself go
   through one shared MLP to a 3-d offset (x, y and relative depth, crop pixels);

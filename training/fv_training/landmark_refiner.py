@@ -45,7 +45,7 @@ class RefinerTrainConfig:
         threads: torch CPU threads.
     """
 
-    epochs: int = 12
+    epochs: int = 8
     batch: int = 64
     lr: float = 2e-3
     weight_decay: float = 1e-4
@@ -127,7 +127,7 @@ def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: Refin
     gen = torch.Generator().manual_seed(cfg.seed)
     train_idx, val_idx = split_identities(data["identity"], cfg.val_fraction, cfg.seed)
     patch, det, truth = data["patch"], data["detected"].astype(np.float32), data["truth"].astype(np.float32)
-    w = torch.as_tensor(weight, dtype=torch.float32)
+    w = torch.tensor(np.asarray(weight, np.float32))
     model = LandmarkRefiner()
     opt = torch.optim.AdamW(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
     steps_per_epoch = max(1, len(train_idx) // cfg.batch)
