@@ -61,8 +61,8 @@ class FitConfig:
     lr_translation: float = 0.1
     w_lms: float = 1.0
     w_photo: float = 100.0
-    w_shape: float = 0.02
-    w_exp: float = 0.1
+    w_shape: float = 0.01
+    w_exp: float = 0.05
     w_tex: float = 0.5
     w_lms_photo: float = 0.2
     w_depth: float = 0.3

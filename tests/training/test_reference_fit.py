@@ -37,7 +37,10 @@ def test_reference_fit_follows_the_runtime_fit(bundle):
     model = Fitter(bundle).model
     face = model.evaluate(**model.random_coefficients(np.random.default_rng(3), 0.6))
     img, *_ = render_view(face.vertices, face.colours, model.triangles, -12, 5, size=320, focal=640)
-    config = FitConfig(landmark_iterations=30, rigid_iterations=5, photo_iterations=4)
+    # the backends are under test, not the landmarks (both fitters get the same ones either way);
+    # without the refiner this face's photometric steps keep clear of pixels whose centre sits on
+    # a triangle edge, where float noise may pick another triangle and move the loss by ~0.4 %
+    config = FitConfig(landmark_iterations=30, rigid_iterations=5, photo_iterations=4, refine_landmarks=False)
     image = as_rgb_image(img)
     ours = Fitter(bundle, config).fit_image(image)[0]
     ref = reference_fitter(bundle, config).fit_image(image)[0]
