@@ -38,12 +38,12 @@ from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
 from .detect import FACE_OVAL, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
-from .refine import refine_landmarks
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
 from .image_io import LoadedImage, as_rgb_image, read_image
 from .model import FaceModel
 from .raster import rasterize
+from .refine import refine_landmarks
 from .sh import ambient_light
 
 log = logging.getLogger(__name__)

@@ -130,3 +130,22 @@ def test_refiner_graph_matches_torch_and_the_runtime_uses_it(bundle_with_refiner
 def test_fit_config_refine_flag():
     with pytest.raises(ConfigError, match="refine-landmarks"):
         FitConfig(refine_landmarks="yes")
+
+
+@needs_ict
+def test_train_and_export_commands(tmp_path):
+    from fv_export.cli import main as export_main
+    from fv_training.cli import main as train_main
+
+    out, bundle = tmp_path / "refiner", tmp_path / "bundle"
+    shutil.copytree(default_bundle_path(), bundle)
+    assert train_main(["refiner", "-o", str(out), "--prior", str(ICT), "--identities", "2", "--views", "2",
+                       "--shard-identities", "1", "--workers", "1", "--epochs", "1", "--batch", "2",
+                       "--val-fraction", "0.5"]) == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["n_train"] > 0 and report["data"]["identities"] == 2 and len(report["epochs"]) == 1
+    assert export_main(["refiner", str(out / "refiner.pt"), "--bundle", str(bundle)]) == 0
+    m = load_bundle(bundle).manifest
+    assert m.graphs[Names.LANDMARK_REFINER].role == "forward"
+    assert m.provenance["landmark_refiner"]["n_train"] == report["n_train"]
+    assert export_main(["refiner", str(tmp_path / "nothing.pt"), "--bundle", str(bundle)]) == 1

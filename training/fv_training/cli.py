@@ -246,10 +246,11 @@ def _cmd_refiner(args: argparse.Namespace) -> int:
     import dataclasses
     import json
 
+    from fv_export.refiner_graph import save_refiner
     from fv_runtime.bundle import load_bundle
     from fv_runtime.contract import Names
 
-    from .landmark_refiner import save_refiner, train_refiner
+    from .landmark_refiner import train_refiner
     from .refiner_data import build_refiner_data, load_refiner_data
 
     logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)

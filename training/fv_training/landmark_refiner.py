@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER
-from fv_export.refiner_graph import N_LANDMARKS, LandmarkRefiner, load_refiner, save_refiner  # noqa: F401
+from fv_export.refiner_graph import N_LANDMARKS, LandmarkRefiner
 from torch.nn import functional as F
 
 LOG = logging.getLogger(__name__)
