@@ -21,7 +21,6 @@ from __future__ import annotations
 import logging
 import os
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ import torch
 from torch import nn
 from torch.nn import functional as F
 
+from fv_runtime.atomic import write_text_atomic
 from fv_runtime.bundle import load_bundle, sha256_file
 from fv_runtime.contract import MANIFEST_NAME, GraphSpec, Manifest, Names, TensorSpec
 
@@ -131,13 +131,6 @@ def load_refiner(path: Path | str) -> tuple[LandmarkRefiner, dict]:
     return model.eval(), report
 
 
-def _write_manifest(root: Path, manifest: Manifest) -> None:
-    fd, tmp = tempfile.mkstemp(prefix=".manifest.", dir=root)
-    with os.fdopen(fd, "w", encoding="utf-8") as fh:
-        fh.write(manifest.to_json())
-    os.replace(tmp, root / MANIFEST_NAME)
-
-
 def add_refiner_graph(net: LandmarkRefiner, bundle_dir: Path | str, seed: int = 0, provenance: dict | None = None) -> float:
     """Trace ``net`` into ``bundle_dir`` as the ``landmark_refiner`` graph.
 
@@ -181,7 +174,8 @@ def add_refiner_graph(net: LandmarkRefiner, bundle_dir: Path | str, seed: int = 
     graphs = {**m.graphs, Names.LANDMARK_REFINER: GRAPH_SPEC}
     files = {**m.files, GRAPH_SPEC.file: sha256_file(path)}
     prov = {**m.provenance, "landmark_refiner": provenance or {}}
-    _write_manifest(root, Manifest(m.contract_version, m.model, m.dims, m.arrays, graphs, files, m.licences, prov))
+    manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, graphs, files, m.licences, prov)
+    write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
     load_bundle(root).check_graphs()
     log.info("added %s to %s (%d bytes, parity %.2g px)", GRAPH_SPEC.file, root, path.stat().st_size, worst)
     return worst
