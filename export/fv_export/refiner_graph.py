@@ -9,9 +9,12 @@
 - per landmark, the 24- and 12-pixel maps bilinearly sampled at MediaPipe's point
   (``grid_sample``), a learnt landmark code, the pooled global feature and the point itself go
   through one shared MLP to a 3-d offset (x, y and relative depth, crop pixels);
-- plus a linear map from the global feature to all 468 offsets (the pose-dependent part).
+- plus a linear map from the global feature to all 468 offsets (the pose-dependent part);
+- a second, finer stage (a cascade step): at the first stage's points, a 3 x 3 neighbourhood
+  of the 48-pixel map (4-pixel spacing) and the 24-pixel map are sampled and, with the first
+  stage's hidden features, go through a second shared MLP to a residual offset.
 
-The output is MediaPipe's points plus the offsets. :func:`add_refiner_graph` traces it (batch
+The output is MediaPipe's points plus both offsets. :func:`add_refiner_graph` traces it (batch
 1, the runtime's layout), checks onnxruntime against torch, and adds it to an existing bundle
 (graph file, manifest entry, sha256), replacing an older refiner.
 """
@@ -39,7 +42,9 @@ log = logging.getLogger(__name__)
 
 CROP = 192  # MediaPipe's landmark crop side
 N_LANDMARKS = 468
-OFFSET_UNIT = 4.0  # crop pixels per unit of the heads' output
+OFFSET_UNIT = 4.0  # crop pixels per unit of the first stage's output
+FINE_OFFSET_UNIT = 1.0  # crop pixels per unit of the second stage's output
+FINE_TAPS = tuple((dx, dy) for dy in (-4.0, 0.0, 4.0) for dx in (-4.0, 0.0, 4.0))  # crop pixels
 PARITY_TOLERANCE_PX = 1e-3
 GRAPH_SPEC = GraphSpec(
     file=f"{Names.LANDMARK_REFINER}.onnx", role="forward",
@@ -71,15 +76,29 @@ class LandmarkRefiner(nn.Module):
         self.codes = nn.Parameter(torch.randn(N_LANDMARKS, code) * 0.1)
         self.in_code = nn.Linear(code, hidden, bias=False)
         self.in_point = nn.Linear(3, hidden, bias=False)
-        self.mlp = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+        self.mlp = nn.Sequential(nn.ReLU(), nn.Linear(hidden, hidden), nn.ReLU(inplace=True),  # h is reused
                                  nn.Linear(hidden, 3))
         self.global_head = nn.Linear(w4, N_LANDMARKS * 3)
-        for head in (self.mlp[-1], self.global_head):
+        # the second stage: fine local features at the first stage's points, its hidden state
+        self.fine_local = nn.Linear(len(FINE_TAPS) * w1 + w2, hidden)
+        self.fine_state = nn.Linear(hidden, hidden, bias=False)
+        self.fine_code = nn.Linear(code, hidden, bias=False)
+        self.fine_mlp = nn.Sequential(nn.ReLU(inplace=True), nn.Linear(hidden, hidden), nn.ReLU(inplace=True),
+                                      nn.Linear(hidden, 3))
+        for head in (self.mlp[-1], self.global_head, self.fine_mlp[-1]):
             nn.init.zeros_(head.weight)
             nn.init.zeros_(head.bias)
         self.register_buffer("mean_rgb", torch.tensor([0.5, 0.5, 0.5]).view(1, 3, 1, 1))
+        self.register_buffer("taps", torch.tensor(FINE_TAPS, dtype=torch.float32) * (2.0 / CROP))
 
-    def forward(self, image: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
+    @staticmethod
+    def _sample(feature: torch.Tensor, grid: torch.Tensor) -> torch.Tensor:
+        """``feature [B, C, h, w]`` at ``grid [B, 468, k, 2]`` (normalised) -> ``[B, 468, k * C]``."""
+        s = F.grid_sample(feature, grid, mode="bilinear", padding_mode="border", align_corners=False)  # [B,C,468,k]
+        return s.permute(0, 2, 3, 1).reshape(grid.shape[0], grid.shape[1], -1)
+
+    def stages(self, image: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Both stages' points: (first ``[B, 468, 3]``, final ``[B, 468, 3]``)."""
         x = image.permute(0, 3, 1, 2) - self.mean_rgb
         f1 = self.stem(x)
         f2 = self.stage2(f1)
@@ -88,14 +107,18 @@ class LandmarkRefiner(nn.Module):
         g = f4.mean(dim=(2, 3))                                    # [B, w4]
         b = landmarks.shape[0]
         grid = ((landmarks[:, :, :2] + 0.5) * (2.0 / CROP) - 1.0).unsqueeze(2)   # [B, 468, 1, 2]
-        s2 = F.grid_sample(f2, grid, mode="bilinear", padding_mode="border", align_corners=False)[..., 0]
-        s3 = F.grid_sample(f3, grid, mode="bilinear", padding_mode="border", align_corners=False)[..., 0]
-        local = torch.cat([s2, s3], 1).transpose(1, 2)             # [B, 468, w2 + w3]
+        local = torch.cat([self._sample(f2, grid), self._sample(f3, grid)], 2)   # [B, 468, w2 + w3]
         point = landmarks * (2.0 / CROP) - torch.tensor([1.0, 1.0, 0.0])
         h = (self.in_local(local) + self.in_global(g).unsqueeze(1) + self.in_code(self.codes).unsqueeze(0)
              + self.in_point(point))
-        offset = self.mlp(h) + self.global_head(g).view(b, N_LANDMARKS, 3)
-        return landmarks + OFFSET_UNIT * offset
+        first = landmarks + OFFSET_UNIT * (self.mlp(h) + self.global_head(g).view(b, N_LANDMARKS, 3))
+        centre = ((first[:, :, :2].detach() + 0.5) * (2.0 / CROP) - 1.0).unsqueeze(2)  # [B, 468, 1, 2]
+        fine = torch.cat([self._sample(f1, centre + self.taps), self._sample(f2, centre)], 2)
+        h2 = self.fine_local(fine) + self.fine_state(torch.relu(h)) + self.fine_code(self.codes).unsqueeze(0)
+        return first, first + FINE_OFFSET_UNIT * self.fine_mlp(h2)
+
+    def forward(self, image: torch.Tensor, landmarks: torch.Tensor) -> torch.Tensor:
+        return self.stages(image, landmarks)[1]
 
 
 class _OneFace(nn.Module):

@@ -46,7 +46,7 @@ def bundle_with_refiner(tmp_path):
     shutil.copytree(default_bundle_path(), dst)
     torch.manual_seed(0)
     net = LandmarkRefiner()
-    for head in (net.mlp[-1], net.global_head):  # non-zero output, so that the check means something
+    for head in (net.mlp[-1], net.global_head, net.fine_mlp[-1]):  # non-zero output, so the check means something
         torch.nn.init.normal_(head.weight, 0.0, 0.01)
     add_refiner_graph(net, dst)
     return dst, net
@@ -88,6 +88,9 @@ def test_training_fits_the_training_samples(refiner_data, tmp_path):
     model, report = train_refiner(data, weight, cfg, log_every=0)
     assert len(report["epochs"]) == 40 and report["n_train"] + report["n_val"] == len(data["identity"])
     refined = predict(model, data["patch"], data["detected"])
+    first = predict(model, data["patch"], data["detected"], stage=1)
+    assert np.abs(refined - first).max() > 1e-3  # the second stage moves the points too
+    assert np.isfinite(report["epochs"][-1]["val_first_stage_weighted"])
     before = landmark_error(data["detected"], data["truth"]).mean()
     after = landmark_error(refined, data["truth"]).mean()
     assert after < 0.8 * before, (before, after)  # it learns (mostly the training identities here)

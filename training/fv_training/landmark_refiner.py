@@ -8,7 +8,7 @@ known geometry (:mod:`fv_training.refiner_data`).
 
 The network is :class:`fv_export.refiner_graph.LandmarkRefiner` (the exporter owns the graph).
 :func:`train_refiner` fits it with a weighted smooth-L1 loss on the truth, in % of the
-inter-ocular distance, with photometric augmentation (gain, gamma, offset, noise, blur);
+inter-ocular distance, on both of its stages' points (deep supervision of the cascade), with photometric augmentation (gain, gamma, offset, noise, blur);
 validation is on held-out identities. ``save_refiner`` / ``load_refiner`` keep the
 weights (:mod:`fv_export.refiner_graph`); ``fv-export refiner`` adds the graph to a bundle.
 """
@@ -40,6 +40,7 @@ class RefinerTrainConfig:
         lr: AdamW peak step size (one-cycle schedule).
         weight_decay: AdamW weight decay.
         w_depth: weight of the relative-depth coordinate in the loss.
+        w_first: weight of the first stage's points in the loss (the final points weigh 1).
         val_fraction: share of the identities held out for validation.
         seed: torch and shuffling seed.
         threads: torch CPU threads.
@@ -50,6 +51,7 @@ class RefinerTrainConfig:
     lr: float = 2e-3
     weight_decay: float = 1e-4
     w_depth: float = 0.3
+    w_first: float = 0.5
     val_fraction: float = 0.1
     seed: int = 0
     threads: int = 2
@@ -103,14 +105,16 @@ def split_identities(identity: np.ndarray, val_fraction: float, seed: int) -> tu
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
-def predict(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray, batch: int = 128) -> np.ndarray:
-    """Refined ``[N, 468, 3]`` for ``patch [N, 192, 192, 3] uint8`` and ``detected [N, 468, 3]``."""
+def predict(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray, batch: int = 128,
+            stage: int = 2) -> np.ndarray:
+    """Refined ``[N, 468, 3]`` for ``patch [N, 192, 192, 3] uint8`` and ``detected [N, 468, 3]``:
+    the final points (``stage`` 2) or the first stage's (1)."""
     model.eval()
     out = []
     with torch.no_grad():
         for i in range(0, len(patch), batch):
             img = torch.from_numpy(patch[i:i + batch]).float() / 255.0
-            out.append(model(img, torch.from_numpy(detected[i:i + batch]).float()).numpy())
+            out.append(model.stages(img, torch.from_numpy(detected[i:i + batch]).float())[stage - 1].numpy())
     return np.concatenate(out) if out else np.zeros((0, N_LANDMARKS, 3), np.float32)
 
 
@@ -145,8 +149,9 @@ def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: Refin
         for step in range(steps_per_epoch):
             idx = np.sort(order[step * cfg.batch:(step + 1) * cfg.batch])
             img = augment(torch.from_numpy(patch[idx]).float() / 255.0, gen)
-            pred = model(img, torch.from_numpy(det[idx]))
-            loss = _loss(pred, torch.from_numpy(truth[idx]), w, cfg.w_depth)
+            first, final = model.stages(img, torch.from_numpy(det[idx]))
+            target = torch.from_numpy(truth[idx])
+            loss = cfg.w_first * _loss(first, target, w, cfg.w_depth) + _loss(final, target, w, cfg.w_depth)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -159,10 +164,13 @@ def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: Refin
         e = {"epoch": epoch + 1, "train_loss": total / steps_per_epoch,
              "val_refined_weighted": float(landmark_error(refined, truth[val_idx], weight).mean()),
              "val_refined": float(landmark_error(refined, truth[val_idx]).mean()),
+             "val_first_stage_weighted": float(landmark_error(predict(model, patch[val_idx], det[val_idx], stage=1),
+                                                              truth[val_idx], weight).mean()),
              "seconds": time.perf_counter() - t0}
         report["epochs"].append(e)
-        LOG.info("epoch %d: train loss %.4f, validation %.2f %% IOD weighted (MediaPipe %.2f %%), %.0f s",
-                 e["epoch"], e["train_loss"], e["val_refined_weighted"], report["val_detected_weighted"], e["seconds"])
+        LOG.info("epoch %d: train loss %.4f, validation %.2f %% IOD weighted (first stage %.2f %%, MediaPipe %.2f %%), "
+                 "%.0f s", e["epoch"], e["train_loss"], e["val_refined_weighted"], e["val_first_stage_weighted"],
+                 report["val_detected_weighted"], e["seconds"])
     model.eval()
     report["seconds"] = time.perf_counter() - t0
     return model, report
