@@ -97,6 +97,11 @@ class LandmarkRefiner(nn.Module):
         s = F.grid_sample(feature, grid, mode="bilinear", padding_mode="border", align_corners=False)  # [B,C,468,k]
         return s.permute(0, 2, 3, 1).reshape(grid.shape[0], grid.shape[1], -1)
 
+    @staticmethod
+    def _grid(points: torch.Tensor) -> torch.Tensor:
+        """``[B, 468, >=2]`` crop pixels (OpenCV indices) -> ``[B, 468, 1, 2]`` ``grid_sample`` coordinates."""
+        return ((points[:, :, :2] + 0.5) * (2.0 / CROP) - 1.0).unsqueeze(2)
+
     def stages(self, image: torch.Tensor, landmarks: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Both stages' points: (first ``[B, 468, 3]``, final ``[B, 468, 3]``)."""
         x = image.permute(0, 3, 1, 2) - self.mean_rgb
@@ -106,13 +111,13 @@ class LandmarkRefiner(nn.Module):
         f4 = self.stage4(f3)
         g = f4.mean(dim=(2, 3))                                    # [B, w4]
         b = landmarks.shape[0]
-        grid = ((landmarks[:, :, :2] + 0.5) * (2.0 / CROP) - 1.0).unsqueeze(2)   # [B, 468, 1, 2]
+        grid = self._grid(landmarks)
         local = torch.cat([self._sample(f2, grid), self._sample(f3, grid)], 2)   # [B, 468, w2 + w3]
         point = landmarks * (2.0 / CROP) - torch.tensor([1.0, 1.0, 0.0])
         h = (self.in_local(local) + self.in_global(g).unsqueeze(1) + self.in_code(self.codes).unsqueeze(0)
              + self.in_point(point))
         first = landmarks + OFFSET_UNIT * (self.mlp(h) + self.global_head(g).view(b, N_LANDMARKS, 3))
-        centre = ((first[:, :, :2].detach() + 0.5) * (2.0 / CROP) - 1.0).unsqueeze(2)  # [B, 468, 1, 2]
+        centre = self._grid(first.detach())
         fine = torch.cat([self._sample(f1, centre + self.taps), self._sample(f2, centre)], 2)
         h2 = self.fine_local(fine) + self.fine_state(torch.relu(h)) + self.fine_code(self.codes).unsqueeze(0)
         return first, first + FINE_OFFSET_UNIT * self.fine_mlp(h2)

@@ -8,9 +8,10 @@ known geometry (:mod:`fv_training.refiner_data`).
 
 The network is :class:`fv_export.refiner_graph.LandmarkRefiner` (the exporter owns the graph).
 :func:`train_refiner` fits it with a weighted smooth-L1 loss on the truth, in % of the
-inter-ocular distance, on both of its stages' points (deep supervision of the cascade), with photometric augmentation (gain, gamma, offset, noise, blur);
-validation is on held-out identities. ``save_refiner`` / ``load_refiner`` keep the
-weights (:mod:`fv_export.refiner_graph`); ``fv-export refiner`` adds the graph to a bundle.
+inter-ocular distance, on both of its stages' points (deep supervision of the cascade), with
+photometric augmentation (gain, gamma, offset, noise, blur); validation is on held-out
+identities. ``save_refiner`` / ``load_refiner`` keep the weights (:mod:`fv_export.refiner_graph`);
+``fv-export refiner`` adds the graph to a bundle.
 """
 
 from __future__ import annotations
@@ -105,17 +106,27 @@ def split_identities(identity: np.ndarray, val_fraction: float, seed: int) -> tu
     return np.flatnonzero(~is_val), np.flatnonzero(is_val)
 
 
-def predict(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray, batch: int = 128,
-            stage: int = 2) -> np.ndarray:
-    """Refined ``[N, 468, 3]`` for ``patch [N, 192, 192, 3] uint8`` and ``detected [N, 468, 3]``:
-    the final points (``stage`` 2) or the first stage's (1)."""
+def predict_stages(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray,
+                   batch: int = 128) -> tuple[np.ndarray, np.ndarray]:
+    """Both stages' points, ``(first [N, 468, 3], final [N, 468, 3])``, for
+    ``patch [N, 192, 192, 3] uint8`` and ``detected [N, 468, 3]`` (one pass)."""
     model.eval()
-    out = []
+    first, final = [], []
     with torch.no_grad():
         for i in range(0, len(patch), batch):
             img = torch.from_numpy(patch[i:i + batch]).float() / 255.0
-            out.append(model.stages(img, torch.from_numpy(detected[i:i + batch]).float())[stage - 1].numpy())
-    return np.concatenate(out) if out else np.zeros((0, N_LANDMARKS, 3), np.float32)
+            a, b = model.stages(img, torch.from_numpy(detected[i:i + batch]).float())
+            first.append(a.numpy())
+            final.append(b.numpy())
+    empty = np.zeros((0, N_LANDMARKS, 3), np.float32)
+    return (np.concatenate(first) if first else empty), (np.concatenate(final) if final else empty)
+
+
+def predict(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray, batch: int = 128,
+            stage: int = 2) -> np.ndarray:
+    """Refined ``[N, 468, 3]``: the final points (``stage`` 2) or the first stage's (1)
+    (see :func:`predict_stages`)."""
+    return predict_stages(model, patch, detected, batch)[stage - 1]
 
 
 def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: RefinerTrainConfig | None = None,
@@ -160,12 +171,11 @@ def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: Refin
             if log_every and (step + 1) % log_every == 0:
                 LOG.info("epoch %d step %d/%d loss %.4f (%.0f s)", epoch + 1, step + 1, steps_per_epoch,
                          total / (step + 1), time.perf_counter() - t0)
-        refined = predict(model, patch[val_idx], det[val_idx])
+        first, refined = predict_stages(model, patch[val_idx], det[val_idx])
         e = {"epoch": epoch + 1, "train_loss": total / steps_per_epoch,
              "val_refined_weighted": float(landmark_error(refined, truth[val_idx], weight).mean()),
              "val_refined": float(landmark_error(refined, truth[val_idx]).mean()),
-             "val_first_stage_weighted": float(landmark_error(predict(model, patch[val_idx], det[val_idx], stage=1),
-                                                              truth[val_idx], weight).mean()),
+             "val_first_stage_weighted": float(landmark_error(first, truth[val_idx], weight).mean()),
              "seconds": time.perf_counter() - t0}
         report["epochs"].append(e)
         LOG.info("epoch %d: train loss %.4f, validation %.2f %% IOD weighted (first stage %.2f %%, MediaPipe %.2f %%), "
@@ -180,4 +190,5 @@ def n_parameters(model: nn.Module) -> int:
     return int(sum(math.prod(p.shape) for p in model.parameters()))
 
 
-__all__ = ["RefinerTrainConfig", "augment", "landmark_error", "predict", "split_identities", "train_refiner"]
+__all__ = ["RefinerTrainConfig", "augment", "landmark_error", "predict", "predict_stages", "split_identities",
+           "train_refiner"]
