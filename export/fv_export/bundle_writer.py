@@ -12,10 +12,8 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import onnx
 import torch
 
-import fv_runtime
 from fv_runtime.atomic import staged_directory
 from fv_runtime.bundle import sha256_file
 from fv_runtime.contract import CONTRACT_VERSION, MANIFEST_NAME, ArraySpec, GraphSpec, Manifest, Names, TensorSpec
@@ -24,7 +22,7 @@ from fv_runtime.model import FaceModel
 from .base_graphs import BASE_ARRAYS, BaseForward
 from .base_model_file import BaseModelArrays
 from .fit_bundle import DEFAULT_FOCAL_FACTOR, EMBEDDING_LAYOUT, write_detection_graphs, write_grad_graphs
-from .onnx_graphs import ExportError, export_module, finish_graph, link_arrays
+from .onnx_graphs import ExportError, export_module, export_versions, finish_graph, link_arrays
 
 log = logging.getLogger(__name__)
 
@@ -136,9 +134,7 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
         )
         provenance = {k: v for k, v in model.meta.items() if k not in ("licence_files", "name", "units")}
         provenance["storage"] = _storage_error(model, stored, np.random.default_rng(seed))
-        provenance["exported_with"] = {
-            "fv": fv_runtime.__version__, "torch": torch.__version__, "onnx": onnx.__version__, "numpy": np.__version__,
-        }
+        provenance["exported_with"] = export_versions()
         files = sorted(p.relative_to(stage).as_posix() for p in stage.rglob("*") if p.is_file())
         manifest = Manifest(
             contract_version=CONTRACT_VERSION,

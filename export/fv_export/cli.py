@@ -1,5 +1,6 @@
 """The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``,
-``fv-export faceverse MODEL.npy -o BUNDLE``, ``fv-export refiner REFINER.pt --bundle BUNDLE``."""
+``fv-export faceverse MODEL.npy -o BUNDLE``, ``fv-export refiner REFINER.pt --bundle BUNDLE``,
+``fv-export grad-graphs --bundle BUNDLE``."""
 
 from __future__ import annotations
 
@@ -55,7 +56,19 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("refiner", help="add a trained landmark refiner (fv-train refiner) to a bundle")
     p.add_argument("weights", type=Path, help="refiner weights (refiner.pt of fv-train refiner)")
     p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
+    p = sub.add_parser("grad-graphs", help="trace a bundle's gradient graphs again with this exporter's losses "
+                                           "(in place; for bundles written by an older fv)")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory (in place)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the autograd parity check (default 0)")
     return parser
+
+
+def _cmd_grad_graphs(args: argparse.Namespace) -> int:
+    from .fit_bundle import retrace_grad_graphs
+
+    names = retrace_grad_graphs(args.bundle, seed=args.seed)
+    log.info("traced %s again in %s", ", ".join(names), args.bundle)
+    return 0
 
 
 def _cmd_refiner(args: argparse.Namespace) -> int:
@@ -101,7 +114,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     try:
-        return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner}[args.command](args)
+        return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner,
+                "grad-graphs": _cmd_grad_graphs}[args.command](args)
     except (ModelFileError, ExportError, BundleError, OSError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1

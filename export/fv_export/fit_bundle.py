@@ -9,17 +9,20 @@ realistic point before the bundle is moved into place.
 from __future__ import annotations
 
 import logging
+import os
 from pathlib import Path
 
 import numpy as np
 import onnxruntime as ort
 import torch
 
-from fv_runtime.contract import META_CONTRACT_VERSION, CONTRACT_VERSION, GraphSpec, Names, TensorSpec
+from fv_runtime.atomic import write_text_atomic
+from fv_runtime.bundle import load_bundle, sha256_file
+from fv_runtime.contract import MANIFEST_NAME, META_CONTRACT_VERSION, CONTRACT_VERSION, GraphSpec, Manifest, Names, TensorSpec
 
 from . import fit_losses as fl
 from .grad_graphs import STAGES, Stage, inputs_to_external, trace_stage
-from .onnx_graphs import ExportError, finish_graph
+from .onnx_graphs import ExportError, export_versions, finish_graph
 from .tflite_to_onnx import convert_tflite
 
 log = logging.getLogger(__name__)
@@ -137,10 +140,11 @@ def check_grad_parity(path: Path, stage: Stage, arrays: dict[str, np.ndarray], r
     return worst
 
 
-def write_grad_graphs(stage_dir: Path, array_files: dict[str, str], rng: np.random.Generator) -> dict[str, GraphSpec]:
-    """Trace every stage of :data:`~fv_export.grad_graphs.STAGES` into ``stage_dir`` with its
-    constant arrays as external data in the bundle's ``.npy`` files (``array_files``: array
-    name -> path relative to the bundle). Returns graph name -> spec."""
+def write_grad_graphs(stage_dir: Path, array_files: dict[str, str], rng: np.random.Generator,
+                      prefix: str = "") -> dict[str, GraphSpec]:
+    """Trace every stage of :data:`~fv_export.grad_graphs.STAGES` into ``stage_dir`` (files
+    ``{prefix}{graph}.onnx``) with its constant arrays as external data in the bundle's ``.npy``
+    files (``array_files``: array name -> path relative to the bundle). Returns graph name -> spec."""
     arrays = {name: np.load(stage_dir / f, allow_pickle=False) for name, f in array_files.items()}
     specs = {}
     for name, stage in STAGES.items():
@@ -148,12 +152,53 @@ def write_grad_graphs(stage_dir: Path, array_files: dict[str, str], rng: np.rand
                                                         **{a: arrays[a] for a in stage.arrays}}.items()}
         proto = trace_stage(stage, example)
         inputs_to_external(proto, {a: (array_files[a], stage_dir / array_files[a]) for a in stage.arrays})
-        file = f"{name}.onnx"
+        file = f"{prefix}{name}.onnx"
         finish_graph(proto, name, stage_dir / file)
         err = check_grad_parity(stage_dir / file, stage, arrays, rng)
         log.info("graph %s: loss and gradients match torch autograd to %.1e", name, err)
         specs[name] = grad_graph_spec(stage, file)
     return specs
+
+
+def retrace_grad_graphs(bundle_dir: Path | str, seed: int = 0) -> list[str]:
+    """Trace the gradient graphs of an existing bundle again with this exporter's losses (same
+    inputs and outputs, so any runtime of the same contract runs them) and put them in place
+    of the old ones: for bundles written before a change to :mod:`fv_export.fit_losses`.
+
+    The new graphs are traced next to the old ones under scratch names and checked against
+    torch autograd (:func:`check_grad_parity`) before they replace the old files; then the
+    manifest (file sha256s) is replaced atomically. An interruption between the two leaves a
+    bundle that fails its sha256 check with a message naming the file; running this again
+    repairs it.
+
+    Returns the names of the graphs written.
+
+    Raises:
+        ExportError: the bundle has no fitting part (no landmark embedding), or a traced graph
+            differs from autograd.
+    """
+    bundle = load_bundle(bundle_dir)
+    root, m = bundle.root, bundle.manifest
+    missing = [name for name in STAGES if name not in m.graphs]
+    if missing:
+        raise ExportError(f"{root} lacks the gradient graphs {', '.join(missing)}: a bundle without a landmark "
+                          "embedding has none to trace again")
+    array_files = {name: spec.file for name, spec in m.arrays.items()}
+    prefix = ".retrace."
+    try:
+        scratch = write_grad_graphs(root, array_files, np.random.default_rng(seed), prefix=prefix)
+        specs = {name: grad_graph_spec(STAGES[name], spec.file.removeprefix(prefix)) for name, spec in scratch.items()}
+        for name, spec in specs.items():
+            os.replace(root / scratch[name].file, root / spec.file)
+    finally:
+        for left in root.glob(f"{prefix}*"):
+            left.unlink()
+    files = {**m.files, **{spec.file: sha256_file(root / spec.file) for spec in specs.values()}}
+    manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, {**m.graphs, **specs}, files, m.licences,
+                        {**m.provenance, "grad_graphs_retraced_with": export_versions()})
+    write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
+    load_bundle(root).check_graphs()
+    return sorted(specs)
 
 
 def write_detection_graphs(stage_dir: Path, mediapipe_dir: Path) -> dict[str, GraphSpec]:

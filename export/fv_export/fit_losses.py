@@ -12,6 +12,14 @@ Conventions (also recorded in the bundle manifest):
   ``d = -Z`` (image pixels, origin at the top-left corner, v down);
 - light ``[27]``: 9 second-order spherical-harmonics coefficients per RGB channel
   (``light.reshape(3, 9)``), applied to camera-space normals.
+
+Layout. Inside the losses, per-point quantities are coordinate-major, ``[k, m]`` (one row per
+coordinate or attribute, one column per vertex, landmark or pixel; the ``_cm`` functions), and
+gathers and scatters over the mesh work on row-major ``[m, k]`` tables (transposed at the
+boundary). onnxruntime broadcasts ``[m, k]`` against ``[m, 1]``, ``[1, k]`` or a scalar, for
+small ``k``, one row at a time (about 80 times slower than the same work in ``[k, m]``, measured
+in ``benchmarks/fit_speed.py``'s graph profile); ``[k, m]`` against ``[1, m]`` or ``[k, 1]`` is
+vectorised. The public functions keep the row-major shapes of their docstrings.
 """
 
 from __future__ import annotations
@@ -34,27 +42,37 @@ def euler_to_matrix(angles: torch.Tensor) -> torch.Tensor:
     return rz @ ry @ rx
 
 
+def rows(x: torch.Tensor, idx: tuple[int, ...], scale: tuple[float, ...] | None = None) -> torch.Tensor:
+    """``x[idx] * scale`` of a coordinate-major ``x [k, m]`` -> ``[len(idx), m]``, as a matmul
+    with a constant selection matrix: the gradient of an index is a scatter into a zero tensor
+    (one ScatterND per row in ONNX), the gradient of a matmul a matmul."""
+    sel = [[0.0] * x.shape[0] for _ in idx]
+    for j, i in enumerate(idx):
+        sel[j][i] = 1.0 if scale is None else scale[j]
+    return torch.tensor(sel, dtype=x.dtype) @ x
+
+
+def model_to_camera_cm(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+    """``[3, m]`` model-frame points -> ``[3, m]`` camera-frame points under ``pose [6]``."""
+    return euler_to_matrix(pose[:3]) @ points + pose[3:].reshape(3, 1)
+
+
+def camera_to_screen_cm(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``[3, m]`` camera-frame points -> (``[2, m]`` image pixels, ``[1, m]`` positive depth)."""
+    depth = rows(points, (2,), (-1.0,))
+    uv = camera[1:3].reshape(2, 1) + camera[0] * rows(points, (0, 1), (1.0, -1.0)) / depth
+    return uv, depth
+
+
 def model_to_camera(vertices: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """``[n, 3]`` model-frame points -> ``[n, 3]`` camera-frame points under ``pose [6]``."""
-    return vertices @ euler_to_matrix(pose[:3]).T + pose[3:]
-
-
-def columns(x: torch.Tensor, idx: tuple[int, ...], scale: tuple[float, ...] | None = None) -> torch.Tensor:
-    """``x[:, idx] * scale`` as a matmul with a constant selection matrix: ``[m, k]`` -> ``[m, len(idx)]``.
-
-    Traced graphs use this instead of column indexing: the gradient of an index is a scatter
-    into a zero tensor (one ScatterND per column in ONNX), the gradient of a matmul a matmul."""
-    sel = torch.zeros(x.shape[1], len(idx), dtype=x.dtype)
-    for j, i in enumerate(idx):
-        sel[i, j] = 1.0 if scale is None else scale[j]
-    return x @ sel
+    return model_to_camera_cm(vertices.T, pose).T
 
 
 def camera_to_screen(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``[n, 3]`` camera-frame points -> (``[n, 2]`` image pixels, ``[n]`` positive depth)."""
-    depth = columns(points, (2,), (-1.0,))  # [n, 1]
-    uv = camera[1:3] + camera[0] * columns(points, (0, 1), (1.0, -1.0)) / depth
-    return uv, depth.reshape(-1)
+    uv, depth = camera_to_screen_cm(points.T, camera)
+    return uv.T, depth.reshape(-1)
 
 
 def linear_offset(coeffs: torch.Tensor, std: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
@@ -68,14 +86,27 @@ def face_vertices(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp
     return flat.reshape(-1, 3)
 
 
-def landmark_corners(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
-                     lm_vertices) -> torch.Tensor:
-    """The corners of each landmark's triangle, ``[L, 3, 3]``, computed from the basis columns
-    of those vertices only (the landmark stage needs no other vertex)."""
-    cols = (lm_vertices.reshape(-1, 1) * 3 + torch.arange(3)).reshape(-1)  # [9L]
+def landmark_points_cm(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
+                       lm_vertices, lm_bary) -> torch.Tensor:
+    """The landmarks on the surface, ``[3, L]``, computed from the basis columns of their
+    triangles' corners only (the landmark stage needs no other vertex). ``lm_vertices [L, 3]``
+    int, ``lm_bary [L, 3]``."""
+    # columns ordered (coordinate, corner, landmark), so the corners come out as [3, 3, L]
+    cols = (torch.arange(3).reshape(3, 1, 1) + 3 * lm_vertices.T.reshape(1, 3, -1)).reshape(-1)  # [9L]
     flat = (mean_shape.reshape(-1)[cols] + (shape * shape_std) @ shape_basis[:, cols].float()
             + (exp * exp_std) @ exp_basis[:, cols].float())
-    return flat.reshape(-1, 3, 3)
+    return (flat.reshape(3, 3, -1) * lm_bary.T.reshape(1, 3, -1)).sum(dim=1)
+
+
+def surface_points_cm(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
+    """Landmarks on the surface: ``vertices [n, 3]``, ``lm_vertices [L, 3]`` int, ``lm_bary [L, 3]`` -> ``[3, L]``."""
+    corners = vertices[lm_vertices].permute(2, 1, 0)  # [3 coordinates, 3 corners, L]
+    return (corners * lm_bary.T.reshape(1, 3, -1)).sum(dim=1)
+
+
+def landmark_points(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
+    """Landmarks on the surface: ``vertices [n,3]``, ``lm_vertices [L,3]`` int, ``lm_bary [L,3]`` -> ``[L,3]``."""
+    return surface_points_cm(vertices, lm_vertices, lm_bary).T
 
 
 def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
@@ -83,56 +114,61 @@ def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
     return (mean_tex.reshape(-1) + linear_offset(tex, tex_std, tex_basis)).reshape(-1, 3)
 
 
-def safe_normalize(v: torch.Tensor) -> torch.Tensor:
-    """Rows of ``v [n, 3]`` scaled to unit length; zero rows stay zero with finite gradients."""
-    return v * torch.rsqrt((v * v).sum(dim=1, keepdim=True) + EPS)
+def safe_normalize_cm(v: torch.Tensor) -> torch.Tensor:
+    """Columns of ``v [3, m]`` scaled to unit length; zero columns stay zero with finite gradients."""
+    return v * torch.rsqrt((v * v).sum(dim=0, keepdim=True) + EPS)
 
 
-def cross(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-    """Row-wise cross product of ``[m, 3]`` tensors (written with :func:`columns`)."""
-    return columns(a, (1, 2, 0)) * columns(b, (2, 0, 1)) - columns(a, (2, 0, 1)) * columns(b, (1, 2, 0))
+def cross_cm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+    """Column-wise cross product of ``[3, m]`` tensors."""
+    return rows(a, (1, 2, 0)) * rows(b, (2, 0, 1)) - rows(a, (2, 0, 1)) * rows(b, (1, 2, 0))
+
+
+def vertex_normals_cm(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+    """Area-weighted unit vertex normals ``[3, n]`` of ``vertices [3, n]``, ``triangles [t, 3]``."""
+    table = vertices.T  # [n, 3]: rows are gathered and scattered
+    a, b, c = (table[triangles[:, k]].T for k in range(3))  # [3, t] each
+    face_n = cross_cm(b - a, c - a).T  # [t, 3]
+    acc = torch.zeros_like(table)
+    for k in range(3):
+        acc = acc.index_add(0, triangles[:, k], face_n)
+    return safe_normalize_cm(acc.T)
 
 
 def vertex_normals(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals ``[n, 3]`` of ``vertices [n, 3]``, ``triangles [t, 3]``."""
-    a, b, c = vertices[triangles[:, 0]], vertices[triangles[:, 1]], vertices[triangles[:, 2]]
-    face_n = cross(b - a, c - a)
-    acc = torch.zeros_like(vertices)
-    for k in range(3):
-        acc = acc.index_add(0, triangles[:, k], face_n)
-    return safe_normalize(acc)
+    return vertex_normals_cm(vertices.T, triangles).T
 
 
-def sh_basis(normals: torch.Tensor) -> torch.Tensor:
+def sh_basis_cm(normals: torch.Tensor) -> torch.Tensor:
     """Real spherical harmonics up to band 2 (Lambertian-convolved, Ramamoorthi & Hanrahan
-    2001 constants folded in) of unit normals ``[p, 3]`` -> ``[p, 9]``:
+    2001 constants folded in) of unit normals ``[3, p]`` -> ``[9, p]``:
     ``[1, y, z, x, xy, yz, 3z^2 - 1, xz, x^2 - y^2]`` times their constants."""
     a0, a1, a2 = math.pi, 2 * math.pi / 3, math.pi / 4
     c0 = 1 / math.sqrt(4 * math.pi)
     c1 = math.sqrt(3 / (4 * math.pi))
     c2 = 3 * math.sqrt(5 / (12 * math.pi))
     k1, k2, k3 = a1 * c1, a2 * c2, a2 * 0.5 * c2 / math.sqrt(3)
-    linear = columns(normals, (1, 2, 0), (-k1, k1, -k1))
+    linear = rows(normals, (1, 2, 0), (-k1, k1, -k1))
     # products xy, yz, zz, xz, xx, yy, then the five band-2 terms as their combinations
-    prod = columns(normals, (0, 1, 2, 0, 0, 1)) * columns(normals, (1, 2, 2, 2, 0, 1))
-    mix = torch.zeros(6, 5, dtype=normals.dtype)
-    mix[0, 0], mix[1, 1], mix[2, 2], mix[3, 3] = k2, -k2, 3 * k3, -k2
-    mix[4, 4], mix[5, 4] = a2 * 0.5 * c2, -a2 * 0.5 * c2
-    offset = torch.zeros(5, dtype=normals.dtype)
-    offset[2] = -k3
-    quadratic = prod @ mix + offset
-    constant = torch.full_like(linear[:, :1], a0 * c0)
-    return torch.cat([constant, linear, quadratic], dim=1)
+    prod = rows(normals, (0, 1, 2, 0, 0, 1)) * rows(normals, (1, 2, 2, 2, 0, 1))  # [6, p]
+    mix = [[0.0] * 6 for _ in range(5)]
+    mix[0][0], mix[1][1], mix[2][2], mix[3][3] = k2, -k2, 3 * k3, -k2
+    mix[4][4], mix[4][5] = a2 * 0.5 * c2, -a2 * 0.5 * c2
+    offset = torch.tensor([[0.0], [0.0], [-k3], [0.0], [0.0]], dtype=normals.dtype)
+    quadratic = torch.tensor(mix, dtype=normals.dtype) @ prod + offset
+    constant = torch.full_like(linear[:1], a0 * c0)
+    return torch.cat([constant, linear, quadratic], dim=0)
 
 
-def landmark_points(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
-    """Landmarks on the surface: ``vertices [n,3]``, ``lm_vertices [L,3]`` int, ``lm_bary [L,3]`` -> ``[L,3]``."""
-    return (vertices[lm_vertices] * lm_bary[..., None]).sum(dim=1)
+def sh_basis(normals: torch.Tensor) -> torch.Tensor:
+    """:func:`sh_basis_cm` of row-major unit normals: ``[p, 3]`` -> ``[p, 9]``."""
+    return sh_basis_cm(normals.T).T
 
 
 def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_depth
                   ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Landmark terms of the model's surface points ``points [L, 3]`` (model frame).
+    """Landmark terms of the model's surface points ``points [3, L]`` (model frame, coordinate-major).
 
     Returns ``(l_2d, l_depth, uv [L, 2])``: ``l_2d`` the weighted mean squared pixel distance
     to ``lm_target [L, 2]``; ``l_depth`` the weighted mean squared difference between the
@@ -140,18 +176,18 @@ def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_d
     camera), and ``lm_depth [L]`` minus its weighted mean (the MediaPipe landmarks' z, which
     uses the scale of x); weights ``lm_weight [L]``.
     """
-    cam = model_to_camera(points, pose)
-    uv, depth = camera_to_screen(cam, camera)
+    uv, depth = camera_to_screen_cm(model_to_camera_cm(points, pose), camera)  # [2, L], [1, L]
+    depth = depth.reshape(-1)
     total = lm_weight.sum() + EPS
-    l_2d = (((uv - lm_target) ** 2).sum(dim=1) * lm_weight).sum() / total
+    l_2d = (((uv - lm_target.T) ** 2).sum(dim=0) * lm_weight).sum() / total
     mean_depth = (depth * lm_weight).sum() / total
     rel = camera[0] * (depth - mean_depth) / mean_depth
     target = lm_depth - (lm_depth * lm_weight).sum() / total
     l_depth = ((rel - target) ** 2 * lm_weight).sum() / total
-    return l_2d, l_depth, uv
+    return l_2d, l_depth, uv.T
 
 
-def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
+def shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
     """Render given pixels with SH lighting: the differentiable shading of DESIGN §5.
 
     Args:
@@ -161,42 +197,48 @@ def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pi
         pixel_xy: ``[p, 2]`` pixel centres (image pixels) covered by the mesh.
         pixel_tri: ``[p]`` int, the visible triangle at each pixel (from a rasterizer).
 
-    Returns ``[p, 3]`` shaded colour: albedo (perspective-correct barycentric interpolation)
-    times the SH irradiance of the interpolated camera-space normal.
+    Returns ``[3, p]`` shaded colour (coordinate-major): albedo (perspective-correct
+    barycentric interpolation) times the SH irradiance of the interpolated camera-space normal.
     """
-    cam = model_to_camera(vertices, pose)
-    screen, depth = camera_to_screen(cam, camera)
-    normals = vertex_normals(cam, triangles)
+    cam = model_to_camera_cm(vertices.T, pose)  # [3, n]
+    screen, depth = camera_to_screen_cm(cam, camera)
+    normals = vertex_normals_cm(cam, triangles)
     corners = triangles[pixel_tri]  # [p, 3]
-    i0, i1, i2 = corners[:, 0], corners[:, 1], corners[:, 2]
-    # one table of per-vertex attributes, gathered once per corner; columns split by matmuls
-    table = torch.cat([screen, depth[:, None], normals, colours], dim=1)  # [n, 9]
-    t0, t1, t2 = table[i0], table[i1], table[i2]  # [p, 9]
+    # one row-major table of per-vertex attributes, gathered once per corner, then [9, p]
+    table = torch.cat([screen, depth, normals, colours.T], dim=0).T  # [n, 9]
+    t0, t1, t2 = (table[corners[:, k]].T for k in range(3))  # [9, p] each
     xy = (0, 1)
-    a, b, c = columns(t0, xy), columns(t1, xy), columns(t2, xy)
-    ones = torch.ones(2, 1, dtype=a.dtype)
+    a, b, c = rows(t0, xy), rows(t1, xy), rows(t2, xy)
+    pxy = pixel_xy.T  # [2, p]
+    ones = torch.ones(1, 2, dtype=a.dtype)
 
-    def cross2(u, v):  # u0 v1 - u1 v0, [p, 1]
-        return (u * columns(v, (1, 0), (1.0, -1.0))) @ ones
+    def cross2(u, v):  # u0 v1 - u1 v0, [1, p]
+        return ones @ (u * rows(v, (1, 0), (1.0, -1.0)))
 
     area = cross2(b - a, c - a)
     area = torch.where(area.abs() > EPS, area, torch.full_like(area, EPS))
-    l0 = cross2(b - pixel_xy, c - pixel_xy) / area
-    l1 = cross2(c - pixel_xy, a - pixel_xy) / area
+    l0 = cross2(b - pxy, c - pxy) / area
+    l1 = cross2(c - pxy, a - pxy) / area
     l2 = 1.0 - l0 - l1
-    w0, w1, w2 = l0 / columns(t0, (2,)), l1 / columns(t1, (2,)), l2 / columns(t2, (2,))
+    w0, w1, w2 = l0 / rows(t0, (2,)), l1 / rows(t1, (2,)), l2 / rows(t2, (2,))
     total = w0 + w1 + w2
-    w0, w1, w2 = w0 / total, w1 / total, w2 / total  # perspective-correct barycentrics, [p, 1] each
+    w0, w1, w2 = w0 / total, w1 / total, w2 / total  # perspective-correct barycentrics, [1, p] each
     attrs = (3, 4, 5, 6, 7, 8)  # normal, albedo
-    mixed = columns(t0, attrs) * w0 + columns(t1, attrs) * w1 + columns(t2, attrs) * w2  # [p, 6]
-    normal = safe_normalize(columns(mixed, (0, 1, 2)))
-    albedo = columns(mixed, (3, 4, 5))
-    return albedo * (sh_basis(normal) @ light.reshape(3, 9).T)
+    mixed = rows(t0, attrs) * w0 + rows(t1, attrs) * w1 + rows(t2, attrs) * w2  # [6, p]
+    normal = safe_normalize_cm(rows(mixed, (0, 1, 2)))
+    albedo = rows(mixed, (3, 4, 5))
+    return albedo * (light.reshape(3, 9) @ sh_basis_cm(normal))
+
+
+def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
+    """:func:`shade_pixels_cm` transposed: ``[p, 3]``."""
+    return shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri).T
 
 
 def photometric_term(rendered, pixel_rgb, pixel_weight) -> torch.Tensor:
-    """Weighted mean over pixels of the squared RGB error: ``[p,3]``, ``[p,3]``, ``[p]`` -> scalar."""
-    err = ((rendered - pixel_rgb) ** 2).sum(dim=1)
+    """Weighted mean over pixels of the squared RGB error: ``rendered [3, p]`` (coordinate-major),
+    ``pixel_rgb [p, 3]``, ``pixel_weight [p]`` -> scalar."""
+    err = ((rendered - pixel_rgb.T) ** 2).sum(dim=0)
     return (err * pixel_weight).sum() / (pixel_weight.sum() + EPS)
 
 

@@ -31,6 +31,13 @@ class ExportError(RuntimeError):
     """The exporter produced a graph that does not do what it must."""
 
 
+def export_versions() -> dict[str, str]:
+    """The versions that wrote a bundle's graphs (its manifest's provenance records them)."""
+    import fv_runtime
+
+    return {"fv": fv_runtime.__version__, "torch": torch.__version__, "onnx": onnx.__version__, "numpy": np.__version__}
+
+
 def export_module(module: torch.nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> onnx.ModelProto:
     """Trace ``module(*args)`` to an ONNX model with the given input and output names."""
     module.eval()

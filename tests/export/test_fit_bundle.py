@@ -77,3 +77,33 @@ def test_bundle_graphs_match_autograd_on_fresh_inputs(bundle_dir, stage_name, fi
         for name, g, w in zip(stage.outputs, got, autograd_reference(stage, feeds, arrays)):
             err = np.abs(g - w).max() / max(np.abs(w).max(), 1e-12)
             assert err <= GRAD_TOLERANCE, f"{stage_name} {name}: {err:.2e}"
+
+
+def test_grad_graphs_command_traces_a_bundle_again(fit_bundle, tiny_bundle_dir, tmp_path, caplog):
+    """``fv-export grad-graphs``: the graphs of a bundle are traced again in place (here the same
+    losses, so the same bytes); the bundle stays valid; a bundle without an embedding is refused
+    and left as it was."""
+    import shutil
+
+    from fv_export.cli import main
+
+    copy = tmp_path / "fit"
+    shutil.copytree(fit_bundle, copy)
+    before = {f: (copy / f).read_bytes() for f in ("fit_landmarks.onnx", "fit_photo.onnx")}
+    (copy / "fit_photo.onnx").write_bytes(b"damaged")
+    with pytest.raises(BundleError, match="sha256"):
+        load_bundle(copy)
+    (copy / "fit_photo.onnx").write_bytes(before["fit_photo.onnx"])
+    assert main(["grad-graphs", "--bundle", str(copy)]) == 0
+    bundle = load_bundle(copy)
+    bundle.check_graphs()
+    assert {f: (copy / f).read_bytes() for f in before} == before
+    assert "grad_graphs_retraced_with" in bundle.manifest.provenance
+    assert not list(copy.glob(".retrace*"))
+
+    plain = tmp_path / "plain"
+    shutil.copytree(tiny_bundle_dir, plain)
+    manifest = (plain / "manifest.json").read_bytes()
+    assert main(["grad-graphs", "--bundle", str(plain)]) == 1
+    assert "lacks the gradient graphs fit_landmarks" in caplog.text
+    assert (plain / "manifest.json").read_bytes() == manifest

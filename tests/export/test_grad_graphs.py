@@ -119,3 +119,45 @@ def test_aux_outputs(exported, arrays):
     assert out["landmarks_2d"].shape == (N_LMS, 2)
     if "rendered" in out:
         assert out["rendered"].shape == (200, 3) and np.isfinite(out["rendered"]).all()
+
+
+def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays):
+    """The coordinate-major torch code against the runtime's row-major numpy: vertex normals,
+    SH basis, and a pixel placed on a triangle corner shades as that vertex's albedo under
+    the SH light of its normal; the landmark points are the barycentric mixes of their corners."""
+    from fv_runtime.camera import camera_to_screen, model_to_camera
+    from fv_runtime.render import vertex_normals
+    from fv_runtime.sh import sh_basis, shade
+
+    rng = np.random.default_rng()
+    d = data_inputs(arrays, rng, 10)
+    t = {k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items()}
+    verts = arrays["mean_shape"] + rng.normal(0, 0.1, arrays["mean_shape"].shape).astype(np.float32)
+    tris = arrays["triangles"]
+    cam = model_to_camera(verts, d["pose"])
+    got = fl.vertex_normals(torch.from_numpy(cam), t["triangles"].long()).numpy()
+    np.testing.assert_allclose(got, vertex_normals(cam, tris), atol=1e-5)
+    unit = rng.normal(size=(50, 3))
+    unit /= np.linalg.norm(unit, axis=1, keepdims=True)
+    np.testing.assert_allclose(fl.sh_basis(torch.from_numpy(unit)).numpy(), sh_basis(unit), atol=1e-12)
+
+    tri = rng.integers(0, len(tris), 40)
+    corner = rng.integers(0, 3, 40)
+    vid = tris[tri, corner]
+    screen = camera_to_screen(cam, d["camera"])
+    colours = rng.uniform(0.2, 0.9, verts.shape).astype(np.float32)
+    light = d["light"].astype(np.float32)
+    shaded = fl.shade_pixels(torch.from_numpy(verts), torch.from_numpy(colours), torch.from_numpy(d["pose"]),
+                             torch.from_numpy(light), torch.from_numpy(d["camera"]), t["triangles"].long(),
+                             torch.from_numpy(screen[vid, :2]), torch.from_numpy(tri).long()).numpy()
+    want = shade(colours[vid], vertex_normals(cam, tris)[vid], light)
+    np.testing.assert_allclose(shaded, want, atol=2e-4)
+
+    lm = fl.landmark_points(torch.from_numpy(verts), t["lm_vertices"].long(), t["lm_bary"]).numpy()
+    np.testing.assert_allclose(lm, (verts[arrays["lm_vertices"]] * arrays["lm_bary"][..., None]).sum(1), atol=1e-5)
+    geometry = (torch.from_numpy(d["shape"]).float(), torch.from_numpy(d["exp"]).float(), t["mean_shape"],
+                t["shape_basis"], t["shape_std"], t["exp_basis"], t["exp_std"])
+    from_basis = fl.landmark_points_cm(*geometry, t["lm_vertices"].long(), t["lm_bary"]).numpy().T
+    full = fl.face_vertices(*geometry).numpy()
+    np.testing.assert_allclose(from_basis, (full[arrays["lm_vertices"]] * arrays["lm_bary"][..., None]).sum(1),
+                               atol=1e-5)
