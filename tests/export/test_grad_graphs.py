@@ -78,7 +78,8 @@ def exported(request, arrays, tmp_path_factory):
     proto = trace_stage(stage, example)
     inputs_to_external(proto, {k: (f"arrays/{k}.npy", root / "arrays" / f"{k}.npy") for k in stage.arrays})
     finish_graph(proto, stage.name, root / f"{stage.name}.onnx")
-    return stage, ort.InferenceSession(str(root / f"{stage.name}.onnx"), providers=["CPUExecutionProvider"])
+    path = root / f"{stage.name}.onnx"
+    return stage, ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]), path
 
 
 def autograd_reference(stage, feeds, arrays):
@@ -92,14 +93,14 @@ def autograd_reference(stage, feeds, arrays):
 
 
 def test_graph_inputs_are_parameters_and_data_only(exported):
-    stage, sess = exported
+    stage, sess, _ = exported
     assert [i.name for i in sess.get_inputs()] == list(stage.params + stage.data)
     assert [o.name for o in sess.get_outputs()] == list(stage.outputs)
 
 
 @pytest.mark.parametrize("n_pixels", [300, 1234])
 def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels):
-    stage, sess = exported
+    stage, sess, _ = exported
     rng = np.random.default_rng()  # fresh random inputs every run
     for _ in range(3):
         feeds = as_feeds(data_inputs(arrays, rng, n_pixels), stage.params + stage.data)
@@ -113,7 +114,7 @@ def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels):
 
 
 def test_aux_outputs(exported, arrays):
-    stage, sess = exported
+    stage, sess, _ = exported
     feeds = as_feeds(data_inputs(arrays, np.random.default_rng(3), 200), stage.params + stage.data)
     out = dict(zip(stage.outputs, sess.run(None, feeds)))
     assert out["landmarks_2d"].shape == (N_LMS, 2)
@@ -161,3 +162,35 @@ def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays):
     full = fl.face_vertices(*geometry).numpy()
     np.testing.assert_allclose(from_basis, (full[arrays["lm_vertices"]] * arrays["lm_bary"][..., None]).sum(1),
                                atol=1e-5)
+
+
+def _same_shape(a, b):
+    """Shapes equal, symbolic dimensions matching anything."""
+    return len(a) == len(b) and all(isinstance(x, str) or isinstance(y, str) or x == y for x, y in zip(a, b))
+
+
+def test_traced_graphs_broadcast_only_along_long_rows(exported):
+    """No elementwise op of the traced graph broadcasts into a row-major ``[m, k]`` result with
+    a short last axis (``k <= 9``) and a long first one: onnxruntime runs those one row at a
+    time, about 80 times slower than the coordinate-major ``[k, m]`` that fit_losses uses.
+    (Filling a tensor from a scalar, ``Expand`` of a rank-0 value, is fast and allowed.)"""
+    import onnx
+    from onnx import shape_inference
+
+    stage, _, path = exported
+    model = shape_inference.infer_shapes(onnx.load(path, load_external_data=False))
+    dims = {v.name: [d.dim_value if d.HasField("dim_value") else (d.dim_param or "?") for d in v.type.tensor_type.shape.dim]
+            for v in [*model.graph.value_info, *model.graph.input, *model.graph.output]}
+    dims.update({i.name: list(i.dims) for i in model.graph.initializer})
+    slow = []
+    for node in model.graph.node:
+        if node.op_type not in {"Add", "Sub", "Mul", "Div", "Pow", "Where", "Max", "Min", "Expand"}:
+            continue
+        out = dims.get(node.output[0])
+        if (not out or len(out) < 2 or not isinstance(out[-1], int) or out[-1] > 9
+                or (isinstance(out[0], int) and out[0] < N_LMS)):
+            continue
+        ins = [dims.get(x) for x in (node.input[:1] if node.op_type == "Expand" else node.input)]
+        if any(s is not None and not (node.op_type == "Expand" and not s) and not _same_shape(s, out) for s in ins):
+            slow.append((node.op_type, ins, out))
+    assert not slow, f"{stage.name}: row-wise broadcasts {slow[:5]}"
