@@ -17,7 +17,7 @@ Layout. Inside the losses, per-point quantities are coordinate-major, ``[k, m]``
 coordinate or attribute, one column per vertex, landmark or pixel; the ``_cm`` functions), and
 gathers and scatters over the mesh work on row-major ``[m, k]`` tables (transposed at the
 boundary). onnxruntime broadcasts ``[m, k]`` against ``[m, 1]``, ``[1, k]`` or a scalar, for
-small ``k``, one row at a time (40 to 200 times slower than the same work in ``[k, m]``:
+small ``k``, one row at a time (30 to 100 times slower than the same work in ``[k, m]``:
 ``benchmarks/grad_graph_speed.py``); ``[k, m]`` against ``[1, m]`` or ``[k, 1]`` is vectorised. The public functions keep the row-major shapes of their docstrings.
 """
 

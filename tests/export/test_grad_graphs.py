@@ -172,7 +172,7 @@ def _same_shape(a, b):
 def test_traced_graphs_broadcast_only_along_long_rows(exported):
     """No elementwise op of the traced graph broadcasts into a row-major ``[m, k]`` result with
     a short last axis (``k <= 9``) and a long first one: onnxruntime runs those one row at a
-    time, 40 to 200 times slower than the coordinate-major ``[k, m]`` that fit_losses uses.
+    time, 30 to 100 times slower than the coordinate-major ``[k, m]`` that fit_losses uses.
     (Filling a tensor from a scalar, ``Expand`` of a rank-0 value, is fast and allowed.)"""
     import onnx
     from onnx import shape_inference
