@@ -160,16 +160,19 @@ def write_grad_graphs(stage_dir: Path, array_files: dict[str, str], rng: np.rand
     return specs
 
 
+SCRATCH_PREFIX = ".retrace."  # graphs being traced again, next to the bundle's own
+
+
 def retrace_grad_graphs(bundle_dir: Path | str, seed: int = 0) -> list[str]:
     """Trace the gradient graphs of an existing bundle again with this exporter's losses (same
     inputs and outputs, so any runtime of the same contract runs them) and put them in place
     of the old ones: for bundles written before a change to :mod:`fv_export.fit_losses`.
 
-    The new graphs are traced next to the old ones under scratch names and checked against
-    torch autograd (:func:`check_grad_parity`) before they replace the old files; then the
-    manifest (file sha256s) is replaced atomically. An interruption between the two leaves a
-    bundle that fails its sha256 check with a message naming the file; running this again
-    repairs it.
+    The new graphs are traced next to the old ones under scratch names
+    (:data:`SCRATCH_PREFIX`) and checked against torch autograd (:func:`check_grad_parity`);
+    only then are they renamed over the old files, right before the new manifest (file
+    sha256s) is renamed over the old one. A run interrupted while tracing leaves scratch files,
+    which the next run removes first.
 
     Returns the names of the graphs written.
 
@@ -177,26 +180,30 @@ def retrace_grad_graphs(bundle_dir: Path | str, seed: int = 0) -> list[str]:
         ExportError: the bundle has no fitting part (no landmark embedding), or a traced graph
             differs from autograd.
     """
-    bundle = load_bundle(bundle_dir)
-    root, m = bundle.root, bundle.manifest
+    root = Path(bundle_dir)
+    if root.is_dir():
+        for left in root.glob(f"{SCRATCH_PREFIX}*"):  # an interrupted earlier run
+            left.unlink()
+    bundle = load_bundle(root)
+    m = bundle.manifest
     missing = [name for name in STAGES if name not in m.graphs]
     if missing:
         raise ExportError(f"{root} lacks the gradient graphs {', '.join(missing)}: a bundle without a landmark "
                           "embedding has none to trace again")
     array_files = {name: spec.file for name, spec in m.arrays.items()}
-    prefix = ".retrace."
     try:
-        scratch = write_grad_graphs(root, array_files, np.random.default_rng(seed), prefix=prefix)
-        specs = {name: grad_graph_spec(STAGES[name], spec.file.removeprefix(prefix)) for name, spec in scratch.items()}
+        scratch = write_grad_graphs(root, array_files, np.random.default_rng(seed), prefix=SCRATCH_PREFIX)
+        specs = {name: grad_graph_spec(STAGES[name], spec.file.removeprefix(SCRATCH_PREFIX))
+                 for name, spec in scratch.items()}
+        files = {**m.files, **{specs[name].file: sha256_file(root / spec.file) for name, spec in scratch.items()}}
+        manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, {**m.graphs, **specs}, files, m.licences,
+                            {**m.provenance, "grad_graphs_retraced_with": export_versions()})
         for name, spec in specs.items():
             os.replace(root / scratch[name].file, root / spec.file)
+        write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
     finally:
-        for left in root.glob(f"{prefix}*"):
+        for left in root.glob(f"{SCRATCH_PREFIX}*"):
             left.unlink()
-    files = {**m.files, **{spec.file: sha256_file(root / spec.file) for spec in specs.values()}}
-    manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, {**m.graphs, **specs}, files, m.licences,
-                        {**m.provenance, "grad_graphs_retraced_with": export_versions()})
-    write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
     load_bundle(root).check_graphs()
     return sorted(specs)
 

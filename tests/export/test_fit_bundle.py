@@ -81,8 +81,8 @@ def test_bundle_graphs_match_autograd_on_fresh_inputs(bundle_dir, stage_name, fi
 
 def test_grad_graphs_command_traces_a_bundle_again(fit_bundle, tiny_bundle_dir, tmp_path, caplog):
     """``fv-export grad-graphs``: the graphs of a bundle are traced again in place (here the same
-    losses, so the same bytes); the bundle stays valid; a bundle without an embedding is refused
-    and left as it was."""
+    losses, so the same bytes); the bundle stays valid; scratch files of an interrupted run are
+    cleared; a bundle without an embedding is refused and left as it was."""
     import shutil
 
     from fv_export.cli import main
@@ -94,12 +94,13 @@ def test_grad_graphs_command_traces_a_bundle_again(fit_bundle, tiny_bundle_dir, 
     with pytest.raises(BundleError, match="sha256"):
         load_bundle(copy)
     (copy / "fit_photo.onnx").write_bytes(before["fit_photo.onnx"])
+    (copy / ".retrace.fit_photo.onnx").write_bytes(b"left by an interrupted run")
     assert main(["grad-graphs", "--bundle", str(copy)]) == 0
     bundle = load_bundle(copy)
     bundle.check_graphs()
     assert {f: (copy / f).read_bytes() for f in before} == before
     assert "grad_graphs_retraced_with" in bundle.manifest.provenance
-    assert not list(copy.glob(".retrace*"))
+    assert not list(copy.glob(".retrace*"))  # nor are new ones left
 
     plain = tmp_path / "plain"
     shutil.copytree(tiny_bundle_dir, plain)
