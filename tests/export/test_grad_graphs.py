@@ -142,10 +142,11 @@ def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays):
     unit /= np.linalg.norm(unit, axis=1, keepdims=True)
     np.testing.assert_allclose(fl.sh_basis(torch.from_numpy(unit)).numpy(), sh_basis(unit), atol=1e-12)
 
-    tri = rng.integers(0, len(tris), 40)
-    corner = rng.integers(0, 3, 40)
-    vid = tris[tri, corner]
     screen = camera_to_screen(cam, d["camera"])
+    e1, e2 = screen[tris[:, 1], :2] - screen[tris[:, 0], :2], screen[tris[:, 2], :2] - screen[tris[:, 0], :2]
+    covering = np.flatnonzero(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]) >= 2.0)  # as a rasterizer reports
+    tri = rng.choice(covering, 40)
+    vid = tris[tri, rng.integers(0, 3, 40)]
     colours = rng.uniform(0.2, 0.9, verts.shape).astype(np.float32)
     light = d["light"].astype(np.float32)
     shaded = fl.shade_pixels(torch.from_numpy(verts), torch.from_numpy(colours), torch.from_numpy(d["pose"]),
