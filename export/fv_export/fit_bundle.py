@@ -18,11 +18,11 @@ import torch
 
 from fv_runtime.atomic import write_text_atomic
 from fv_runtime.bundle import load_bundle, sha256_file
-from fv_runtime.contract import MANIFEST_NAME, META_CONTRACT_VERSION, CONTRACT_VERSION, GraphSpec, Manifest, Names, TensorSpec
+from fv_runtime.contract import MANIFEST_NAME, META_CONTRACT_VERSION, CONTRACT_VERSION, GraphSpec, Names, TensorSpec
 
 from . import fit_losses as fl
 from .grad_graphs import STAGES, Stage, inputs_to_external, trace_stage
-from .onnx_graphs import ExportError, export_versions, finish_graph
+from .onnx_graphs import ExportError, amend_manifest, export_versions, finish_graph
 from .tflite_to_onnx import convert_tflite
 
 log = logging.getLogger(__name__)
@@ -195,9 +195,8 @@ def retrace_grad_graphs(bundle_dir: Path | str, seed: int = 0) -> list[str]:
         scratch = write_grad_graphs(root, array_files, np.random.default_rng(seed), prefix=SCRATCH_PREFIX)
         specs = {name: grad_graph_spec(STAGES[name], spec.file.removeprefix(SCRATCH_PREFIX))
                  for name, spec in scratch.items()}
-        files = {**m.files, **{specs[name].file: sha256_file(root / spec.file) for name, spec in scratch.items()}}
-        manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, {**m.graphs, **specs}, files, m.licences,
-                            {**m.provenance, "grad_graphs_retraced_with": export_versions()})
+        digests = {specs[name].file: sha256_file(root / spec.file) for name, spec in scratch.items()}
+        manifest = amend_manifest(m, specs, digests, {"grad_graphs_retraced_with": export_versions()})
         for name, spec in specs.items():
             os.replace(root / scratch[name].file, root / spec.file)
         write_text_atomic(root / MANIFEST_NAME, manifest.to_json())

@@ -19,8 +19,9 @@ import numpy as np
 import onnx
 import torch
 
+import fv_runtime
 from fv_runtime.bundle import read_npy_header
-from fv_runtime.contract import CONTRACT_VERSION, META_CONTRACT_VERSION, META_GRAPH_NAME
+from fv_runtime.contract import CONTRACT_VERSION, META_CONTRACT_VERSION, META_GRAPH_NAME, GraphSpec, Manifest
 
 log = logging.getLogger(__name__)
 
@@ -33,9 +34,15 @@ class ExportError(RuntimeError):
 
 def export_versions() -> dict[str, str]:
     """The versions that wrote a bundle's graphs (its manifest's provenance records them)."""
-    import fv_runtime
-
     return {"fv": fv_runtime.__version__, "torch": torch.__version__, "onnx": onnx.__version__, "numpy": np.__version__}
+
+
+def amend_manifest(m: Manifest, graphs: dict[str, GraphSpec], digests: dict[str, str], provenance: dict) -> Manifest:
+    """``m`` with ``graphs`` (name -> spec) added or replaced, the sha256 of their files
+    (``digests``: file -> hex) and ``provenance`` entries merged in: for graphs put into an
+    existing bundle in place."""
+    return Manifest(m.contract_version, m.model, m.dims, m.arrays, {**m.graphs, **graphs}, {**m.files, **digests},
+                    m.licences, {**m.provenance, **provenance})
 
 
 def export_module(module: torch.nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> onnx.ModelProto:

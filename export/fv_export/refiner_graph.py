@@ -34,9 +34,9 @@ from torch.nn import functional as F
 
 from fv_runtime.atomic import write_text_atomic
 from fv_runtime.bundle import load_bundle, sha256_file
-from fv_runtime.contract import MANIFEST_NAME, GraphSpec, Manifest, Names, TensorSpec
+from fv_runtime.contract import MANIFEST_NAME, GraphSpec, Names, TensorSpec
 
-from .onnx_graphs import ExportError, export_module, finish_graph
+from .onnx_graphs import ExportError, amend_manifest, export_module, finish_graph
 
 log = logging.getLogger(__name__)
 
@@ -198,11 +198,8 @@ def add_refiner_graph(net: LandmarkRefiner, bundle_dir: Path | str, seed: int = 
         tmp.unlink()
         raise ExportError(f"landmark refiner: onnxruntime differs from torch by {worst:.3g} px (> {PARITY_TOLERANCE_PX})")
     os.replace(tmp, path)
-    m = bundle.manifest
-    graphs = {**m.graphs, Names.LANDMARK_REFINER: GRAPH_SPEC}
-    files = {**m.files, GRAPH_SPEC.file: sha256_file(path)}
-    prov = {**m.provenance, "landmark_refiner": provenance or {}}
-    manifest = Manifest(m.contract_version, m.model, m.dims, m.arrays, graphs, files, m.licences, prov)
+    manifest = amend_manifest(bundle.manifest, {Names.LANDMARK_REFINER: GRAPH_SPEC}, {GRAPH_SPEC.file: sha256_file(path)},
+                              {"landmark_refiner": provenance or {}})
     write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
     load_bundle(root).check_graphs()
     log.info("added %s to %s (%d bytes, parity %.2g px)", GRAPH_SPEC.file, root, path.stat().st_size, worst)
