@@ -262,3 +262,50 @@ def test_from_dataset_folders_to_model_file_and_bundle(world, tmp_path):
     assert loaded.dims() == m.dims() and loaded.meta["bases"] == m.meta["bases"]
     bundle = write_base_bundle(loaded, tmp_path / "bundle")
     assert (bundle / "manifest.json").is_file() and (bundle / "LICENSE.ict-facekit.txt").is_file()
+
+
+def test_unobserved_coarse_vertices_are_predicted_from_the_detailed_identities(world):
+    # the captures miss one side of the face (x > 4 cm); the registration's extrapolation there
+    # ignores the identity and sinks 1 cm: the model must not learn that
+    rng = np.random.default_rng(5)
+    side = world.template.neutral[:, 0] > 4
+    coarse = []
+    for r, x in zip(world.coarse, world.coarse_shapes):
+        bad = x.copy()
+        bad[side] = world.template.neutral[side] - [0.0, 0.0, 1.0]
+        posed = (bad @ rotation(rng, 30).T + rng.uniform(-5, 5, 3)).astype(np.float32)
+        coarse.append(Registration(**{**r.__dict__, "vertices": posed, "observed": ~side}))
+    completed = build_paper_base_model(coarse, world.detailed, world.template, CONFIG)
+    kept = build_paper_base_model(coarse, world.detailed, world.template,
+                                  PaperBaseConfig(**{**CONFIG.__dict__, "missing_components": 0}))
+    truth = world.coarse_shapes.mean(0)
+    err_completed = np.linalg.norm(completed.mean_shape[side] - truth[side], axis=1).mean()
+    err_kept = np.linalg.norm(kept.mean_shape[side] - truth[side], axis=1).mean()
+    record = completed.meta["missing_data"]["coarse_shape"]
+    assert record["observed_fraction"] == pytest.approx(1 - side.mean(), abs=1e-4)
+    assert record["components"] == N_DETAILED_TRAIN - 1
+    assert err_kept > 0.8 and err_completed < 0.25 * err_kept, (err_completed, err_kept)
+    coarse_rows = slice(0, CONFIG.n_coarse_shape)
+    span_completed = span_fraction(world.coarse_modes, completed.shape_basis[coarse_rows]).mean()
+    span_kept = span_fraction(world.coarse_modes, kept.shape_basis[coarse_rows]).mean()
+    assert span_completed > span_kept + 0.05, (span_completed, span_kept)
+    assert kept.meta["missing_data"] == {}
+
+
+def test_observed_masks_round_trip_older_files_count_as_observed_and_bad_masks_are_refused(world, tmp_path):
+    from fv_training.hybrid_dataset import load_sample, sample_to_bytes
+
+    r = world.coarse[0]
+    mask = np.arange(len(r.vertices)) % 3 > 0
+    (tmp_path / "r.npz").write_bytes(sample_to_bytes(Registration(**{**r.__dict__, "observed": mask})))
+    back = load_sample(tmp_path / "r.npz", "registered")
+    assert back.observed.dtype == bool and np.array_equal(back.observed, mask)
+    with np.load(tmp_path / "r.npz") as npz:  # a file written before the field existed
+        np.savez(tmp_path / "old.npz", **{k: npz[k] for k in npz.files if k != "observed"})
+    old = load_sample(tmp_path / "old.npz", "registered")
+    assert old.observed.shape == (0,)
+    plain = build_paper_base_model(world.coarse, world.detailed, world.template, CONFIG)
+    assert plain.meta["missing_data"] == {}  # nothing unobserved: NICP's vertices as they are
+    bad = [Registration(**{**x.__dict__, "observed": mask[:-1]}) for x in world.coarse]
+    with pytest.raises(PaperBaseError, match="observed mask"):
+        build_paper_base_model(bad, world.detailed, world.template, CONFIG)

@@ -63,3 +63,24 @@ def test_bad_input():
         fit_pca(np.zeros((1, 4)), 1)
     with pytest.raises(ValueError, match="no variance"):
         fit_pca(np.ones((5, 4)), 2)
+
+
+def test_complete_predicts_missing_entries_of_new_low_rank_samples():
+    rng = np.random.default_rng(4)
+    train, basis, scales = low_rank_data(rng)
+    pca = fit_pca(train, 5)
+    fresh = rng.normal(size=(40, 5)) * scales @ basis.T + pca.mean  # new samples of the same population
+    observed = rng.uniform(size=fresh.shape) > 0.3  # 30 % missing, a different pattern per sample
+    corrupted = np.where(observed, fresh, 0.0)
+    done = pca.complete(corrupted, observed, noise=1e-3)
+    np.testing.assert_array_equal(done[observed], fresh[observed])  # measured entries untouched
+    err = np.abs(done - fresh)[~observed]
+    assert err.max() < 1e-3 * np.abs(fresh).max()
+    # a looser noise term shrinks the coefficients towards the mean: still far better than the mean
+    shrunk = pca.complete(corrupted, observed, noise=3.0)
+    mean_err = np.abs(pca.mean - fresh)[~observed].mean()
+    assert err.mean() < np.abs(shrunk - fresh)[~observed].mean() < 0.5 * mean_err
+    with pytest.raises(ValueError, match="does not match"):
+        pca.complete(corrupted, observed[:, :3], noise=1.0)
+    with pytest.raises(ValueError, match="noise must be positive"):
+        pca.complete(corrupted, observed, noise=0.0)

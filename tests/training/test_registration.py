@@ -120,6 +120,7 @@ def test_register_a_detailed_scan(prior, template):
     assert reg.error_mean < 1.2 * _aligned_mean_error(template, scan.gt_vertices)
     assert reg.meta["surface_error_mean_mm"] < 1.5
     assert reg.meta["nicp_residuals_cm"][-1] < 0.05
+    assert reg.observed.shape == (template.n_vertices,) and reg.observed[:6706].mean() > 0.8  # a dense scan
     assert np.all((reg.colors >= 0) & (reg.colors <= 1)) and reg.colors.std() > 0.01
     # step 5, up-sampling in UV: the dense registration follows the scan much closer than the
     # template-resolution one
@@ -140,6 +141,9 @@ def test_register_a_coarse_capture_and_resume(prior, template, tmp_path):
     r = reg.load("c00000")
     assert r.error_mean < 1.3 * _aligned_mean_error(template, capture.gt_vertices)
     assert r.meta["surface_error_mean_mm"] < 2.0
+    # near-frontal RGB-D frames: the cheeks' sides and the chin's underside are not observed
+    assert r.observed.shape == (template.n_vertices,) and r.observed.dtype == bool
+    assert 0.3 < r.observed.mean() < 0.95
     before = (tmp_path / "reg/samples/c00000.npz").stat().st_mtime_ns
     summary = register_dataset(tmp_path / "coarse", tmp_path / "reg", RegisterConfig())
     assert summary["samples"] == 2

@@ -136,6 +136,10 @@ class Registration:
         displacement: ``[R, R] float16`` the sample's fine detail in the template's UV layout:
             mm along the normal of the up-sampled registration, NaN where the UV grid has no
             vertex (:mod:`fv_training.uv_upsampling`); ``[0, 0]`` when not computed.
+        observed: ``[n] bool`` the registered vertices the sample's points cover (within
+            ``RegisterConfig.observed_mm``); elsewhere the vertices are the registration's
+            extrapolation, which the paper model's shape PCA treats as missing. ``[0]`` when
+            not computed (registrations written before the field existed): all observed.
     """
 
     name: str
@@ -150,11 +154,12 @@ class Registration:
     error_p95: float = float("nan")
     meta: dict = field(default_factory=dict)
     displacement: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), np.float16))
+    observed: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
 
 
 SAMPLE_TYPES = {"coarse": CoarseCapture, "detailed": DetailedScan, "registered": Registration}
 _IMAGE_FIELDS = {"rgb", "texture"}  # stored PNG-encoded (lossless, several times smaller)
-_LATER_FIELDS = {"displacement"}  # fields added after the first datasets: their default when absent
+_LATER_FIELDS = {"displacement", "observed"}  # fields added after the first datasets: their default when absent
 
 
 def _encode_images(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -10,7 +10,15 @@ captures, many identities) and a detailed set (identities x 21 expressions, spli
    aligned to the template neutral, then ``procrustes_iterations - 1`` times to its own mean,
    the mean itself re-anchored to the template neutral each round (so the frame stays the
    template's and does not drift).
-2. Shape. Coarse neutral registrations -> mean + ``n_coarse_shape`` components. The detailed
+2. Shape. Coarse neutral registrations -> mean + ``n_coarse_shape`` components. A capture sees
+   the face from the front only: where a registration's vertices were not observed
+   (``Registration.observed``: no capture point within ``RegisterConfig.observed_mm``; about a
+   third of the narrow face, the cheeks' sides and under the chin), NICP extrapolated them (on
+   the synthetic coarse set 1.5 mm from the true surface, against 0.4 mm where the cloud is).
+   Those vertices are treated as
+   missing: the canonicalization follows the observed vertices only, and before the PCA they are
+   replaced by the prediction of a PCA of the detailed neutral train identities (complete scans)
+   from the observed ones (``missing_components``; :meth:`PCABasis.complete`). The detailed
    set's neutral train identities, aligned to that mean, minus the mean, with their coordinates
    along the coarse components projected out -> an uncentred PCA (``center=False``: directions
    from the coarse mean that the coarse data miss, the systematic coarse-vs-detailed difference
@@ -19,7 +27,8 @@ captures, many identities) and a detailed set (identities x 21 expressions, spli
    a detailed component is the RMS of the detailed train identities' coordinates along it,
    measured from the coarse mean (the uncentred PCA's second moment), so that its coefficient is
    unit-variance over the detailed identities like the coarse ones over the coarse identities.
-3. Texture: ``n_tex`` components of the coarse registrations' colours.
+3. Texture: ``n_tex`` components of the coarse registrations' colours (unobserved vertices keep
+   the colours of their nearest capture points).
 4. Expression: offsets ``expression k - neutral`` of the same detailed train identity; both are
    measured in the template's frame: the neutral aligned rigidly to the template neutral, the
    expression registration aligned to that canonical neutral (``expression_alignment="robust"``:
@@ -81,6 +90,11 @@ class PaperBaseConfig:
         procrustes_iterations: rounds of generalized Procrustes (1 = align to the template
             neutral only).
         expression_alignment: ``"robust"`` or ``"neutral"`` (see the module docstring).
+        missing_components: the coarse vertices the captures did not observe
+            (``Registration.observed``; NICP extrapolated them) are replaced by the prediction
+            of a PCA of the detailed neutral train identities with this many components from
+            the observed ones before the coarse shape PCA (step 2); 0 = keep NICP's values.
+        missing_noise_cm: expected residual of an observed vertex coordinate in that prediction.
     """
 
     n_coarse_shape: int = 100
@@ -91,13 +105,17 @@ class PaperBaseConfig:
     align_vertices: int = NARROW_FACE_VERTICES
     procrustes_iterations: int = 3
     expression_alignment: str = "robust"
+    missing_components: int = 50
+    missing_noise_cm: float = 0.05
 
     def __post_init__(self) -> None:
         for name in ("n_coarse_shape", "n_tex", "n_exp", "n_ablation_shape", "procrustes_iterations"):
             value = getattr(self, name)
             if int(value) != value or value < 1:
                 raise PaperBaseError(f"{name} must be a positive integer, got {value!r}")
-        for name in ("n_detailed_shape", "align_vertices"):
+        if not np.isfinite(self.missing_noise_cm) or self.missing_noise_cm <= 0:
+            raise PaperBaseError(f"missing_noise_cm must be positive, got {self.missing_noise_cm!r}")
+        for name in ("n_detailed_shape", "align_vertices", "missing_components"):
             value = getattr(self, name)
             if int(value) != value or value < 0:
                 raise PaperBaseError(f"{name} must be a non-negative integer, got {value!r}")
@@ -149,9 +167,12 @@ def _rigid(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None) 
     return rot, t
 
 
-def _rigid_batch(src: np.ndarray, dst: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Rigid fits of each ``src [N, k, 3]`` onto one ``dst [k, 3]``: ``(R [N, 3, 3], t [N, 3])``."""
-    fits = [_rigid(x, dst) for x in src]
+def _rigid_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Rigid fits of each ``src [N, k, 3]`` onto one ``dst [k, 3]`` (optionally weighted per
+    sample and point, ``weights [N, k]``): ``(R [N, 3, 3], t [N, 3])``."""
+    fits = [_rigid(x, dst, None if weights is None else w) for x, w in
+            zip(src, [None] * len(src) if weights is None else weights)]
     return np.stack([f[0] for f in fits]), np.stack([f[1] for f in fits])
 
 
@@ -176,13 +197,14 @@ def robust_rigid_align(src: np.ndarray, dst: np.ndarray, rounds: int = _ROBUST_R
     return rot, t
 
 
-def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarray, iterations: int
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarray, iterations: int,
+                 observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Generalized rigid Procrustes of ``shapes [N, n, 3]`` in the frame of ``reference [n, 3]``.
 
     Round 1 aligns every shape to ``reference``; each further round aligns them to their mean,
     that mean first re-anchored to ``reference`` by one rigid fit. Only the vertices
-    ``align_idx`` enter the fits.
+    ``align_idx`` enter the fits, and of those only the ones each shape observed where
+    ``observed [N, n] bool`` is given (the mean then averages observed vertices only).
 
     Returns ``(aligned [N, n, 3] float32, R [N, 3, 3], t [N, 3], rms [N])``: ``aligned[i] =
     shapes[i] @ R[i].T + t[i]`` and the RMS distance (cm) of the aligned vertices ``align_idx``
@@ -190,14 +212,21 @@ def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarra
     """
     target = np.asarray(reference, np.float64)[align_idx]
     sub = np.asarray(shapes)[:, align_idx]
+    w = None if observed is None else np.asarray(observed, bool)[:, align_idx].astype(np.float64)
     for round_ in range(iterations):
-        rot, t = _rigid_batch(sub, target)
+        rot, t = _rigid_batch(sub, target, w)
         moved = _apply(rot, t, sub)
         if round_ + 1 < iterations:
-            mean = moved.mean(0, dtype=np.float64)
+            if w is None:
+                mean = moved.mean(0, dtype=np.float64)
+            else:  # vertices no shape observed keep the current target
+                seen = w.sum(0)
+                mean = np.where(seen[:, None] > 0, np.einsum("nk,nkc->kc", w, moved) / np.maximum(seen, 1)[:, None],
+                                target)
             r_m, t_m = _rigid(mean, np.asarray(reference, np.float64)[align_idx])
             target = mean @ r_m.T + t_m
-    rms = np.sqrt(((moved - target) ** 2).sum(2).mean(1))
+    sq = ((moved - target) ** 2).sum(2)
+    rms = np.sqrt(sq.mean(1) if w is None else (sq * w).sum(1) / np.maximum(w.sum(1), 1))
     return _apply(rot, t, shapes), rot, t, rms
 
 
@@ -225,6 +254,41 @@ def _registrations(source, kind: str, n_vertices: int) -> tuple[list[Registratio
     if skipped:
         log.info("%s: %d registrations of another source kind than %r left out", described, skipped, kind)
     return sorted(keep, key=lambda r: r.name), described, skipped
+
+
+def _observed(registrations: list[Registration], n_vertices: int) -> np.ndarray:
+    """``[N, n] bool`` the vertices each registration observed (all of them where it does not say)."""
+    out = np.ones((len(registrations), n_vertices), bool)
+    for i, r in enumerate(registrations):
+        if np.size(r.observed):
+            if np.shape(r.observed) != (n_vertices,):
+                raise PaperBaseError(f"registration {r.name}: observed mask {np.shape(r.observed)}, "
+                                     f"the template has {n_vertices} vertices")
+            out[i] = r.observed
+    return out
+
+
+def _complete_coarse(aligned: np.ndarray, observed: np.ndarray, det_stack: np.ndarray, align_idx: np.ndarray,
+                     config: PaperBaseConfig, record: dict) -> np.ndarray:
+    """The canonical coarse shapes ``aligned [N, n, 3]`` with the vertices they did not observe
+    (``observed [N, n] bool`` False) predicted by a PCA of the detailed neutral identities
+    ``det_stack [M, n, 3]`` (aligned first to the coarse mean of the observed vertices, on the
+    vertices most coarse shapes observed) from the observed ones: ``[N, n, 3]
+    float32``. Adds the observed fraction and the mean change (mm) of the predicted vertices to
+    ``record``."""
+    seen = observed.mean(0)  # [n] the fraction of the coarse shapes that observed each vertex
+    mean = np.einsum("nv,nvc->vc", observed.astype(np.float64), aligned) / np.maximum(observed.sum(0), 1)[:, None]
+    majority = np.broadcast_to(seen > 0.5, (len(det_stack), len(seen)))  # what the alignment may follow
+    det_aligned, _, _, _ = canonicalize(det_stack, mean, align_idx, 1, majority)
+    det_pca = _pca(det_aligned, min(config.missing_components, len(det_stack) - 1),
+                   "detailed neutral identities (the coarse captures' unobserved vertices)")
+    flat = aligned.reshape(len(aligned), -1)
+    done = det_pca.complete(flat, np.repeat(observed, 3, axis=1), config.missing_noise_cm)
+    moved = np.linalg.norm((done - flat).reshape(aligned.shape), axis=2)[~observed]
+    record["coarse_shape"] = {"observed_fraction": round(float(observed.mean()), 4),
+                              "components": len(det_pca.std),
+                              "predicted_change_mean_mm": round(float(moved.mean()) * 10, 4) if moved.size else 0.0}
+    return done.reshape(aligned.shape).astype(np.float32)
 
 
 def _pca(data: np.ndarray, k: int, what: str, center: bool = True) -> PCABasis:
@@ -344,6 +408,7 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
     det_stack = np.stack([neutrals[k].vertices for k in det_names]) if det_names else np.zeros((0, n, 3), np.float32)
     sources = {"detailed": detailed_src}
     alignment: dict = {}
+    imputation: dict = {}
     explained: dict = {}
     bases: dict = {}
 
@@ -373,9 +438,12 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
         if len(coarse) < 2:
             raise PaperBaseError(f"{len(coarse)} coarse neutral registrations, the shape PCA needs at least 2")
         stack = np.stack([r.vertices for r in coarse])
-        aligned, _, _, rms = canonicalize(stack, reference, align_idx, config.procrustes_iterations)
+        observed = _observed(coarse, n)
+        aligned, _, _, rms = canonicalize(stack, reference, align_idx, config.procrustes_iterations, observed)
         del stack
         alignment["coarse"] = _rms_record(rms)
+        if config.missing_components and len(det_stack) >= 2 and not observed.all():
+            aligned = _complete_coarse(aligned, observed, det_stack, align_idx, config, imputation)
         coarse_pca = _pca(aligned, config.n_coarse_shape, "coarse shape")
         del aligned
         mean = coarse_pca.mean
@@ -442,6 +510,7 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
         "bases": bases,
         "explained_variance": explained,
         "alignment_rms": alignment,
+        "missing_data": imputation,
         "built_with": {"python": platform.python_version(), "numpy": np.__version__},
         "licence_files": {ICT_LICENCE_FILE: template.licence} if template.licence is not None else {},
     }

@@ -42,6 +42,28 @@ class PCABasis:
         k = len(cum)
         return [[c, round(float(cum[c - 1]), 6)] for c in counts if c < k] + [[k, round(float(cum[-1]), 6)]]
 
+    def complete(self, data: np.ndarray, observed: np.ndarray, noise: float) -> np.ndarray:
+        """``data [N, D]`` with its missing entries (``observed [N, D] bool`` False) replaced by
+        the model's prediction from the observed ones: the MAP coefficients ``argmin |x_o -
+        mean_o - c (std * components)_o|^2 / noise^2 + |c|^2`` (``noise``: the expected residual
+        of an observed entry, data units). Returns ``[N, D] float64``."""
+        x = np.array(data, np.float64)
+        obs = np.asarray(observed, bool)
+        if obs.shape != x.shape:
+            raise ValueError(f"observed {obs.shape} does not match data {x.shape}")
+        if not noise > 0:
+            raise ValueError(f"noise must be positive, got {noise}")
+        scaled = self.components * self.std[:, None]  # [k, D]
+        full_gram = scaled @ scaled.T
+        eye = noise ** 2 * np.eye(len(scaled))
+        for i in np.flatnonzero(~obs.all(axis=1)):
+            miss = ~obs[i]
+            vm = scaled[:, miss]
+            gram = full_gram - vm @ vm.T  # the observed entries' Gram: all minus the missing ones
+            coeff = np.linalg.solve(gram + eye, scaled @ np.where(miss, 0.0, x[i] - self.mean))
+            x[i, miss] = self.mean[miss] + coeff @ vm
+        return x
+
     def project(self, data: np.ndarray) -> np.ndarray:
         """Unit-variance coefficients of ``data [N, D]``: ``[N, k]``."""
         return ((np.asarray(data, np.float64) - self.mean) @ self.components.T) / self.std
@@ -86,3 +108,4 @@ def fit_pca(data: np.ndarray, n_components: int, center: bool = True, min_ratio:
         n_samples=n,
         requested=n_components,
     )
+
