@@ -15,10 +15,10 @@ captures, many identities) and a detailed set (identities x 21 expressions, spli
    (``Registration.observed``: no capture point within ``RegisterConfig.observed_mm``; about a
    third of the narrow face, the cheeks' sides and under the chin), NICP extrapolated them (on
    the synthetic coarse set 1.5 mm from the true surface, against 0.4 mm where the cloud is).
-   Those vertices are treated as
-   missing: the canonicalization follows the observed vertices only, and before the PCA they are
-   replaced by the prediction of a PCA of the detailed neutral train identities (complete scans)
-   from the observed ones (``missing_components``; :meth:`PCABasis.complete`). The detailed
+   Those vertices are treated as missing: the canonicalization follows the observed vertices
+   only, and before the PCA they are replaced by the prediction of a PCA of the detailed neutral
+   train identities (complete scans) from the observed ones (``missing_components``;
+   :meth:`PCABasis.complete`). The detailed
    set's neutral train identities, aligned to that mean, minus the mean, with their coordinates
    along the coarse components projected out -> an uncentred PCA (``center=False``: directions
    from the coarse mean that the coarse data miss, the systematic coarse-vs-detailed difference
@@ -207,8 +207,8 @@ def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarra
     ``observed [N, n] bool`` is given (the mean then averages observed vertices only).
 
     Returns ``(aligned [N, n, 3] float32, R [N, 3, 3], t [N, 3], rms [N])``: ``aligned[i] =
-    shapes[i] @ R[i].T + t[i]`` and the RMS distance (cm) of the aligned vertices ``align_idx``
-    to the last target.
+    shapes[i] @ R[i].T + t[i]`` and the RMS distance (cm) of the aligned (observed) vertices
+    ``align_idx`` to the last target.
     """
     target = np.asarray(reference, np.float64)[align_idx]
     sub = np.asarray(shapes)[:, align_idx]
@@ -273,9 +273,8 @@ def _complete_coarse(aligned: np.ndarray, observed: np.ndarray, det_stack: np.nd
     """The canonical coarse shapes ``aligned [N, n, 3]`` with the vertices they did not observe
     (``observed [N, n] bool`` False) predicted by a PCA of the detailed neutral identities
     ``det_stack [M, n, 3]`` (aligned first to the coarse mean of the observed vertices, on the
-    vertices most coarse shapes observed) from the observed ones: ``[N, n, 3]
-    float32``. Adds the observed fraction and the mean change (mm) of the predicted vertices to
-    ``record``."""
+    vertices most coarse shapes observed) from the observed ones: ``[N, n, 3] float32``. Adds
+    the observed fraction and the mean change (mm) of the predicted vertices to ``record``."""
     seen = observed.mean(0)  # [n] the fraction of the coarse shapes that observed each vertex
     mean = np.einsum("nv,nvc->vc", observed.astype(np.float64), aligned) / np.maximum(observed.sum(0), 1)[:, None]
     majority = np.broadcast_to(seen > 0.5, (len(det_stack), len(seen)))  # what the alignment may follow

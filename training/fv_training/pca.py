@@ -108,4 +108,3 @@ def fit_pca(data: np.ndarray, n_components: int, center: bool = True, min_ratio:
         n_samples=n,
         requested=n_components,
     )
-
