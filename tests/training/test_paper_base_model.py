@@ -309,3 +309,14 @@ def test_observed_masks_round_trip_older_files_count_as_observed_and_bad_masks_a
     bad = [Registration(**{**x.__dict__, "observed": mask[:-1]}) for x in world.coarse]
     with pytest.raises(PaperBaseError, match="observed mask"):
         build_paper_base_model(bad, world.detailed, world.template, CONFIG)
+
+
+def test_one_detailed_identity_adds_no_components_and_predicts_nothing(world, caplog):
+    side = world.template.neutral[:, 0] > 4
+    coarse = [Registration(**{**r.__dict__, "observed": ~side}) for r in world.coarse]
+    one = [r for r in world.detailed if r.identity == "d000"]  # one identity: no PCA to predict with
+    model = build_paper_base_model(coarse, one, world.template, CONFIG)
+    assert model.meta["missing_data"] == {}
+    assert "did not observe keep the registration's extrapolation" in caplog.text
+    assert model.meta["bases"]["shape_detailed"] == {"kept": 0, "requested": 3, "samples": 1}
+    assert "1 detailed neutral train identities (a PCA needs 2)" in caplog.text

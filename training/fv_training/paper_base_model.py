@@ -441,15 +441,19 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
         aligned, _, _, rms = canonicalize(stack, reference, align_idx, config.procrustes_iterations, observed)
         del stack
         alignment["coarse"] = _rms_record(rms)
-        if config.missing_components and len(det_stack) >= 2 and not observed.all():
-            aligned = _complete_coarse(aligned, observed, det_stack, align_idx, config, imputation)
+        if config.missing_components and not observed.all():
+            if len(det_stack) >= 2:
+                aligned = _complete_coarse(aligned, observed, det_stack, align_idx, config, imputation)
+            else:
+                log.warning("fewer than 2 detailed neutral train identities: the coarse vertices the captures "
+                            "did not observe keep the registration's extrapolation")
         coarse_pca = _pca(aligned, config.n_coarse_shape, "coarse shape")
         del aligned
         mean = coarse_pca.mean
         shape_basis, shape_std = coarse_pca.components, coarse_pca.std
         bases["shape_coarse"] = _basis_record(coarse_pca)
         explained["shape_coarse"] = coarse_pca.explained_table()
-        if config.n_detailed_shape and len(det_stack):
+        if config.n_detailed_shape and len(det_stack) >= 2:
             det_aligned, _, _, rms = canonicalize(det_stack, mean.reshape(n, 3), align_idx, 1)
             alignment["detailed_neutral"] = _rms_record(rms)
             x = det_aligned.reshape(len(det_stack), -1).astype(np.float64) - mean
@@ -469,8 +473,9 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
                 log.warning("the coarse basis spans the detailed identities: no detailed shape components added")
             bases["shape_detailed"] = record
         elif config.n_detailed_shape:
-            log.warning("no detailed neutral train identities: no detailed shape components added")
-            bases["shape_detailed"] = {"kept": 0, "requested": config.n_detailed_shape, "samples": 0}
+            log.warning("%d detailed neutral train identities (a PCA needs 2): no detailed shape components added",
+                        len(det_stack))
+            bases["shape_detailed"] = {"kept": 0, "requested": config.n_detailed_shape, "samples": len(det_stack)}
         bases["shape"] = {"kept": len(shape_std), "requested": config.n_coarse_shape + config.n_detailed_shape,
                           "samples": len(coarse) + len(det_stack)}
         colours = np.stack([r.colors for r in coarse])
