@@ -306,6 +306,9 @@ def test_observed_masks_round_trip_older_files_count_as_observed_and_bad_masks_a
     assert old.observed.shape == (0,)
     plain = build_paper_base_model(world.coarse, world.detailed, world.template, CONFIG)
     assert plain.meta["missing_data"] == {}  # nothing unobserved: NICP's vertices as they are
+    blind = [Registration(**{**x.__dict__, "observed": np.zeros_like(mask) if i == 0 else mask})
+             for i, x in enumerate(world.coarse)]  # one registration observed nothing: still a finite model
+    assert np.isfinite(build_paper_base_model(blind, world.detailed, world.template, CONFIG).shape_basis).all()
     bad = [Registration(**{**x.__dict__, "observed": mask[:-1]}) for x in world.coarse]
     with pytest.raises(PaperBaseError, match="observed mask"):
         build_paper_base_model(bad, world.detailed, world.template, CONFIG)

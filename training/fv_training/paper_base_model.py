@@ -171,8 +171,8 @@ def _rigid_batch(src: np.ndarray, dst: np.ndarray, weights: np.ndarray | None = 
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Rigid fits of each ``src [N, k, 3]`` onto one ``dst [k, 3]`` (optionally weighted per
     sample and point, ``weights [N, k]``): ``(R [N, 3, 3], t [N, 3])``."""
-    fits = [_rigid(x, dst, None if weights is None else w) for x, w in
-            zip(src, [None] * len(src) if weights is None else weights)]
+    per_sample = [None] * len(src) if weights is None else weights
+    fits = [_rigid(x, dst, w) for x, w in zip(src, per_sample)]
     return np.stack([f[0] for f in fits]), np.stack([f[1] for f in fits])
 
 
@@ -213,6 +213,8 @@ def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarra
     target = np.asarray(reference, np.float64)[align_idx]
     sub = np.asarray(shapes)[:, align_idx]
     w = None if observed is None else np.asarray(observed, bool)[:, align_idx].astype(np.float64)
+    if w is not None:
+        w[w.sum(1) == 0] = 1.0  # a shape that observed none of them: all of them
     for round_ in range(iterations):
         rot, t = _rigid_batch(sub, target, w)
         moved = _apply(rot, t, sub)
