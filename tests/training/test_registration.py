@@ -198,3 +198,27 @@ def test_register_user_scans(prior, template, tmp_path):
     assert not summary["failures"]
     reg = open_dataset(tmp_path / "out2", "registered").load("cloud")
     assert ground_truth_error(reg.vertices, scan.gt_vertices, template.triangles)[0] < 1.5
+
+
+def test_template_sha256_follows_only_what_registration_reads(tmp_path):
+    """A registered folder resumes across bundle changes registration does not read (here the
+    provenance; in practice re-traced gradient graphs) and refuses the others (the embedding)."""
+    import dataclasses
+    import shutil
+
+    from fv_runtime.bundle import default_bundle_path, load_bundle, sha256_file
+    from fv_runtime.contract import Names
+    from fv_training.registration import template_sha256
+
+    original = load_bundle(None)
+    copy = tmp_path / "bundle"
+    shutil.copytree(default_bundle_path(), copy)
+    m = original.manifest
+    (copy / "manifest.json").write_text(dataclasses.replace(m, provenance={**m.provenance, "note": "x"}).to_json())
+    renamed = load_bundle(copy)
+    assert renamed.sha256 != original.sha256 and template_sha256(renamed) == template_sha256(original)
+    weights = copy / m.arrays[Names.LM_WEIGHT].file
+    np.save(weights, np.load(weights) * 0.5)
+    files = {**m.files, m.arrays[Names.LM_WEIGHT].file: sha256_file(weights)}
+    (copy / "manifest.json").write_text(dataclasses.replace(m, files=files).to_json())
+    assert template_sha256(load_bundle(copy)) != template_sha256(original)

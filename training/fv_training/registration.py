@@ -32,6 +32,7 @@ the narrow face, in mm).
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import time
 from dataclasses import asdict, dataclass
@@ -176,6 +177,22 @@ class LandmarkSet:
     def points(self, vertices: np.ndarray) -> np.ndarray:
         """The landmark points ``[k, 3]`` of a template-topology mesh ``[n, 3]``."""
         return (np.asarray(vertices, np.float64)[self.corners] * self.bary[..., None]).sum(1)
+
+
+#: what registration reads from a bundle: the template's arrays and the detection graphs
+TEMPLATE_ARRAYS = (Names.MEAN_SHAPE, Names.TRIANGLES, Names.UV, Names.TRI_UV, Names.LANDMARKS_68, Names.LM_VERTICES,
+                   Names.LM_BARY, Names.LM_WEIGHT, Names.SHAPE_BASIS, Names.SHAPE_STD, Names.EXP_BASIS, Names.EXP_STD)
+TEMPLATE_GRAPHS = (Names.FACE_DETECTOR, Names.FACE_LANDMARKS, Names.LANDMARK_REFINER)
+
+
+def template_sha256(bundle: Bundle) -> str:
+    """sha256 over the files of ``bundle`` that registration reads (:data:`TEMPLATE_ARRAYS`,
+    :data:`TEMPLATE_GRAPHS`, by the hashes its manifest lists): a registered folder resumes
+    across bundle changes that leave them alone (re-traced gradient graphs, say)."""
+    m = bundle.manifest
+    files = sorted([m.arrays[n].file for n in TEMPLATE_ARRAYS if n in m.arrays]
+                   + [m.graphs[g].file for g in TEMPLATE_GRAPHS if g in m.graphs])
+    return hashlib.sha256("".join(f"{f} {m.files[f]}\n" for f in files).encode()).hexdigest()
 
 
 class Template:
@@ -783,7 +800,8 @@ def register_scan_files(paths, out_dir, config: RegisterConfig, bundle=None, lan
         raise RegistrationError(f"--landmarks: give one file per scan ({len(paths)}), got {len(landmark_files)}")
     landmarks = [read_landmark_file(f) for f in landmark_files] if landmark_files else [None] * len(paths)
     template = Template(bundle)
-    writer = DatasetWriter(out_dir, "registered", {"source": "user scans", "bundle_sha256": template.bundle.sha256,
+    writer = DatasetWriter(out_dir, "registered", {"source": "user scans",
+                                                   "template_sha256": template_sha256(template.bundle),
                                                    "register": asdict(config)})
     (Path(out_dir) / "meshes").mkdir(exist_ok=True)
     failures = {}
@@ -836,7 +854,8 @@ def _register_one(args) -> tuple[str, Registration | None, str | None]:
 def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, workers: int = 1,
                      limit: int | None = None) -> dict:
     """Register every sample of a coarse or detailed dataset folder into a "registered" dataset
-    folder (resumable: samples already registered are skipped; the build's settings must match).
+    folder (resumable: samples already registered are skipped; the settings and what
+    registration reads from the bundle, :func:`template_sha256`, must match).
 
     Returns the summary also written to ``out_dir/summary.json``: counts, failures (name ->
     reason), and the error statistics against the ground truth (mm over the narrow face: the
@@ -855,7 +874,8 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
         raise RegistrationError(f"{in_dir} holds a {src.kind} dataset; register coarse or detailed data")
     bundle_obj = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
     writer = DatasetWriter(out_dir, "registered", {"source": str(Path(in_dir).resolve()), "source_kind": src.kind,
-                                                   "bundle_sha256": bundle_obj.sha256, "register": asdict(config)})
+                                                   "template_sha256": template_sha256(bundle_obj),
+                                                   "register": asdict(config)})
     names = src.names()[:limit] if limit else src.names()
     todo = [n for n in names if not writer.has(n)]
     log.info("register %s: %d samples, %d to do, %d worker(s)", src.kind, len(names), len(todo), workers)
