@@ -197,6 +197,14 @@ def robust_rigid_align(src: np.ndarray, dst: np.ndarray, rounds: int = _ROBUST_R
     return rot, t
 
 
+def _observed_mean(shapes: np.ndarray, weights: np.ndarray, fallback: np.ndarray) -> np.ndarray:
+    """Per vertex the mean of ``shapes [N, k, 3]`` over the shapes that observed it (``weights
+    [N, k]``, 0 or 1); ``fallback [k, 3]`` where none did. ``[k, 3] float64``."""
+    seen = weights.sum(0)
+    mean = np.einsum("nk,nkc->kc", weights, shapes) / np.maximum(seen, 1)[:, None]
+    return np.where(seen[:, None] > 0, mean, fallback)
+
+
 def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarray, iterations: int,
                  observed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """Generalized rigid Procrustes of ``shapes [N, n, 3]`` in the frame of ``reference [n, 3]``.
@@ -219,12 +227,8 @@ def canonicalize(shapes: np.ndarray, reference: np.ndarray, align_idx: np.ndarra
         rot, t = _rigid_batch(sub, target, w)
         moved = _apply(rot, t, sub)
         if round_ + 1 < iterations:
-            if w is None:
-                mean = moved.mean(0, dtype=np.float64)
-            else:  # vertices no shape observed keep the current target
-                seen = w.sum(0)
-                mean = np.where(seen[:, None] > 0, np.einsum("nk,nkc->kc", w, moved) / np.maximum(seen, 1)[:, None],
-                                target)
+            # vertices no shape observed keep the current target
+            mean = moved.mean(0, dtype=np.float64) if w is None else _observed_mean(moved, w, target)
             r_m, t_m = _rigid(mean, np.asarray(reference, np.float64)[align_idx])
             target = mean @ r_m.T + t_m
     sq = ((moved - target) ** 2).sum(2)
@@ -277,9 +281,9 @@ def _complete_coarse(aligned: np.ndarray, observed: np.ndarray, det_stack: np.nd
     ``det_stack [M, n, 3]`` (aligned first to the coarse mean of the observed vertices, on the
     vertices most coarse shapes observed) from the observed ones: ``[N, n, 3] float32``. Adds
     the observed fraction and the mean change (mm) of the predicted vertices to ``record``."""
-    seen = observed.mean(0)  # [n] the fraction of the coarse shapes that observed each vertex
-    mean = np.einsum("nv,nvc->vc", observed.astype(np.float64), aligned) / np.maximum(observed.sum(0), 1)[:, None]
-    majority = np.broadcast_to(seen > 0.5, (len(det_stack), len(seen)))  # what the alignment may follow
+    mean = _observed_mean(aligned, observed.astype(np.float64), aligned.mean(0))
+    # the alignment follows the vertices most coarse shapes observed
+    majority = np.broadcast_to(observed.mean(0) > 0.5, (len(det_stack), observed.shape[1]))
     det_aligned, _, _, _ = canonicalize(det_stack, mean, align_idx, 1, majority)
     det_pca = _pca(det_aligned, min(config.missing_components, len(det_stack) - 1),
                    "detailed neutral identities (the coarse captures' unobserved vertices)")
