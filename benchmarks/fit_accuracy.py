@@ -2,7 +2,8 @@
 
     python benchmarks/fit_accuracy.py [--n 50] [--seed 1000] [--ict DIR] [--bundle DIR]
                                       [--size 512] [--region narrow|face] [--out results.json]
-                                      [--landmarks detected|oracle] [--set NAME=VALUE ...]
+                                      [--landmarks detected|oracle] [--error-scale A] [--decompose]
+                                      [--set NAME=VALUE ...]
 
 Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
 ``default_rng(seed + i)`` (seeds training never uses). Each is fitted with the runtime
@@ -16,8 +17,8 @@ Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
   bundle has the prior's topology. The baseline is the bundle's mean face.
 - landmark error: the ground-truth projections of the 68 landmark vertices against the fitted
   model's 68 landmark vertices projected with the fitted pose and camera, in % of the
-  ground-truth outer-eye-corner distance (Multi-PIE 36-45). The mean face row projects the
-  mean face with the same fitted pose and camera.
+  ground-truth outer-eye-corner distance (Multi-PIE 36-45). The other rows (the mean face,
+  ``--decompose``'s) project their face with the same fitted pose and camera.
 
 The landmarks the fit is given (MediaPipe's, moved by the bundle's landmark refiner when it has
 one; ``--set refine_landmarks=false`` turns it off) are also scored against their ground truth,
@@ -26,7 +27,15 @@ weighted as the fit weighs them.
 ``--landmarks oracle`` replaces the detected landmarks by the ground truth (the projections of
 the bundle's landmark embedding on the true surface, with their true relative depth), which
 separates the detector's error from the fitter's: the face is still detected, and the fit still
-sees the photo.
+sees the photo. ``--error-scale A`` keeps the fraction ``A`` of the detector's error: the fit is given
+``truth + A * (detected - truth)`` (``0`` is the oracle, ``1`` the detector), which measures how good
+the landmarks must be for a given 3-D error.
+
+``--decompose`` (bundles with the prior's topology) also scores the fit's identity and expression
+apart: the true face is projected (least squares) onto the bundle's shape basis (its identity) and
+expression basis (its expression offset), and the rows "fit shape + true exp" and "true shape + fit
+exp" swap one of the fitted coefficient vectors for the truth's; "true shape + true exp" is what
+the bases can represent.
 
 Faces where no face is detected (or the fit raises) are failures: counted, listed, and left out
 of the averages. Table columns are averages over the fitted faces of the per-face mean, median
@@ -60,6 +69,7 @@ from fv_training.synthetic_faces import NARROW_FACE_VERTICES, make_test_face
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"
 METHODS = ("fv fit", "mean face")
+DECOMPOSED = ("fit shape + true exp", "true shape + fit exp", "true shape + true exp")
 
 
 def landmark_error_iod(gt_2d: np.ndarray, pred_2d: np.ndarray) -> float:
@@ -77,22 +87,58 @@ def true_landmarks(test, fitter: Fitter) -> np.ndarray:
                            fitter.lm_depth_offset)
 
 
-def oracle_landmarks(test, fitter: Fitter, face):
-    """``face`` with its 468 landmarks replaced by :func:`true_landmarks`."""
-    return dataclasses.replace(face, landmarks=true_landmarks(test, fitter).astype(np.float32))
+def scaled_landmarks(test, fitter: Fitter, face, error_scale: float):
+    """``face`` with its 468 landmarks moved to ``truth + error_scale * (detected - truth)``
+    (:func:`true_landmarks`; ``0``: the ground truth itself)."""
+    truth = true_landmarks(test, fitter)
+    lm = truth + error_scale * (face.landmarks.astype(np.float64) - truth)
+    return dataclasses.replace(face, landmarks=lm.astype(np.float32))
+
+
+class Decomposer:
+    """Least-squares projections onto the bundle's bases, for ``--decompose``.
+
+    Args:
+        model: the bundle's model (the prior's topology).
+        prior: the face prior the test faces come from.
+    """
+
+    def __init__(self, model: FaceModel, prior):
+        self.model, self.prior = model, prior
+        zero = model.evaluate()
+        self.mean = zero.vertices.reshape(-1).astype(np.float64)
+        self.bases = {}
+        for name in ("shape", "exp"):
+            unit = np.eye(model.dims[name], dtype=np.float32)
+            rows = [model.evaluate(**{name: u}).vertices.reshape(-1) - self.mean for u in unit]
+            self.bases[name] = np.asarray(rows, np.float64)  # [k, 3n]: one unit coefficient each
+
+    def truth(self, test) -> dict[str, np.ndarray]:
+        """``{"shape": [n_shape], "exp": [n_exp]}``: the identity (the prior's neutral plus the
+        test face's identity modes) and the expression offset projected onto the two bases."""
+        identity = self.prior.neutral + np.einsum("k,kvc->vc", test.id_coeffs, self.prior.id_deltas)
+        shape = np.linalg.lstsq(self.bases["shape"].T, identity.reshape(-1) - self.mean, rcond=None)[0]
+        exp = np.linalg.lstsq(self.bases["exp"].T, (test.vertices - identity).reshape(-1), rcond=None)[0]
+        return {"shape": shape, "exp": exp}
+
+    def vertices(self, shape: np.ndarray, exp: np.ndarray) -> np.ndarray:
+        """``[n, 3]`` the linear model at the given coefficients."""
+        return (self.mean + shape @ self.bases["shape"] + exp @ self.bases["exp"]).reshape(-1, 3)
 
 
 def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, mean_vertices: np.ndarray,
-                  region: np.ndarray, size: int, impl: str, oracle: bool = False) -> dict:
+                  region: np.ndarray, size: int, impl: str, error_scale: float | None = None,
+                  decomposer: Decomposer | None = None) -> dict:
     """Render, fit and score one face; returns its record (``"failure"`` set when it failed).
-    ``oracle``: fit to the ground-truth landmarks (:func:`oracle_landmarks`)."""
+    ``error_scale``: fit to :func:`scaled_landmarks` (``None``: the detected ones as they are).
+    ``decomposer``: also score the :data:`DECOMPOSED` rows."""
     test = make_test_face(prior, np.random.default_rng(seed), size=size, impl=impl)
     record = {"index": i, "seed": seed, "pose_deg": np.degrees(test.pose[:3]).round(2).tolist()}
     t0 = time.perf_counter()
     try:
         image = as_rgb_image(test.image, f"face{i}")
-        if oracle:
-            result = fitter.fit_face(image, oracle_landmarks(test, fitter, fitter.find_faces(image)[0]))
+        if error_scale is not None:
+            result = fitter.fit_face(image, scaled_landmarks(test, fitter, fitter.find_faces(image)[0], error_scale))
         else:
             result = fitter.fit_image(image)[0]
     except NoFaceError as exc:
@@ -108,7 +154,13 @@ def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, me
     same_topology = len(result.vertices) == len(test.vertices) and np.array_equal(model.triangles, test.triangles)
     lm_idx = model.landmarks_68
     pose, camera = result.params["pose"], result.camera
-    for name, verts in (("fv fit", result.vertices), ("mean face", mean_vertices)):
+    rows = [("fv fit", result.vertices), ("mean face", mean_vertices)]
+    if decomposer is not None and same_topology:
+        truth, fitted = decomposer.truth(test), result.params
+        rows += [("fit shape + true exp", decomposer.vertices(fitted["shape"], truth["exp"])),
+                 ("true shape + fit exp", decomposer.vertices(truth["shape"], fitted["exp"])),
+                 ("true shape + true exp", decomposer.vertices(truth["shape"], truth["exp"]))]
+    for name, verts in rows:
         t1 = time.perf_counter()
         err = face_error_mm(test.vertices, test.triangles, verts, model.triangles, region=region,
                             correspondence=same_topology)
@@ -120,10 +172,13 @@ def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, me
 
 
 def summarise(records: list[dict]) -> dict:
-    """Averages over the fitted faces: ``{method: {mean_mm, median_mm, p95_mm, landmark_iod_pct}}``."""
+    """Averages over the fitted faces: ``{method: {mean_mm, median_mm, p95_mm, landmark_iod_pct}}``
+    (the :data:`DECOMPOSED` rows too where every fitted face has them)."""
     ok = [r for r in records if "failure" not in r]
     keys = ("mean_mm", "median_mm", "p95_mm", "landmark_iod_pct")
-    out = {m: {k: float(np.mean([r[m][k] for r in ok])) if ok else float("nan") for k in keys} for m in METHODS}
+    methods = METHODS + tuple(m for m in DECOMPOSED if ok and all(m in r for r in ok))
+    out = {m: {k: float(np.mean([r[m][k] for r in ok])) if ok else float("nan") for k in keys} for m in methods}
+    out["methods"] = list(methods)
     out["ratio_fit_to_mean_face"] = out["fv fit"]["mean_mm"] / out["mean face"]["mean_mm"] if ok else float("nan")
     out["fitted"], out["failures"] = len(ok), len(records) - len(ok)
     out["input_landmark_iod_pct"] = float(np.mean([r["input_landmark_iod_pct"] for r in ok])) if ok else float("nan")
@@ -146,10 +201,11 @@ def print_table(info: dict, summary: dict, records: list[dict], args) -> None:
     print(f"\nmachine: {info['platform']} ({info['machine']}), {info['cpu_count']} CPUs; python {info['python']}, "
           f"numpy {info['numpy']}, onnxruntime {info['onnxruntime']}, fv {info['fv']}")
     print(f"faces: {len(records)} (seeds {args.seed}..{args.seed + len(records) - 1}), {args.size} px, "
-          f"region {args.region}, bundle {args.bundle or 'default'}, {args.landmarks} landmarks\n")
+          f"region {args.region}, bundle {args.bundle or 'default'}, {args.landmarks} landmarks"
+          f"{f' (error scale {args.error_scale:g})' if args.error_scale is not None else ''}\n")
     print("| method | mean mm | median mm | p95 mm | landmark % IOD |")
     print("|---|---:|---:|---:|---:|")
-    for m in METHODS:
+    for m in summary["methods"]:
         s = summary[m]
         print(f"| {m} | {s['mean_mm']:.3f} | {s['median_mm']:.3f} | {s['p95_mm']:.3f} | {s['landmark_iod_pct']:.2f} |")
     print(f"\nfit / mean face (mean mm): {summary['ratio_fit_to_mean_face']:.3f}")
@@ -176,6 +232,12 @@ def main() -> None:
     p.add_argument("--landmarks", choices=("detected", "oracle"), default="detected",
                    help="fit to the detected landmarks (default) or to the ground truth's (separates the "
                         "detector's error from the fitter's)")
+    p.add_argument("--error-scale", type=float, default=None, metavar="A",
+                   help="fit to truth + A * (detected - truth): the fraction A of the detector's error "
+                        "(0: --landmarks oracle)")
+    p.add_argument("--decompose", action="store_true",
+                   help="also score the fitted identity and expression apart (rows with the truth's "
+                        "projection swapped in)")
     p.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
                    help="override a FitConfig field, e.g. --set w_depth=0.1 (repeatable)")
     p.add_argument("--out", type=Path, default=None, help="write per-face records and the summary as JSON")
@@ -183,6 +245,12 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.n < 1:
         sys.exit("--n must be at least 1")
+    if args.error_scale is not None and not (np.isfinite(args.error_scale) and args.error_scale >= 0):
+        sys.exit("--error-scale must be a non-negative number")
+    if args.landmarks == "oracle":
+        if args.error_scale not in (None, 0.0):
+            sys.exit("--landmarks oracle is --error-scale 0; give one of them")
+        args.error_scale = 0.0
     if not args.ict.is_dir():
         sys.exit(f"ICT FaceKit Light not found at {args.ict} (give its directory with --ict)")
     try:
@@ -201,6 +269,7 @@ def main() -> None:
     args.refiner = fitter.refines_landmarks
     model = fitter.model
     mean_vertices = model.evaluate().vertices
+    decomposer = Decomposer(model, prior) if args.decompose else None
     region = np.ones(prior.n_vertices, bool)
     if args.region == "narrow":
         region[NARROW_FACE_VERTICES:] = False
@@ -208,7 +277,7 @@ def main() -> None:
     for i in range(args.n):
         t0 = time.perf_counter()
         rec = evaluate_face(i, args.seed + i, prior, fitter, model, mean_vertices, region, args.size, args.impl,
-                            oracle=args.landmarks == "oracle")
+                            error_scale=args.error_scale, decomposer=decomposer)
         records.append(rec)
         if "failure" in rec:
             print(f"face {i:3d}: FAILED ({rec['failure']})", flush=True)
