@@ -104,9 +104,8 @@ class Decomposer:
     """
 
     def __init__(self, model: FaceModel, prior):
-        self.model, self.prior = model, prior
-        zero = model.evaluate()
-        self.mean = zero.vertices.reshape(-1).astype(np.float64)
+        self.prior = prior
+        self.mean = model.evaluate().vertices.reshape(-1).astype(np.float64)
         self.bases = {}
         for name in ("shape", "exp"):
             unit = np.eye(model.dims[name], dtype=np.float32)
