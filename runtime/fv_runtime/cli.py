@@ -20,6 +20,8 @@ from .model import FaceModel, ParameterError
 log = logging.getLogger("fv_runtime")
 
 USER_ERRORS = (BundleError, ConfigError, ParameterError, ImageError, NoFaceError)
+#: failures of one photo reported by their message alone: a bad photo, or its outputs could not be written
+PHOTO_ERRORS = (ImageError, NoFaceError, ParameterError, OSError)
 #: fit options on the command line: FitConfig field -> (type, metavar, help)
 FIT_OPTIONS = {
     "landmark_iterations": (int, "N", "Adam steps of the landmark stage"),
@@ -96,7 +98,19 @@ def _cmd_sample(args: argparse.Namespace) -> int:
     return 0
 
 
+def _photo_error(exc: Exception) -> str:
+    """What made one photo fail, in one line: the message of an expected failure
+    (:data:`PHOTO_ERRORS`), else the exception's class name and its message."""
+    if isinstance(exc, PHOTO_ERRORS):
+        return str(exc)
+    return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+
+
 def _cmd_fit(args: argparse.Namespace) -> int:
+    """Fit every photo. One photo's failure (any :class:`Exception` but a bundle or configuration
+    error or a closed stdout, which stop the run) is reported on its own line (and as a JSON
+    ``{"image", "error"}`` line with ``--json``), leaves no output of that photo, and the next
+    photo is fitted; the status is 1 when any photo failed."""
     from pathlib import Path
 
     from .atomic import staged_directory
@@ -129,11 +143,19 @@ def _cmd_fit(args: argparse.Namespace) -> int:
                 dirs = [out / d.name for d in dirs]
             else:
                 dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size)]
-        except (ImageError, NoFaceError, ParameterError) as exc:
-            log.error("fv-runtime fit: %s: %s", path, exc)
+        except (BundleError, ConfigError, BrokenPipeError):
+            raise  # the same for every photo (or the reader went away): the whole run stops
+        except Exception as exc:  # this photo failed (KeyboardInterrupt still stops the run)
             failures += 1
+            message = _photo_error(exc)
+            if isinstance(exc, PHOTO_ERRORS):
+                log.error("fv-runtime fit: %s: %s", path, message)
+            else:  # a bug or an unforeseen failure: the traceback only with -v
+                verbose = log.isEnabledFor(logging.DEBUG)
+                log.error("fv-runtime fit: %s: %s%s", path, message, "" if verbose else " (-v logs the traceback)")
+                log.debug("fv-runtime fit: %s: traceback of the %s", path, type(exc).__name__, exc_info=True)
             if args.json:
-                print(json.dumps({"image": str(path), "error": str(exc)}), flush=True)
+                print(json.dumps({"image": str(path), "error": message}), flush=True)
             continue
         for result, d in zip(results, dirs):
             stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
