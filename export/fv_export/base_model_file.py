@@ -17,6 +17,8 @@ import numpy as np
 
 FORMAT = "fv-base-model/1"
 OPTIONAL = ("lm_vertices", "lm_bary", "lm_weight", "lm_depth_offset")
+#: required arguments that may be ``None`` (then absent from the file)
+NULLABLE = ("landmarks_68",)
 
 
 class ModelFileError(ValueError):
@@ -37,7 +39,10 @@ class BaseModelArrays:
         tex_basis: ``[k, 3n]``.
         tex_std: ``[k]``.
         triangles: ``[t, 3] int32``; uv ``[n_uv, 2]``; tri_uv ``[t, 3] int32``.
-        landmarks_68: ``[68] int32`` vertex indices of the Multi-PIE landmarks.
+        landmarks_68: ``[68] int32`` vertex indices of the Multi-PIE landmarks, or ``None``
+            for a model whose source has no 68 points (a FaceVerse v3 file): its bundle then
+            has no ``landmarks_68`` array (see :attr:`has_landmarks_68`). Required, not defaulted:
+            a builder says which it is.
         lm_vertices, lm_bary, lm_weight, lm_depth_offset: the optional 468-point MediaPipe
             landmark embedding (``[468, 3] int32`` triangle corners, ``[468, 3]`` barycentrics,
             ``[468]`` weights, ``[468]`` bias of MediaPipe's z against the surface's relative
@@ -58,7 +63,7 @@ class BaseModelArrays:
     triangles: np.ndarray
     uv: np.ndarray
     tri_uv: np.ndarray
-    landmarks_68: np.ndarray
+    landmarks_68: np.ndarray | None
     lm_vertices: np.ndarray | None = None
     lm_bary: np.ndarray | None = None
     lm_weight: np.ndarray | None = None
@@ -73,8 +78,9 @@ class BaseModelArrays:
             ("triangles", self.triangles.ndim == 2 and self.triangles.shape[1] == 3),
             ("uv", self.uv.ndim == 2 and self.uv.shape[1] == 2),
             ("tri_uv", self.tri_uv.shape == self.triangles.shape),
-            ("landmarks_68", self.landmarks_68.shape == (68,)),
         ]
+        if self.landmarks_68 is not None:
+            checks.append(("landmarks_68", self.landmarks_68.shape == (68,)))
         for basis in ("shape", "exp", "tex"):
             b, s = getattr(self, f"{basis}_basis"), getattr(self, f"{basis}_std")
             checks.append((f"{basis}_basis", b.ndim == 2 and b.shape[1] == 3 * n and s.shape == (b.shape[0],)))
@@ -99,6 +105,11 @@ class BaseModelArrays:
     @property
     def has_embedding(self) -> bool:
         return self.lm_vertices is not None
+
+    @property
+    def has_landmarks_68(self) -> bool:
+        """Whether the model has the 68 Multi-PIE landmark vertices (:attr:`landmarks_68`)."""
+        return self.landmarks_68 is not None
 
     @property
     def n_vertices(self) -> int:
@@ -126,7 +137,7 @@ class BaseModelArrays:
                 data = {k: npz[k] for k in npz.files}
         except (ValueError, OSError) as exc:
             raise ModelFileError(f"{path} is not a base model file (.npz): {exc}") from None
-        names = [f.name for f in fields(BaseModelArrays) if f.name not in OPTIONAL]
+        names = [f.name for f in fields(BaseModelArrays) if f.name not in OPTIONAL + NULLABLE]
         missing = [k for k in names if k not in data]
         if missing:
             raise ModelFileError(f"{path} lacks {', '.join(missing)}")
@@ -138,4 +149,5 @@ class BaseModelArrays:
         ints = ("triangles", "tri_uv", "landmarks_68", "lm_vertices")
         kw = {k: data[k].astype(np.int32 if k in ints else np.float32) for k in names + list(OPTIONAL)
               if k != "meta" and k in data}
+        kw |= {k: data[k].astype(np.int32) if k in data else None for k in NULLABLE}
         return BaseModelArrays(meta=meta, **kw)

@@ -30,7 +30,7 @@ PARITY_TOLERANCE = 1e-5
 ARRAY_DIR = "arrays"
 FORWARD_FILE = "base_forward.onnx"
 
-# array name -> (stored dtype, symbolic shape)
+# array name -> (stored dtype, symbolic shape); landmarks_68 only where the model has them
 ARRAY_LAYOUT = {
     Names.MEAN_SHAPE: ("float32", ("n_vertices", 3)),
     Names.SHAPE_BASIS: ("float16", ("n_shape", "n_coords")),
@@ -45,6 +45,13 @@ ARRAY_LAYOUT = {
     Names.TRI_UV: ("int32", ("n_triangles", 3)),
     Names.LANDMARKS_68: ("int32", (68,)),
 }
+
+
+def array_layout(model: BaseModelArrays) -> dict[str, tuple[str, tuple]]:
+    """The arrays the bundle of ``model`` stores: :data:`ARRAY_LAYOUT`, less ``landmarks_68``
+    where the model has none (a FaceVerse v3 import), plus the embedding's where it has one."""
+    layout = {n: spec for n, spec in ARRAY_LAYOUT.items() if n != Names.LANDMARKS_68 or model.has_landmarks_68}
+    return layout | (EMBEDDING_LAYOUT if model.has_embedding else {})
 
 
 def relative_error(a: np.ndarray, b: np.ndarray) -> float:
@@ -87,7 +94,8 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
 
     With a landmark embedding in ``model`` the bundle gets the gradient graphs; with
     ``mediapipe_dir`` (the folder of the MediaPipe ``.tflite`` models and their ``LICENSE``)
-    also the face detector and landmark model that ``fv-runtime fit`` needs.
+    also the face detector and landmark model that ``fv-runtime fit`` needs. Without 68-point
+    landmarks in ``model`` (``landmarks_68`` is ``None``) the bundle has no ``landmarks_68``.
     """
     out_dir = Path(out_dir)
     if mediapipe_dir is not None and not model.has_embedding:
@@ -100,7 +108,7 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
     with staged_directory(out_dir) as stage:
         (stage / ARRAY_DIR).mkdir()
         stored = {}
-        layout = ARRAY_LAYOUT | (EMBEDDING_LAYOUT if model.has_embedding else {})
+        layout = array_layout(model)
         for name, (dtype, _) in layout.items():
             arr = np.ascontiguousarray(getattr(model, name).astype(dtype))
             if not np.isfinite(arr.astype(np.float64)).all():
@@ -144,7 +152,7 @@ def write_base_bundle(model: BaseModelArrays, out_dir: Path | str, seed: int = 0
                 "colour_space": "sRGB, nominally [0, 1]",
                 "coefficients": "unit variance: N(0, 1) coefficients give plausible faces",
                 "axes": "x to the face's left, y up, z out of the face (towards the viewer)",
-                "landmarks_68": "Multi-PIE 68-point order",
+                **({"landmarks_68": "Multi-PIE 68-point order"} if model.has_landmarks_68 else {}),
                 "camera": {"projection": "pinhole, looking down -z, y up", "focal_factor": DEFAULT_FOCAL_FACTOR,
                            "focal": "f = focal_factor * max(width, height) pixels unless the user gives one"},
                 **({"landmarks": "MediaPipe face mesh, 468 points"} if model.has_embedding else {}),

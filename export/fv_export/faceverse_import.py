@@ -17,7 +17,9 @@ Layouts (detected from the keys, :func:`detect_version`):
   blendshapes). The full mesh is imported, not the simplified selection.
 * v3 (``faceverse_v3_*.npy``): ``meanshape [N,3]``, ``meantex``, ``idBase``, ``exBase_52``,
   ``texBase``, ``tri``, ``point_buf``, ``mediapipe_keypoints`` (478), ``ver_inds``,
-  ``tri_inds``, ``uvtex``, ``parsing``, ``face_mask``, ``exp_name_list_52``.
+  ``tri_inds``, ``uvtex``, ``parsing``, ``face_mask``, ``exp_name_list_52``. No 68-point
+  landmarks: the model's ``landmarks_68`` is ``None`` and its bundle has no such array (so too
+  for a v0-v2 file whose ``keypoints`` are neither 66 nor 68 points).
 * v4: ``meanshape``, ``meantex``, ``idBase``, ``exBase``, ``texBase``, ``tri``,
   ``keypoints_mediapipe``, ``keypoints``, ``keypoints_68``, ``keypoints_name_list``,
   ``parsing`` (a dict with ``'skin'``); 156/177/251.
@@ -318,7 +320,9 @@ def _pixel_uv(raw: np.ndarray, n: int) -> np.ndarray:
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
-def _landmarks_68(data: dict, version: int, n: int, verts: np.ndarray) -> np.ndarray:
+def _landmarks_68(data: dict, version: int, n: int, verts: np.ndarray) -> np.ndarray | None:
+    """``[68] int32`` Multi-PIE landmark vertices of the file, or ``None`` where it has no 68
+    points (v3, or ``keypoints`` of neither 66 nor 68 points)."""
     if "keypoints_68" in data:
         lm = _indices(_get(data, "keypoints_68", version), "keypoints_68", n)
         if lm.size == 68:
@@ -336,11 +340,11 @@ def _landmarks_68(data: dict, version: int, n: int, verts: np.ndarray) -> np.nda
                 target = verts[lm[list(around)]].mean(0)
                 lm[corner] = int(np.argmin(((verts - target) ** 2).sum(1)))
             return lm.astype(np.int32)
-        log.warning("keypoints has %d indices, neither 66 nor 68: landmarks_68 set to vertex 0", kp.size)
-        return np.zeros(68, np.int32)
-    log.warning("the FaceVerse v%d file has no 68-point landmarks: landmarks_68 set to vertex 0 "
-                "(fitting uses the MediaPipe embedding instead)", version)
-    return np.zeros(68, np.int32)
+        log.warning("keypoints has %d indices, neither 66 nor 68: the model gets no 68-point landmarks", kp.size)
+        return None
+    log.info("the FaceVerse v%d file has no 68-point landmarks: the model gets none "
+             "(fitting uses the MediaPipe embedding instead)", version)
+    return None
 
 
 def convert_faceverse(data: dict, source: str = "faceverse.npy", sha256: str = "",
@@ -411,7 +415,7 @@ def convert_faceverse(data: dict, source: str = "faceverse.npy", sha256: str = "
     eyes = None
     if mp_idx is not None:
         eyes = mp_idx[[_PROBES_MEDIAPIPE["left"], _PROBES_MEDIAPIPE["right"]]]
-    elif landmarks_68.any():
+    elif landmarks_68 is not None:
         eyes = landmarks_68[[_PROBES_68["left"], _PROBES_68["right"]]]
     if eyes is not None:
         dist = float(np.linalg.norm(mean_shape[eyes[0]] - mean_shape[eyes[1]]))

@@ -12,6 +12,10 @@ that each call chooses (the number of pixels a photometric gradient graph is fed
 
 Contract history: 1.0 base model; 1.1 adds the fitting graphs (detector, landmarks, gradient
 graphs with dynamic dims) and the landmark embedding arrays.
+
+The manifest declares the arrays a bundle has; none is required by name. ``landmarks_68`` in
+particular is absent from a bundle whose source model has no 68 Multi-PIE points (a FaceVerse
+v3 file): what needs it raises :class:`NoLandmarks68Error`.
 """
 
 from __future__ import annotations
@@ -38,6 +42,15 @@ _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 class BundleError(ValueError):
     """A bundle is malformed, incomplete, tampered with or of an unsupported contract."""
+
+
+class NoLandmarks68Error(BundleError):
+    """A bundle (or base model) has no ``landmarks_68``: its source model had no 68 points."""
+
+    @classmethod
+    def of(cls, what: object) -> NoLandmarks68Error:
+        """The error for bundle ``what`` (its directory, say), with the one-line message."""
+        return cls(f"bundle {what} has no 68-point landmarks (its source model had none)")
 
 
 def contract_major(version: str) -> int:
@@ -262,7 +275,7 @@ class Names:
     TRIANGLES = "triangles"  # [n_triangles, 3] int32
     UV = "uv"  # [n_uv, 2] float32, v up
     TRI_UV = "tri_uv"  # [n_triangles, 3] int32
-    LANDMARKS_68 = "landmarks_68"  # [68] int32 vertex indices (Multi-PIE order)
+    LANDMARKS_68 = "landmarks_68"  # [68] int32 vertex indices (Multi-PIE order); absent where the source had none
     # fitting (contract 1.1): the 468 MediaPipe landmarks on the surface, and the graphs
     LM_VERTICES = "lm_vertices"  # [n_landmarks, 3] int32 corners of each landmark's triangle
     LM_BARY = "lm_bary"  # [n_landmarks, 3] float32 barycentric coordinates in it

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from .bundle import Bundle, load_bundle
-from .contract import Names
+from .contract import Names, NoLandmarks68Error
 
 IMPLS = ("onnx", "numpy")
 
@@ -75,8 +75,20 @@ class FaceModel:
         return self.bundle.array(Names.TRI_UV)
 
     @property
+    def has_landmarks_68(self) -> bool:
+        """Whether the bundle has :attr:`landmarks_68` (a bundle whose source model had no 68
+        Multi-PIE points, a FaceVerse v3 file, has none)."""
+        return Names.LANDMARKS_68 in self.bundle.manifest.arrays
+
+    @property
     def landmarks_68(self) -> np.ndarray:
-        """``[68] int32`` vertex index of each Multi-PIE landmark."""
+        """``[68] int32`` vertex index of each Multi-PIE landmark.
+
+        Raises :class:`~fv_runtime.contract.NoLandmarks68Error` (a ``BundleError``) when the
+        bundle has none; check :attr:`has_landmarks_68` first where that is expected.
+        """
+        if not self.has_landmarks_68:
+            raise NoLandmarks68Error.of(self.bundle.root)
         return self.bundle.array(Names.LANDMARKS_68)
 
     def coefficients(self, shape=None, exp=None, tex=None) -> dict[str, np.ndarray]:

@@ -1,25 +1,63 @@
 """Importing FaceVerse model files: every layout, conversion to our units/axes, the MediaPipe
-embedding, the bundle, and refusal of malformed or unsafe files."""
+embedding, the 68-point landmarks (or their absence), the bundle, and refusal of malformed or
+unsafe files.
+
+The test files are written in each layout's raw units and axes as spelled out below
+(:data:`RAW_CM_PER_UNIT`, :data:`RAW_SIGNS`, from the authors' public loaders), not from the
+importer's own tables, so that a wrong table in the importer fails here."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import pickle
 
 import numpy as np
 import pytest
 from fv_export import cli
-from fv_export.bundle_writer import write_base_bundle
+from fv_export.base_model_file import BaseModelArrays
+from fv_export.bundle_writer import ARRAY_DIR, write_base_bundle
 from fv_export.faceverse_import import (
     LICENCE_FILE,
-    RAW_AXES,
-    RAW_UNIT_CM,
     FaceVerseError,
     convert_faceverse,
     detect_version,
     import_faceverse,
     safe_load_npy_dict,
 )
+from fv_runtime.contract import BundleError, Names, NoLandmarks68Error
+from fv_runtime.model import FaceModel
+
+IMPORTER_LOG = "fv_export.faceverse_import"
+
+# ------------------------------------------------------------------ the raw files' conventions
+# Spelled out here, independently of RAW_UNIT_CM and RAW_AXES in fv_export.faceverse_import:
+# per layout (1 = v0/v1, 2, 3, 4), centimetres per raw unit, and the sign that takes raw
+# (x, y, z) to ours (x to the face's left, y up, z out of the face): cm = raw * sign * unit.
+#
+# v0/v1: LizhenWangT/FaceVerse, model/FaceVerseModel.py, FaceVerseModel.init_coeff_tensors:
+#     self.rot_tensor[:, 0] += torch.pi
+#   the fit starts rotated by pi about x (y and z negated) before project_vs's reverse_z and
+#   camera at [0.0, 0.0, 10.0] and its `self.img_size - lms_proj[:, :, 1]`: raw y is down and
+#   z into the face; x is the face's left (image right). No line rescales the shape, so the
+#   unit is not evident from the loader: 10 cm per unit (decimetres) is the importer's stated
+#   assumption (module docstring), which its eye-distance check guards.
+# v2: YuelangX/Multiview-3DMM-Fitting, lib/face_models/FaceVerseModule.py (faceverse_simple_v2.npy):
+#     meanshape[:, 1:] = -meanshape[:, 1:]      (and idBase[:, 1:, :], exBase[:, 1:, :] alike)
+#   y and z negated, as for v1; unit as v1 (not evident either).
+# v3: LizhenWangT/FaceVerse, faceversev3_jittor/faceverse_cuda/FaceVerseModel.py, __init__:
+#     meanshape[:, [1, 2]] *= -1
+#     meanshape = meanshape * 0.01              (and idBase, exBase alike)
+#   for an OpenCV-style camera (image y down, looking along +z) at [0.0, 0.0, 10.0], focal
+#   1315 px on 512: after the flip the file is y up, z out of the face; after * 0.01 a face
+#   ~150 raw units wide is 1.5 units at 10 units' distance (~200 px): raw millimetres, 0.1 cm.
+# v4: LizhenWangT/FaceVerse_v4, faceversev4/FaceVerseModel_torch.py, init_faceverse:
+#     self.meanshape = torch.from_numpy(self.fvd['meanshape']) ... / 100   (idBase, exBase alike)
+#   v3's factor 0.01: millimetres; its axis flips are commented out
+#   (`# self.fvd['meanshape'][:, [0, 1]] *= -1`): v3's frame, y up, z out of the face.
+RAW_CM_PER_UNIT = {1: 10.0, 2: 10.0, 3: 0.1, 4: 0.1}
+RAW_SIGNS = {1: (1, -1, -1), 2: (1, -1, -1), 3: (1, 1, 1), 4: (1, 1, 1)}
 
 ROWS, COLS = 5, 6  # 30 vertices
 DIMS = {1: (150, 74, 251), 2: (150, 52, 251), 3: (150, 52, 251), 4: (156, 177, 251)}
@@ -64,7 +102,7 @@ def faceverse_dict(version: int, seed: int = 0):
     k_id, k_exp, k_tex = SMALL[version]
     id_cm = rng.normal(0, 0.3, (3 * n, k_id))
     exp_cm = rng.normal(0, 0.2, (3 * n, k_exp))
-    to_raw = np.array(RAW_AXES[version], float) / RAW_UNIT_CM[version]  # per coordinate
+    to_raw = np.array(RAW_SIGNS[version], float) / RAW_CM_PER_UNIT[version]  # per coordinate (signs are +-1)
 
     def raw_basis(b):
         return (b.reshape(n, 3, -1) * to_raw[None, :, None]).reshape(3 * n, -1).astype(np.float32)
@@ -110,12 +148,22 @@ def _save(path, d):
     return path
 
 
+def _importer_warnings(caplog) -> list[str]:
+    return [r.getMessage() for r in caplog.records if r.name == IMPORTER_LOG and r.levelno >= logging.WARNING]
+
+
 @pytest.mark.parametrize("version", [1, 2, 3, 4])
-def test_import_reproduces_their_linear_model(tmp_path, version):
+def test_import_reproduces_their_linear_model(tmp_path, version, caplog):
     d, verts, id_cm, exp_cm = faceverse_dict(version)
     path = _save(tmp_path / f"faceverse_v{version}.npy", d)
     assert detect_version(safe_load_npy_dict(path)) == version
+    caplog.set_level(logging.INFO, logger=IMPORTER_LOG)
     model = import_faceverse(path)
+    # the assumed conventions fit the file as written: no axis had to be corrected from the
+    # landmarks (which would hide a wrong RAW_AXES), and the recorded ones are the loaders'
+    assert _importer_warnings(caplog) == []
+    assert model.meta["source"]["raw_unit_cm"] == RAW_CM_PER_UNIT[version]
+    assert model.meta["source"]["axis_signs_raw_to_ours"] == list(RAW_SIGNS[version])
     n = len(verts)
     assert model.n_vertices == n
     assert model.dims() == dict(zip(("shape", "exp", "tex"), SMALL[version]))
@@ -143,7 +191,11 @@ def test_import_reproduces_their_linear_model(tmp_path, version):
     normals = np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]])
     assert (normals[:, 2] > 0).all()
     assert model.uv.min() >= 0 and model.uv.max() <= 1 and (model.tri_uv == model.triangles).all()
-    assert model.landmarks_68.shape == (68,)
+    if version == 3:  # MediaPipe keypoints only: no 68 points, rather than 68 copies of vertex 0
+        assert model.landmarks_68 is None and not model.has_landmarks_68
+    else:
+        assert model.landmarks_68.shape == (68,) and model.landmarks_68.dtype == np.int32
+        assert len(set(model.landmarks_68.tolist())) > 1
 
 
 def test_v1_uv_pixels_are_normalised_with_v_up(tmp_path):
@@ -175,6 +227,56 @@ def test_mediapipe_keypoints_become_the_embedding(version):
     assert (model.lm_weight == 1).all() and (model.lm_depth_offset == 0).all()
     if version == 4:
         np.testing.assert_array_equal(model.landmarks_68, d["keypoints_68"])
+
+
+def test_v3_has_no_68_point_landmarks_and_its_bundle_says_so(tmp_path, caplog):
+    caplog.set_level(logging.INFO, logger=IMPORTER_LOG)
+    model = import_faceverse(_save(tmp_path / "faceverse_v3.npy", faceverse_dict(3)[0]))
+    assert model.landmarks_68 is None and not model.has_landmarks_68
+    assert any("has no 68-point landmarks" in r.getMessage() for r in caplog.records if r.name == IMPORTER_LOG)
+    # the base-model file keeps the absence (no array, None again on loading)
+    model.save(tmp_path / "base.npz")
+    with np.load(tmp_path / "base.npz") as npz:
+        assert "landmarks_68" not in npz.files and "mean_shape" in npz.files
+    back = BaseModelArrays.load(tmp_path / "base.npz")
+    assert back.landmarks_68 is None and back.has_embedding
+    np.testing.assert_array_equal(back.mean_shape, model.mean_shape)
+    # its bundle has no landmarks_68 array, loads, evaluates, and names what it lacks (without
+    # the embedding, whose gradient graphs take long to export and do not read landmarks_68)
+    bare = dataclasses.replace(back, lm_vertices=None, lm_bary=None, lm_weight=None, lm_depth_offset=None)
+    out = write_base_bundle(bare, tmp_path / "bundle")
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert Names.LANDMARKS_68 not in manifest["arrays"] and Names.TRIANGLES in manifest["arrays"]
+    assert "landmarks_68" not in manifest["model"]
+    assert not (out / ARRAY_DIR / f"{Names.LANDMARKS_68}.npy").exists()
+    face_model = FaceModel.load(out)
+    assert not face_model.has_landmarks_68
+    np.testing.assert_allclose(face_model.evaluate().vertices, model.mean_shape, atol=1e-5)
+    with pytest.raises(NoLandmarks68Error, match=r"has no 68-point landmarks \(its source model had none\)") as err:
+        face_model.landmarks_68
+    assert isinstance(err.value, BundleError) and str(out) in str(err.value)
+
+
+def test_68_keypoints_are_kept_through_file_and_bundle(tmp_path):
+    d, verts, *_ = faceverse_dict(1)
+    d["keypoints"] = _landmarks(verts, 68, P68, np.random.default_rng(5))  # a file with all 68 points
+    model = convert_faceverse(d)
+    np.testing.assert_array_equal(model.landmarks_68, d["keypoints"])
+    model.save(tmp_path / "base.npz")
+    back = BaseModelArrays.load(tmp_path / "base.npz")
+    assert back.has_landmarks_68 and back.landmarks_68.dtype == np.int32
+    np.testing.assert_array_equal(back.landmarks_68, d["keypoints"])
+    face_model = FaceModel.load(write_base_bundle(back, tmp_path / "bundle"))
+    assert face_model.has_landmarks_68
+    np.testing.assert_array_equal(face_model.landmarks_68, d["keypoints"])
+
+
+def test_keypoints_of_neither_66_nor_68_points_give_no_landmarks(caplog):
+    d, *_ = faceverse_dict(2)
+    d["keypoints"] = d["keypoints_select"] = d["keypoints"][:50]
+    model = convert_faceverse(d)
+    assert model.landmarks_68 is None
+    assert any("neither 66 nor 68" in m for m in _importer_warnings(caplog))
 
 
 @pytest.mark.parametrize("version", [1, 2])

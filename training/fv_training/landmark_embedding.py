@@ -256,6 +256,9 @@ def embed_model(model, mediapipe_dir, n_faces: int = EMBED_FACES, seed: int = 0)
     embedding added (and recorded in ``meta["landmark_embedding"]``): built from renders of the
     mean face and of ``n_faces`` random faces of the model (N(0, 1) identity and albedo, half
     expression)."""
+    if model.landmarks_68 is None:  # the photo-like renders paint eyes and mouth at them
+        raise EmbeddingError(f"model {model.meta.get('name', '?')} has no 68-point landmarks (its source model had "
+                             "none): the photo-like renders of the embedding need them")
     rng = np.random.default_rng(seed)
     faces = []
     for _ in range(n_faces):
