@@ -88,11 +88,11 @@ def true_landmarks(test, fitter: Fitter) -> np.ndarray:
 
 
 def scaled_landmarks(test, fitter: Fitter, face, error_scale: float):
-    """``face`` with its 468 landmarks moved to ``truth + error_scale * (detected - truth)``
-    (:func:`true_landmarks`; ``0``: the ground truth itself)."""
+    """``face`` with the 468 landmarks the fit matches moved to ``truth + error_scale * (detected
+    - truth)`` (:func:`true_landmarks`; ``0``: the ground truth itself)."""
     truth = true_landmarks(test, fitter)
-    lm = truth + error_scale * (face.landmarks.astype(np.float64) - truth)
-    return dataclasses.replace(face, landmarks=lm.astype(np.float32))
+    lm = (truth + error_scale * (face.target.astype(np.float64) - truth)).astype(np.float32)
+    return dataclasses.replace(face, refined=lm) if face.refined is not None else dataclasses.replace(face, landmarks=lm)
 
 
 class Decomposer:
@@ -146,7 +146,7 @@ def evaluate_face(i: int, seed: int, prior, fitter: Fitter, model: FaceModel, me
         return {**record, "failure": f"{type(exc).__name__}: {exc}"}
     record["fit_s"] = time.perf_counter() - t0
     # the 468 points the fit was given (MediaPipe's, refined or not) against their ground truth
-    given = result.landmarks_detected - 0.5  # continuous -> OpenCV indices
+    given = result.landmarks_target - 0.5  # continuous -> OpenCV indices
     record["input_landmark_iod_pct"] = float(landmark_error(given[None], true_landmarks(test, fitter)[None],
                                                             fitter.lm_weight)[0])
     record["fit_pose_deg"] = np.degrees(result.params["pose"][:3]).round(2).tolist()

@@ -1,16 +1,42 @@
-"""Shared fixtures: a tiny exported bundle (built once per session) and fresh copies of it."""
+"""Shared fixtures: a tiny exported bundle (built once per session), fresh copies of it, and a
+seeded random generator."""
 
 from __future__ import annotations
 
+import os
+import secrets
 import shutil
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
 from synthetic import tiny_model  # noqa: E402
+
+SEED_VARIABLE = "FV_TEST_SEED"
+
+
+def test_seed() -> int:
+    """The seed of a test's random inputs: ``FV_TEST_SEED`` when set (to repeat a failure), else
+    a fresh one, so that every run checks new inputs."""
+    given = os.environ.get(SEED_VARIABLE, "").strip()
+    return int(given) if given else secrets.randbits(32)
+
+
+test_seed.__test__ = False  # a helper, not a test
+
+
+@pytest.fixture
+def rng(request) -> np.random.Generator:
+    """A numpy generator with a fresh seed, printed (pytest shows it with a failure) and kept in
+    the test report's properties; ``FV_TEST_SEED=N pytest ...`` repeats a run."""
+    seed = test_seed()
+    print(f"{SEED_VARIABLE}={seed}  ({request.node.nodeid})")
+    request.node.user_properties.append(("seed", seed))
+    return np.random.default_rng(seed)
 
 
 @pytest.fixture(scope="session")

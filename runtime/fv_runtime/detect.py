@@ -29,6 +29,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .crop import square_around
+
 LOG = logging.getLogger(__name__)
 
 DETECTOR_SIZE = 128
@@ -119,16 +121,25 @@ class FaceLandmarks:
 
     Attributes:
         detection: the detector's :class:`Detection`.
-        landmarks: ``[468, 3] float32`` MediaPipe mesh points; x, y in image pixels, z in image
+        landmarks: ``[468, 3] float32`` MediaPipe's mesh points; x, y in image pixels, z in image
             pixels too (relative depth, negative towards the camera).
         presence: face-presence probability of the landmark model, in [0, 1].
         crop: the :class:`FaceCrop` the landmarks were computed in.
+        refined: ``[468, 3] float32`` the same points moved by a bundle's landmark refiner
+            (:func:`fv_runtime.refine.refine_landmarks`), or ``None`` when not refined.
     """
 
     detection: Detection
     landmarks: np.ndarray
     presence: float
     crop: FaceCrop | None = None
+    refined: np.ndarray | None = None
+
+    @property
+    def target(self) -> np.ndarray:
+        """``[468, 3] float32`` the points a fit matches: :attr:`refined` when there are any,
+        else MediaPipe's :attr:`landmarks`."""
+        return self.landmarks if self.refined is None else self.refined
 
 
 # ------------------------------------------------------------------ helpers
@@ -371,9 +382,8 @@ def landmarks_to_crop(landmarks: np.ndarray, size: int = LANDMARK_SIZE, scale: f
     pts = np.asarray(landmarks, np.float64)
     if pts.ndim != 2 or pts.shape[0] != N_LANDMARKS or pts.shape[1] < 2:
         raise ValueError(f"landmarks must be [{N_LANDMARKS}, 2 or 3], got {list(pts.shape)}")
-    lo, hi = pts[:, :2].min(0), pts[:, :2].max(0)
-    side = float(max(hi - lo)) * scale
-    return roi_to_crop((lo + hi) / 2.0, side, _eye_rotation(pts[RIGHT_EYE_OUTER, :2], pts[LEFT_EYE_OUTER, :2]), size)
+    centre, side = square_around(pts, scale)
+    return roi_to_crop(centre, side, _eye_rotation(pts[RIGHT_EYE_OUTER, :2], pts[LEFT_EYE_OUTER, :2]), size)
 
 
 def warp_crop(image_rgb: np.ndarray, crop: FaceCrop, border: str = "replicate") -> np.ndarray:
@@ -464,10 +474,10 @@ def detect_landmarks(image_rgb: np.ndarray, crop: FaceCrop, session,
 # ------------------------------------------------------------------ pipeline
 def find_faces(image_rgb: np.ndarray, detector_session, landmark_session, all_faces: bool = False,
                *, score_threshold: float = 0.5, presence_threshold: float = 0.5,
-               refine: bool = True, image_name: str = "image") -> list[FaceLandmarks]:
+               second_pass: bool = True, image_name: str = "image") -> list[FaceLandmarks]:
     """Detect faces and their 468 landmarks.
 
-    Each detection gives a crop (:func:`face_crop`) and landmarks; with ``refine`` the
+    Each detection gives a crop (:func:`face_crop`) and landmarks; with ``second_pass`` the
     landmarks are computed again in the crop that the first landmarks give
     (:func:`landmarks_to_crop`), which is better aligned than the detector's.
 
@@ -477,7 +487,7 @@ def find_faces(image_rgb: np.ndarray, detector_session, landmark_session, all_fa
         all_faces: every face (best first) instead of the best one only.
         score_threshold: minimum detector probability.
         presence_threshold: minimum face-presence probability of the landmark model.
-        refine: run the second, re-cropped landmark pass.
+        second_pass: run the second, re-cropped landmark pass (MediaPipe's tracking ROI).
         image_name: what the :class:`NoFaceError` message calls the image (a file name).
 
     Returns:
@@ -492,7 +502,7 @@ def find_faces(image_rgb: np.ndarray, detector_session, landmark_session, all_fa
     for det in detections:
         crop = face_crop(det, LANDMARK_SIZE)
         landmarks, presence = detect_landmarks(image, crop, landmark_session)
-        if refine and presence >= presence_threshold:
+        if second_pass and presence >= presence_threshold:
             crop2 = landmarks_to_crop(landmarks, LANDMARK_SIZE)
             landmarks2, presence2 = detect_landmarks(image, crop2, landmark_session)
             if presence2 >= presence_threshold:

@@ -3,7 +3,8 @@
 - ``mesh.obj``, ``mesh.mtl``, ``texture.png``: the fitted mesh (model frame and units) with a UV
   texture: the photo unwrapped where the surface is seen, the fitted albedo elsewhere;
 - ``params.json``: every parameter, the camera, the conventions, stages, timings, versions;
-- ``landmarks.json``: detected and fitted 468 landmarks in image pixels, and their weights;
+- ``landmarks.json``: MediaPipe's, refined (where the bundle refines them) and fitted 468 landmarks in
+  image pixels, and their weights;
 - ``preview.png``: four panels of the face crop: photo, landmarks, shaded overlay, textured render.
 
 Everything is built in a staging folder beside the final one (:func:`~fv_runtime.atomic.staged_directory`):
@@ -23,6 +24,7 @@ import numpy as np
 from . import raster
 from .atomic import staged_directory, write_bytes_atomic, write_text_atomic
 from .camera import camera_to_screen, euler_to_matrix, model_to_camera
+from .crop import crop_box
 from .fit_result import FitResult
 from .meshio import obj_text
 from .model import FaceModel
@@ -39,7 +41,6 @@ FACING_RAMP = (0.1, 0.4)
 DEPTH_TOLERANCE = 0.02
 VIS_MAX_SIDE = 1024  # the visibility raster is downscaled to at most this many pixels a side
 DILATE_PIXELS = 8  # texels outside every UV triangle take their neighbours' colour this far
-CROP_SCALE = 1.6  # preview crop side / the larger extent of the detected landmarks
 PREVIEW_BACKGROUND = 128
 LANDMARK_CONVENTION = ("continuous image pixels: x right, y down, the image's top-left corner at (0, 0), "
                        "the centre of pixel (row i, column j) at (j + 0.5, i + 0.5); subtract 0.5 for "
@@ -322,22 +323,26 @@ def params_dict(result: FitResult, units: str = "?") -> dict:
 
 
 def landmarks_dict(result: FitResult) -> dict:
-    """Detected and fitted ``[468, 2]`` landmarks and their ``[468]`` weights (``landmarks.json``)."""
+    """The ``[468, 2]`` landmarks (``mediapipe``: MediaPipe's; ``refined``: the refiner's or
+    ``null``; ``target``: the ones the fit matched; ``fitted``: the model's, projected) and their
+    ``[468]`` weights (``landmarks.json``)."""
+    refined = None if result.landmarks_refined is None else _floats(result.landmarks_refined)
     return {"pixel_convention": LANDMARK_CONVENTION, "image_size": [int(s) for s in result.image_size],
-            "detected": _floats(result.landmarks_detected), "fitted": _floats(result.landmarks_fitted),
+            "mediapipe": _floats(result.landmarks_mediapipe), "refined": refined,
+            "target": _floats(result.landmarks_target), "fitted": _floats(result.landmarks_fitted),
             "weight": _floats(result.landmark_weight)}
 
 
-def _crop_box(landmarks: np.ndarray, width: int, height: int) -> tuple[int, int, int]:
-    """``(x0, y0, side)`` integer square around the landmarks' box, inside the image where it fits
-    (else centred on it); pixel edges at integers, so pixel ``j`` spans ``[j, j + 1]``."""
-    lo, hi = landmarks.min(axis=0), landmarks.max(axis=0)
-    side = round(max(CROP_SCALE * float((hi - lo).max()), 16.0))
-    side = min(side, max(width, height))
+def preview_box(landmarks: np.ndarray, width: int, height: int) -> tuple[int, int, int]:
+    """``(x0, y0, side)``: the fit's square crop around ``landmarks [n, 2]``
+    (:func:`~fv_runtime.crop.crop_box`), moved inside the ``width x height`` image where it fits
+    (else centred on it) and no larger than the image's larger side."""
+    x0, y0, full = crop_box(landmarks)
+    side = min(full, max(width, height))
     corner = []
-    for c, extent in zip((lo + hi) / 2.0, (width, height)):
-        x0 = round(c - side / 2.0)
-        corner.append(min(max(x0, 0), extent - side) if side <= extent else (extent - side) // 2)
+    for start, extent in ((x0, width), (y0, height)):
+        start += (full - side) // 2  # a smaller side stays centred
+        corner.append(min(max(start, 0), extent - side) if side <= extent else (extent - side) // 2)
     return corner[0], corner[1], side
 
 
@@ -359,9 +364,9 @@ def _dots(img: np.ndarray, points: np.ndarray, colour, radius: int) -> None:
 def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
                  tri_uv: np.ndarray, texture: np.ndarray, panel: int = 384, impl: str = "egl",
                  visibility: np.ndarray | None = None) -> np.ndarray:
-    """Four ``panel``-pixel views of one square crop around the detected landmarks (side
-    :data:`CROP_SCALE` times their larger extent): (a) the photo, (b) detected (green) and fitted
-    (red) landmarks, (c) the fitted mesh shaded grey at 60 % over the photo, (d) the textured mesh
+    """Four ``panel``-pixel views of one square crop around the landmarks the fit matched
+    (:func:`preview_box`): (a) the photo, (b) those landmarks (green) and the fitted ones
+    (red), (c) the fitted mesh shaded grey at 60 % over the photo, (d) the textured mesh
     over grey, lit by the fitted SH light where the texture holds albedo (``1 - visibility``, taken
     per vertex; the photo part of the texture is already lit; ``visibility=None`` lights all of it).
 
@@ -376,7 +381,7 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
         ``[panel, 4 * panel, 3] uint8`` RGB.
     """
     width, height = (int(s) for s in result.image_size)
-    x0, y0, side = _crop_box(np.asarray(result.landmarks_detected, np.float64), width, height)
+    x0, y0, side = preview_box(np.asarray(result.landmarks_target, np.float64), width, height)
     canvas = np.full((side, side, 3), PREVIEW_BACKGROUND, np.uint8)
     sx0, sy0, sx1, sy1 = max(x0, 0), max(y0, 0), min(x0 + side, width), min(y0 + side, height)
     if sx1 > sx0 and sy1 > sy0:
@@ -391,7 +396,7 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
 
     marks = crop.copy()
     radius = max(1, panel // 192)
-    for pts, colour in ((result.landmarks_detected, (0, 255, 0)), (result.landmarks_fitted, (255, 0, 0))):
+    for pts, colour in ((result.landmarks_target, (0, 255, 0)), (result.landmarks_fitted, (255, 0, 0))):
         _dots(marks, (np.asarray(pts, np.float64) - [x0, y0]) * s - 0.5, colour, radius)
 
     grey = render_mesh(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)

@@ -15,10 +15,12 @@ class StageReport:
 
     Attributes:
         name: the stage's gradient graph (``fit_landmarks``, ``fit_photo``).
-        iterations: Adam steps taken.
-        loss_start, loss_end: the stage's total loss at its first and last step.
+        iterations: steps evaluated (the loss and gradients computed).
+        loss_start: the loss of the stage's starting parameters (``nan`` when none was evaluated).
+        loss_end: the loss of the parameters the stage returns: the best evaluated step's.
+        best_step: that step's index (``-1`` when none was evaluated).
         seconds: wall time of the stage.
-        history: ``[iterations] float`` the loss at every step.
+        history: ``[iterations] float`` the loss at every evaluated step.
         stopped: why the stage ended early (``""`` when it ran all its iterations).
     """
 
@@ -29,10 +31,12 @@ class StageReport:
     seconds: float
     history: tuple[float, ...] = ()
     stopped: str = ""
+    best_step: int = -1
 
     def to_dict(self) -> dict:
         return {"name": self.name, "iterations": self.iterations, "loss_start": self.loss_start,
-                "loss_end": self.loss_end, "seconds": round(self.seconds, 4), "stopped": self.stopped}
+                "loss_end": self.loss_end, "best_step": self.best_step, "seconds": round(self.seconds, 4),
+                "stopped": self.stopped}
 
 
 @dataclass(frozen=True)
@@ -48,7 +52,9 @@ class FitResult:
         camera: ``[3] float32`` ``(f, cx, cy)`` in pixels of the input image.
         vertices: ``[n_vertices, 3] float32`` fitted geometry in the model frame.
         colours: ``[n_vertices, 3] float32`` fitted albedo (sRGB, nominally [0, 1]).
-        landmarks_detected: ``[468, 2] float32`` detected MediaPipe landmarks, image pixels.
+        landmarks_mediapipe: ``[468, 2] float32`` MediaPipe's landmarks, image pixels.
+        landmarks_refined: ``[468, 2] float32`` the bundle's landmark refiner's points, image
+            pixels, or ``None`` when the fit did not refine (see :attr:`landmarks_target`).
         landmarks_fitted: ``[468, 2] float32`` the model's landmarks projected, image pixels.
         landmark_weight: ``[468] float32`` the weight each landmark had in the fit.
         detection_score, presence: detector probability and landmark-model face presence.
@@ -64,7 +70,8 @@ class FitResult:
     camera: np.ndarray
     vertices: np.ndarray
     colours: np.ndarray
-    landmarks_detected: np.ndarray
+    landmarks_mediapipe: np.ndarray
+    landmarks_refined: np.ndarray | None
     landmarks_fitted: np.ndarray
     landmark_weight: np.ndarray
     detection_score: float
@@ -78,9 +85,15 @@ class FitResult:
         """``[n_vertices, 3] float32`` vertices in image pixels (x, y) and positive depth."""
         return model_to_screen(self.vertices, self.params["pose"], self.camera)
 
+    @property
+    def landmarks_target(self) -> np.ndarray:
+        """``[468, 2] float32`` the points the fit matched: :attr:`landmarks_refined` when the
+        fit refined them, else :attr:`landmarks_mediapipe`."""
+        return self.landmarks_mediapipe if self.landmarks_refined is None else self.landmarks_refined
+
     def landmark_error(self) -> float:
-        """Weighted mean distance (pixels) between detected and fitted landmarks."""
-        d = np.linalg.norm(self.landmarks_fitted - self.landmarks_detected, axis=1)
+        """Weighted mean distance (pixels) between :attr:`landmarks_target` and the fitted landmarks."""
+        d = np.linalg.norm(self.landmarks_fitted - self.landmarks_target, axis=1)
         w = self.landmark_weight
         return float((d * w).sum() / max(float(w.sum()), 1e-12))
 

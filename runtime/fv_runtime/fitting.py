@@ -1,21 +1,23 @@
 """Fitting the base model to one photo (paper §4.3, first phase), driven by the bundle's
-exported gradient graphs (DESIGN §4, §5); Adam runs in numpy.
+exported gradient graphs (docs/design.md §4, §5); Adam runs in numpy.
 
 Steps for each face found by :mod:`fv_runtime.detect`:
 
-1. a square crop around the 468 detected landmarks is resampled to ``render_size`` pixels; the
-   fit works in that crop's pixels (the camera is the photo's pinhole, scaled and shifted);
+1. a square crop around the landmarks the fit matches (the refiner's, else MediaPipe's) is
+   resampled to ``render_size`` pixels (:mod:`fv_runtime.crop`); the fit works in that crop's
+   pixels (the camera is the photo's pinhole, scaled and shifted);
 2. the pose starts from ``cv2.solvePnP`` between the landmark embedding on the mean face and
-   the detected landmarks;
+   the landmarks (:func:`frontal_pose` where solvePnP fails);
 3. stage ``fit_landmarks``: pose only for ``rigid_iterations`` steps, then shape, expression
    and pose, on the 2-D landmarks and their relative depth (MediaPipe's z);
 4. stage ``fit_photo``: every step rasterizes the current mesh (triangle ids, outside the
-   graph), keeps the covered pixels inside the detected face outline and samples up to
-   ``max_pixels`` of them; the graph shades them (albedo x SH light) and returns the
-   photometric + landmark + regularisation loss and its gradients.
+   graph), keeps the covered pixels inside the face outline and samples up to ``max_pixels``
+   of them; the graph shades them (albedo x SH light) and returns the photometric + landmark +
+   regularisation loss and its gradients.
 
-A stage stops early, keeping its best parameters, when the loss or a gradient is not finite
-or the loss stays above ``divergence_factor`` times its first value.
+Each stage returns the best parameters it evaluated, and stops early (with the reason in its
+report) when the loss or a gradient is not finite, when the loss stays above
+``divergence_factor`` times its first value, or when too few face pixels are covered.
 
 Pixel coordinates here and in :class:`~fv_runtime.fit_result.FitResult` are continuous: the
 image's top-left corner is (0, 0) and pixel (row i, column j) has its centre at (j + 0.5, i + 0.5)
@@ -27,7 +29,6 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -37,10 +38,11 @@ from .adam import Adam
 from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
+from .crop import WorkCrop, make_crop
 from .detect import FACE_OVAL, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
-from .image_io import LoadedImage, as_rgb_image, read_image
+from .image_io import LoadedImage, load_image
 from .model import FaceModel
 from .raster import rasterize
 from .refine import refine_landmarks
@@ -48,7 +50,6 @@ from .sh import ambient_light
 
 log = logging.getLogger(__name__)
 
-CROP_MARGIN = 1.5  # crop side / larger extent of the landmarks
 MIN_PIXELS = 50
 DIVERGED_STEPS = 3  # steps in a row above the divergence threshold (Adam's first steps may overshoot)
 FIT_GRAPHS = (Names.FIT_LANDMARKS, Names.FIT_PHOTO)
@@ -71,110 +72,93 @@ class OnnxBackend:
         return self.bundle.session(name).run(None, feeds)
 
 
-@dataclass(frozen=True)
-class WorkCrop:
-    """The square face crop the fit works in.
-
-    Attributes:
-        x0, y0: its top-left corner in image pixels (integers); side: its side in image pixels.
-        scale: crop pixels per image pixel (``render_size / side``).
-        rgb: ``[R, R, 3] float32`` the resampled photo in [0, 1].
-        valid: ``[R, R] bool`` crop pixels that lie inside the photo.
-    """
-
-    x0: int
-    y0: int
-    side: int
-    scale: float
-    rgb: np.ndarray
-    valid: np.ndarray
-
-    def image_to_crop(self, xy: np.ndarray) -> np.ndarray:
-        return (np.asarray(xy, np.float64) - (self.x0, self.y0)) * self.scale
-
-    def crop_to_image(self, xy: np.ndarray) -> np.ndarray:
-        return np.asarray(xy, np.float64) / self.scale + (self.x0, self.y0)
-
-    def camera(self, image_camera: np.ndarray) -> np.ndarray:
-        """``[3]`` the crop's pinhole ``(f, cx, cy)`` from the photo's."""
-        f, cx, cy = image_camera
-        return np.array([f * self.scale, (cx - self.x0) * self.scale, (cy - self.y0) * self.scale], np.float32)
-
-
-def make_crop(image_rgb: np.ndarray, landmarks_xy: np.ndarray, size: int) -> WorkCrop:
-    """Square crop of side ``CROP_MARGIN`` x the landmarks' larger extent, resampled to
-    ``size`` (area averaging when shrinking); parts outside the photo are marked invalid."""
-    lo, hi = landmarks_xy.min(0), landmarks_xy.max(0)
-    side = max(int(round(CROP_MARGIN * float((hi - lo).max()))), 8)
-    x0, y0 = (int(round(c - side / 2)) for c in (lo + hi) / 2)
-    h, w = image_rgb.shape[:2]
-    pad = ((max(0, -y0), max(0, y0 + side - h)), (max(0, -x0), max(0, x0 + side - w)))
-    ys, xs = slice(max(0, y0), min(h, y0 + side)), slice(max(0, x0), min(w, x0 + side))
-    roi = np.pad(image_rgb[ys, xs], pad + ((0, 0),), mode="edge")
-    inside = np.pad(np.ones((ys.stop - ys.start, xs.stop - xs.start), np.uint8), pad)
-    interp = cv2.INTER_AREA if side > size else cv2.INTER_LINEAR
-    rgb = cv2.resize(roi, (size, size), interpolation=interp).astype(np.float32) / 255.0
-    valid = cv2.resize(inside * 255, (size, size), interpolation=cv2.INTER_AREA) == 255
-    return WorkCrop(x0, y0, side, size / side, rgb, valid)
+def frontal_pose(points_3d: np.ndarray, points_2d: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """``[6]`` an unrotated pose that puts the model points ``[k, 3]`` where the pixels ``[k, 2]``
+    (continuous convention) are, for the camera ``(f, cx, cy)``: the distance makes their RMS
+    spread (x, y) match the pixels' (weak perspective), the translation puts their centroid on
+    the pixels' centroid, wherever the principal point is."""
+    p3, p2 = np.asarray(points_3d, np.float64), np.asarray(points_2d, np.float64)
+    f, cx, cy = (float(c) for c in camera)
+    c3, c2 = p3.mean(0), p2.mean(0)
+    spread_3d = np.sqrt(((p3[:, :2] - c3[:2]) ** 2).sum(1).mean())
+    spread_2d = np.sqrt(((p2 - c2) ** 2).sum(1).mean())
+    depth = f * spread_3d / max(spread_2d, 1e-9)
+    t = np.array([(c2[0] - cx) * depth / f - c3[0], -(c2[1] - cy) * depth / f - c3[1], -depth - c3[2]])
+    return np.concatenate([np.zeros(3), t]).astype(np.float32)
 
 
 def initial_pose(points_3d: np.ndarray, points_2d: np.ndarray, camera: np.ndarray) -> np.ndarray:
     """``[6]`` pose from ``cv2.solvePnP`` (model points ``[k, 3]``, pixels ``[k, 2]`` in the
     continuous convention, camera ``(f, cx, cy)``); our camera frame is OpenCV's with y and z
-    flipped."""
+    flipped. Falls back to :func:`frontal_pose` (with a warning) when solvePnP fails or puts the
+    face behind the camera."""
     f, cx, cy = (float(c) for c in camera)
     k = np.array([[f, 0, cx - 0.5], [0, f, cy - 0.5], [0, 0, 1]])  # OpenCV: pixel centres at integers
-    ok, rvec, tvec = cv2.solvePnP(points_3d.astype(np.float64), (points_2d - 0.5).astype(np.float64), k, None,
-                                  flags=cv2.SOLVEPNP_EPNP)
+    obj, img = points_3d.astype(np.float64), (np.asarray(points_2d, np.float64) - 0.5)
+    ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, flags=cv2.SOLVEPNP_EPNP)
     if ok:
-        ok, rvec, tvec = cv2.solvePnP(points_3d.astype(np.float64), (points_2d - 0.5).astype(np.float64), k, None,
-                                      rvec, tvec, useExtrinsicGuess=True, flags=cv2.SOLVEPNP_ITERATIVE)
-    flip = np.diag([1.0, -1.0, -1.0])
-    if not ok or tvec[2, 0] <= 0:
+        ok, rvec, tvec = cv2.solvePnP(obj, img, k, None, rvec, tvec, useExtrinsicGuess=True,
+                                      flags=cv2.SOLVEPNP_ITERATIVE)
+    if not ok or tvec is None or not np.isfinite(tvec).all() or tvec[2, 0] <= 0:
         log.warning("solvePnP failed; starting from a frontal pose")
-        return np.array([0, 0, 0, 0, 0, -f * 15.0 / max(cx, 1.0)], np.float32)
+        return frontal_pose(points_3d, points_2d, camera)
+    flip = np.diag([1.0, -1.0, -1.0])
     r = flip @ cv2.Rodrigues(rvec)[0]
     return np.concatenate([matrix_to_euler(r), (flip @ tvec).ravel()]).astype(np.float32)
+
+
+class StageStop(Exception):
+    """Raised by a stage's step function to end the stage; the message is the reason its report
+    gives (for example too few covered pixels)."""
 
 
 def run_stage(name: str, step: Callable[[dict[str, np.ndarray], int], tuple[float, dict, tuple]],
               params: dict[str, np.ndarray], lr: dict[str, object], iterations: int, divergence: float,
               frozen: Callable[[int], tuple[str, ...]] = lambda it: (),
               progress: Progress | None = None) -> tuple[StageReport, tuple]:
-    """Adam over ``params`` (updated in place) with ``step(params, it) -> (loss, grads, aux)``.
+    """Adam over ``params`` with ``step(params, it) -> (loss, grads, aux)``.
 
-    Returns the report and the ``aux`` outputs of the last good step. On a non-finite loss or
-    gradient, or a loss above ``divergence`` times the first (and the best), the best parameters are restored
-    and the stage stops."""
+    Each of the ``iterations`` steps evaluates the current parameters, then (but for the last)
+    moves them. The stage ends early when ``step`` raises :class:`StageStop`, when the loss or a
+    gradient is not finite, or when the loss stays above ``divergence`` times the larger of the
+    first and the best loss for :data:`DIVERGED_STEPS` steps in a row.
+
+    Returns the report and the ``aux`` outputs of the best evaluated step; ``params`` (updated in
+    place) end as that step's parameters, and the report's ``loss_end`` is its loss. Parameters
+    named by ``frozen(it)`` get zero gradients at step ``it``."""
     adam = Adam(params, lr)
     t0 = time.perf_counter()
-    history, best, best_params, aux_best, stopped, above = [], np.inf, None, (), "", 0
+    history, best, best_step, best_params, aux_best, stopped, above = [], np.inf, -1, None, (), "", 0
     for it in range(iterations):
-        loss, grads, aux = step(params, it)
+        try:
+            loss, grads, aux = step(params, it)
+        except StageStop as stop:
+            stopped = f"{stop} at step {it}"
+            break
         finite = np.isfinite(loss) and all(np.isfinite(g).all() for g in grads.values())
         above = above + 1 if finite and history and loss > divergence * max(best, history[0]) else 0
         if not finite or above >= DIVERGED_STEPS:
             stopped = (f"non-finite loss or gradient at step {it}" if not finite
                        else f"diverged at step {it} (loss {loss:.4g}, first {history[0]:.4g})")
-            log.warning("%s: %s; keeping the best parameters", name, stopped)
             break
         history.append(float(loss))
         if loss < best:
-            best, aux_best = float(loss), aux
+            best, best_step, aux_best = float(loss), it, aux
             best_params = {k: v.copy() for k, v in params.items()}
-        for k in frozen(it):
-            grads[k] = np.zeros_like(grads[k])
-        adam.step(grads)
         if progress:
             progress(name, it + 1, iterations, float(loss))
-    if stopped and best_params is not None:
+        if it + 1 < iterations:  # the last step's update would never be evaluated
+            for k in frozen(it):
+                grads[k] = np.zeros_like(grads[k])
+            adam.step(grads)
+    if stopped:
+        log.warning("%s: %s; keeping the best parameters", name, stopped)
+    if best_params is not None:
         for k, v in best_params.items():
             params[k][...] = v
-    elif history:
-        aux_best = aux
     report = StageReport(name=name, iterations=len(history), loss_start=history[0] if history else float("nan"),
-                         loss_end=history[-1] if history else float("nan"), seconds=time.perf_counter() - t0,
-                         history=tuple(history), stopped=stopped)
+                         loss_end=best if history else float("nan"), seconds=time.perf_counter() - t0,
+                         history=tuple(history), stopped=stopped, best_step=best_step)
     return report, aux_best
 
 
@@ -210,9 +194,11 @@ class Fitter:
         self.focal_factor = self.config.focal_factor or float(m.model.get("camera", {}).get("focal_factor", 2.0))
 
     # ------------------------------------------------------------------ public
-    def find_faces(self, image: LoadedImage, all_faces: bool = False) -> list[FaceLandmarks]:
-        """Detect the faces of ``image`` and their landmarks, refined when :attr:`refines_landmarks`
-        (raises :class:`~fv_runtime.detect.NoFaceError`)."""
+    def find_faces(self, image: LoadedImage | str | Path | np.ndarray, all_faces: bool = False) -> list[FaceLandmarks]:
+        """Detect the faces of ``image`` (a path, an ``[H, W, C]`` array or a
+        :class:`~fv_runtime.image_io.LoadedImage`) and their landmarks, refined when
+        :attr:`refines_landmarks` (raises :class:`~fv_runtime.detect.NoFaceError`)."""
+        image = load_image(image)
         missing = [g for g in DETECTION_GRAPHS if g not in self.bundle.manifest.graphs]
         if missing:
             raise BundleError(f"bundle {self.bundle.root} has no face detection graphs ({', '.join(missing)})")
@@ -229,9 +215,21 @@ class Fitter:
         and the bundle has one)."""
         return self.config.refine_landmarks and Names.LANDMARK_REFINER in self.bundle.manifest.graphs
 
-    def fit_image(self, image: LoadedImage, all_faces: bool = False,
+    def fit_image(self, image: LoadedImage | str | Path | np.ndarray, all_faces: bool = False,
                   progress: Progress | None = None) -> list[FitResult]:
-        """Detect and fit every face (or the best one) of ``image``; best detection first."""
+        """Detect and fit every face (or the best one) of ``image``; best detection first.
+
+        Args:
+            image: a file path, an ``[H, W, C]`` RGB(A) or grayscale array (see
+                :func:`~fv_runtime.image_io.as_rgb_image`) or a
+                :class:`~fv_runtime.image_io.LoadedImage`.
+            all_faces: fit every face found instead of the best one.
+            progress: ``progress(stage, step, steps, loss)`` after each step.
+
+        Raises:
+            ImageError, NoFaceError, BundleError: unusable image, no face, no detection graphs.
+        """
+        image = load_image(image)
         t0 = time.perf_counter()
         faces = self.find_faces(image, all_faces)
         detect_s = time.perf_counter() - t0
@@ -241,21 +239,24 @@ class Fitter:
         """``[3]`` the photo's pinhole ``(f, cx, cy)``: principal point at the centre."""
         return np.array([self.focal_factor * max(width, height), width / 2, height / 2], np.float32)
 
-    def fit_face(self, image: LoadedImage, face: FaceLandmarks, progress: Progress | None = None,
-                 timings: dict[str, float] | None = None) -> FitResult:
-        """Fit one detected face of ``image``."""
+    def fit_face(self, image: LoadedImage | str | Path | np.ndarray, face: FaceLandmarks,
+                 progress: Progress | None = None, timings: dict[str, float] | None = None) -> FitResult:
+        """Fit one face of ``image`` (as for :meth:`fit_image`) to ``face.target``, the
+        landmarks :meth:`find_faces` gives (OpenCV pixel indices, z the relative depth)."""
+        image = load_image(image)
         cfg = self.config
         timings = dict(timings or {})
         h, w = image.rgb.shape[:2]
-        detected = face.landmarks[:, :2].astype(np.float64) + 0.5  # OpenCV indices -> continuous
+        points = face.target
+        given = points[:, :2].astype(np.float64) + 0.5  # OpenCV indices -> continuous
         t0 = time.perf_counter()
-        crop = make_crop(image.rgb, detected, cfg.render_size)
+        crop = make_crop(image.rgb, given, cfg.render_size)
         cam_img = self.camera(w, h)
         cam = crop.camera(cam_img)
-        target = crop.image_to_crop(detected).astype(np.float32)
-        iod = float(np.linalg.norm(detected[RIGHT_EYE_OUTER] - detected[LEFT_EYE_OUTER]))
+        target = crop.image_to_crop(given).astype(np.float32)
+        iod = float(np.linalg.norm(given[RIGHT_EYE_OUTER] - given[LEFT_EYE_OUTER]))
         # MediaPipe's z without its per-landmark bias (learnt with the embedding), in crop pixels
-        depth = ((face.landmarks[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
+        depth = ((points[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
         timings["crop"] = time.perf_counter() - t0
 
         d = self.model.dims
@@ -277,7 +278,8 @@ class Fitter:
             image_name=image.name, image_size=(w, h),
             params={k: np.asarray(v, np.float32).copy() for k, v in params.items()},
             camera=cam_img, vertices=fitted.vertices, colours=fitted.colours,
-            landmarks_detected=detected.astype(np.float32),
+            landmarks_mediapipe=(face.landmarks[:, :2] + np.float32(0.5)).astype(np.float32),
+            landmarks_refined=None if face.refined is None else (face.refined[:, :2] + np.float32(0.5)).astype(np.float32),
             landmarks_fitted=lm2d.astype(np.float32),
             landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
             detection_score=float(face.detection.score), presence=float(face.presence),
@@ -351,7 +353,8 @@ class Fitter:
             tri_id = rasterize(model_to_screen(verts, p["pose"], cam), triangles, size, size, impl=c.impl).tri_id
             ii, jj = np.nonzero((tri_id >= 0) & face_mask)
             if len(ii) < MIN_PIXELS:
-                return float("nan"), {k: p[k] for k in names}, ()
+                raise StageStop(f"the mesh covers only {len(ii)} pixels inside the face outline "
+                                f"(fewer than {MIN_PIXELS})")
             if len(ii) > c.max_pixels:
                 pick = np.sort(rng.choice(len(ii), c.max_pixels, replace=False))
                 ii, jj = ii[pick], jj[pick]
@@ -366,13 +369,13 @@ class Fitter:
                          progress=progress)
 
 
-def fit(image, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None,
-        all_faces: bool = False) -> list[FitResult]:
+def fit(image: LoadedImage | str | Path | np.ndarray, bundle: Bundle | Path | str | None = None,
+        config: FitConfig | None = None, all_faces: bool = False) -> list[FitResult]:
     """Fit the base model to the face(s) of one photo.
 
     Args:
-        image: a file path, or an ``[H, W, 3]`` RGB array (uint8, uint16 or float in [0, 1];
-            grayscale and RGBA are converted).
+        image: a file path, an ``[H, W, 3]`` RGB array (uint8, uint16 or float in [0, 1];
+            grayscale and RGBA are converted) or a :class:`~fv_runtime.image_io.LoadedImage`.
         bundle: a bundle, its directory, or ``None`` for the embedded default.
         config: :class:`~fv_runtime.fit_config.FitConfig`; ``None`` for the defaults.
         all_faces: fit every face found instead of the best one.
@@ -383,6 +386,5 @@ def fit(image, bundle: Bundle | Path | str | None = None, config: FitConfig | No
     Raises:
         ImageError, NoFaceError, BundleError: unusable image, no face, unusable bundle.
     """
-    loaded = read_image(image) if isinstance(image, (str, Path)) else as_rgb_image(image)
-    return Fitter(bundle, config).fit_image(loaded, all_faces)
+    return Fitter(bundle, config).fit_image(load_image(image), all_faces)
 

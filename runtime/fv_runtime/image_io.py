@@ -231,6 +231,23 @@ def as_rgb_image(array: np.ndarray, name: str = "image") -> LoadedImage:
     return LoadedImage(rgb=rgb, name=name, notes=tuple(notes), path=None)
 
 
+def load_image(image: LoadedImage | str | os.PathLike[str] | np.ndarray, name: str = "image") -> LoadedImage:
+    """A photo as the fitting API takes it: a :class:`LoadedImage` as it is, a path through
+    :func:`read_image`, an array through :func:`as_rgb_image` (called ``name``).
+
+    Raises:
+        ImageError: the file or array is unusable (see those functions), or ``image`` is none of
+            the three.
+    """
+    if isinstance(image, LoadedImage):
+        return image
+    if isinstance(image, (str, os.PathLike)):
+        return read_image(image)
+    if isinstance(image, np.ndarray):
+        return as_rgb_image(image, name)
+    raise ImageError(f"expected an image file path, an [H, W, C] array or a LoadedImage, got {type(image).__name__}")
+
+
 def expand_inputs(paths: Sequence[str | os.PathLike[str]]) -> list[Path]:
     """The image files named by command-line arguments, in order, each resolved path once.
 

@@ -23,7 +23,8 @@ OUTPUT = "refined"
 
 
 def refine_landmarks(image_rgb: np.ndarray, face: FaceLandmarks, session) -> FaceLandmarks:
-    """``face`` with its landmarks replaced by the refiner's.
+    """``face`` with :attr:`~fv_runtime.detect.FaceLandmarks.refined` set to the refiner's points
+    (MediaPipe's stay in ``landmarks``).
 
     Args:
         image_rgb: ``[H, W, 3] uint8`` the photo the face was found in.
@@ -40,7 +41,7 @@ def refine_landmarks(image_rgb: np.ndarray, face: FaceLandmarks, session) -> Fac
     points = image_to_crop_points(face.landmarks, face.crop).astype(np.float32)
     (refined,) = session.run([OUTPUT], {INPUTS[0]: patch, INPUTS[1]: points})
     landmarks = crop_to_image_points(np.asarray(refined, np.float64).reshape(points.shape), face.crop)
-    return dataclasses.replace(face, landmarks=landmarks.astype(np.float32))
+    return dataclasses.replace(face, refined=landmarks.astype(np.float32))
 
 
 __all__ = ["refine_landmarks"]

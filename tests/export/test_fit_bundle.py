@@ -65,11 +65,10 @@ def _fields(model):
 
 @pytest.mark.parametrize("bundle_dir", ["tiny", "default"])
 @pytest.mark.parametrize("stage_name", sorted(STAGES))
-def test_bundle_graphs_match_autograd_on_fresh_inputs(bundle_dir, stage_name, fit_bundle):
+def test_bundle_graphs_match_autograd_on_fresh_inputs(bundle_dir, stage_name, fit_bundle, rng):
     bundle = load_bundle(fit_bundle if bundle_dir == "tiny" else None)
     stage = STAGES[stage_name]
     arrays = {name: np.array(bundle.array(name)) for name in bundle.manifest.arrays}
-    rng = np.random.default_rng()  # fresh every run
     sess = bundle.session(stage_name)
     for _ in range(2):
         feeds = realistic_inputs(stage, arrays, rng, n_pixels=int(rng.integers(100, 3000)))

@@ -99,9 +99,8 @@ def test_graph_inputs_are_parameters_and_data_only(exported):
 
 
 @pytest.mark.parametrize("n_pixels", [300, 1234])
-def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels):
+def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels, rng):
     stage, sess, _ = exported
-    rng = np.random.default_rng()  # fresh random inputs every run
     for _ in range(3):
         feeds = as_feeds(data_inputs(arrays, rng, n_pixels), stage.params + stage.data)
         out = sess.run(None, feeds)
@@ -113,16 +112,31 @@ def test_loss_and_gradients_match_torch_autograd(exported, arrays, n_pixels):
         assert np.abs(out[1]).max() > 0  # gradients are not trivially zero
 
 
-def test_aux_outputs(exported, arrays):
+def test_aux_outputs_are_the_projected_landmarks_and_the_shading(exported, arrays, rng):
+    """``landmarks_2d``: the model's surface landmarks projected by the runtime's numpy camera;
+    ``rendered``: the loss's own shading of the given pixels."""
+    from fv_runtime.camera import model_to_screen
+
     stage, sess, _ = exported
-    feeds = as_feeds(data_inputs(arrays, np.random.default_rng(3), 200), stage.params + stage.data)
+    feeds = as_feeds(data_inputs(arrays, rng, 200), stage.params + stage.data)
     out = dict(zip(stage.outputs, sess.run(None, feeds)))
-    assert out["landmarks_2d"].shape == (N_LMS, 2)
+    a = {k: np.asarray(v, np.float64) for k, v in arrays.items()}
+    verts = (a["mean_shape"].reshape(-1) + (feeds["shape"] * a["shape_std"]) @ a["shape_basis"]
+             + (feeds["exp"] * a["exp_std"]) @ a["exp_basis"]).reshape(-1, 3)
+    points = (verts[arrays["lm_vertices"]] * a["lm_bary"][..., None]).sum(1)
+    want = model_to_screen(points, feeds["pose"], feeds["camera"])[:, :2]
+    np.testing.assert_allclose(out["landmarks_2d"], want, rtol=0, atol=2e-3)
     if "rendered" in out:
-        assert out["rendered"].shape == (200, 3) and np.isfinite(out["rendered"]).all()
+        t = {k: torch.from_numpy(np.asarray(v)) for k, v in {**feeds, **arrays}.items()}
+        v = fl.face_vertices(t["shape"], t["exp"], t["mean_shape"], t["shape_basis"], t["shape_std"],
+                             t["exp_basis"], t["exp_std"])
+        c = fl.face_colours(t["tex"], t["mean_tex"], t["tex_basis"], t["tex_std"])
+        shaded = fl.shade_pixels(v, c, t["pose"], t["light"], t["camera"], t["triangles"].long(), t["pixel_xy"],
+                                 t["pixel_tri"].long()).numpy()
+        np.testing.assert_allclose(out["rendered"], shaded, rtol=0, atol=1e-5)
 
 
-def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays):
+def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays, rng):
     """The coordinate-major torch code against the runtime's row-major numpy: vertex normals,
     SH basis, and a pixel placed on a triangle corner shades as that vertex's albedo under
     the SH light of its normal; the landmark points are the barycentric mixes of their corners."""
@@ -130,7 +144,6 @@ def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays):
     from fv_runtime.render import vertex_normals
     from fv_runtime.sh import sh_basis, shade
 
-    rng = np.random.default_rng()
     d = data_inputs(arrays, rng, 10)
     t = {k: torch.from_numpy(np.asarray(v)) for k, v in arrays.items()}
     verts = arrays["mean_shape"] + rng.normal(0, 0.1, arrays["mean_shape"].shape).astype(np.float32)

@@ -7,8 +7,7 @@ import torch
 from fv_runtime.adam import Adam
 
 
-def test_matches_torch_adam_on_a_quadratic():
-    rng = np.random.default_rng()
+def test_matches_torch_adam_on_a_quadratic(rng):
     a = rng.normal(size=(5, 5))
     target = rng.normal(size=5)
     x0, y0 = rng.normal(size=5), rng.normal(size=3)

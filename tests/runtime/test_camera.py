@@ -7,8 +7,7 @@ from fv_export import fit_losses as fl
 from fv_runtime.camera import euler_to_matrix, model_to_camera, model_to_screen
 
 
-def test_numpy_and_torch_conventions_agree():
-    rng = np.random.default_rng()
+def test_numpy_and_torch_conventions_agree(rng):
     pts = rng.normal(size=(50, 3)) * 5
     pose = np.array([*rng.normal(0, 0.4, 3), *rng.normal(0, 2, 2), -60.0])
     cam = np.array([900.0, 320.0, 240.0])

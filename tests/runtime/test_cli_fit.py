@@ -1,15 +1,24 @@
 """``fv-runtime fit``: outputs per image, JSON summaries, folders, and clear failures that
 leave no partial output behind."""
 
+import errno
 import json
+import logging
+import os
+import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import cv2
 import numpy as np
 import pytest
 
+import fv_runtime.fit_outputs as fit_outputs
+from fv_runtime.atomic import staged_directory
 from fv_runtime.cli import main
+from fv_runtime.contract import BundleError
+from fv_runtime.fitting import Fitter
 from fv_runtime.model import FaceModel
 from fv_training.landmark_embedding import render_view
 
@@ -45,7 +54,7 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
     assert [s["name"] for s in params["stages"]] == ["fit_landmarks", "fit_photo"]
     assert params["bundle_sha256"] == summary["bundle_sha256"]
     lms = json.loads((out / "face0" / "landmarks.json").read_text())
-    assert np.asarray(lms["detected"]).shape == np.asarray(lms["fitted"]).shape == (468, 2)
+    assert np.asarray(lms["mediapipe"]).shape == np.asarray(lms["target"]).shape == np.asarray(lms["fitted"]).shape == (468, 2)
     preview = cv2.imread(str(out / "face0" / "preview.png"))
     assert preview.shape[1] == 4 * preview.shape[0]
     mtl = (out / "face0" / "mesh.mtl").read_text()
@@ -62,11 +71,14 @@ def test_no_refine_fits_mediapipes_landmarks(photos, tmp_path):
         out = tmp_path / ("plain" if flag else "default")
         assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), *FAST, *flag]) == 0
         params = json.loads((out / "face0" / "params.json").read_text())
-        results[bool(flag)] = params, json.loads((out / "face0" / "landmarks.json").read_text())["detected"]
+        results[bool(flag)] = params, json.loads((out / "face0" / "landmarks.json").read_text())
     assert results[True][0]["config"]["refine_landmarks"] is False
     assert results[False][0]["config"]["refine_landmarks"] is has_refiner
-    moved = np.abs(np.subtract(results[False][1], results[True][1])).max()
-    assert (moved > 0.01) if has_refiner else moved == 0
+    plain, default = results[True][1], results[False][1]
+    assert plain["refined"] is None and plain["target"] == plain["mediapipe"]
+    assert default["mediapipe"] == plain["mediapipe"]  # MediaPipe's points are the same either way
+    moved = np.abs(np.subtract(default["target"], plain["target"])).max()
+    assert (moved > 0.01 and default["refined"] == default["target"]) if has_refiner else moved == 0
 
 
 def test_a_folder_with_bad_files_fits_the_good_ones_and_fails(photos, tmp_path, caplog):
@@ -113,3 +125,88 @@ def test_failed_image_keeps_an_earlier_output(photos, tmp_path):
     (out / "blank" / "keep.txt").write_text("earlier result")
     assert main(["fit", str(photos / "blank.png"), "-o", str(out), *FAST]) == 1
     assert (out / "blank" / "keep.txt").read_text() == "earlier result"
+
+
+def _errors(caplog, name):
+    return [r.getMessage() for r in caplog.records if r.levelno == logging.ERROR and name in r.getMessage()]
+
+
+def test_a_photo_whose_outputs_or_fit_fail_does_not_stop_the_others(photos, tmp_path, monkeypatch, caplog, capsys):
+    """a: the disk fills up while its outputs are written; b: its fit raises something unforeseen;
+    c is fitted and written completely, and nothing of a or b is left."""
+    inputs = tmp_path / "in"
+    inputs.mkdir()
+    for name in "abc":
+        shutil.copy(photos / "face0.png", inputs / f"{name}.png")
+    real_write, real_fit = fit_outputs.write_fit_outputs, Fitter.fit_image
+
+    def write(out_dir, *args, **kwargs):
+        if Path(out_dir).name == "a":
+            with staged_directory(out_dir) as stage:
+                (stage / "mesh.obj").write_text("half a mesh")
+                raise OSError(errno.ENOSPC, "No space left on device", str(stage / "texture.png"))
+        return real_write(out_dir, *args, **kwargs)
+
+    def fit_image(self, image, *args, **kwargs):
+        if image.name == "b.png":
+            raise RuntimeError("an unforeseen failure")
+        return real_fit(self, image, *args, **kwargs)
+
+    monkeypatch.setattr(fit_outputs, "write_fit_outputs", write)
+    monkeypatch.setattr(Fitter, "fit_image", fit_image)
+    out = tmp_path / "out"
+    paths = [str(inputs / f"{n}.png") for n in "abc"]
+    assert main(["-q", "fit", *paths, "-o", str(out), "--json", *FAST]) == 1
+
+    assert os.listdir(out) == ["c"]  # no folder, partial or hidden, for a and b
+    assert sorted(p.name for p in (out / "c").iterdir()) == OUTPUTS
+    params = json.loads((out / "c" / "params.json").read_text())
+    assert len(params["params"]["shape"]) == FaceModel.load().dims["shape"]
+    assert cv2.imread(str(out / "c" / "texture.png")).shape == (128, 128, 3)
+
+    [a_error], [b_error] = _errors(caplog, "a.png"), _errors(caplog, "b.png")
+    assert "No space left on device" in a_error and "OSError" not in a_error
+    assert "RuntimeError: an unforeseen failure" in b_error
+    assert _errors(caplog, "c.png") == [] and "Traceback" not in caplog.text
+    assert "2 of 3 image(s) failed" in caplog.text
+
+    lines = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [line["image"] for line in lines] == [paths[0], paths[1], "c.png"]
+    assert "No space left on device" in lines[0]["error"] and lines[1]["error"] == "RuntimeError: an unforeseen failure"
+    assert lines[2]["output"] == str(out / "c") and "error" not in lines[2]
+
+
+@pytest.mark.parametrize("verbose", [False, True])
+def test_an_unforeseen_failure_logs_its_traceback_only_with_v(photos, tmp_path, monkeypatch, caplog, verbose):
+    def fit_image(self, image, *args, **kwargs):
+        raise RuntimeError("boom")
+
+    monkeypatch.setattr(Fitter, "fit_image", fit_image)
+    out = tmp_path / "out"
+    assert main([*(["-v"] if verbose else []), "fit", str(photos / "face0.png"), "-o", str(out), *FAST]) == 1
+    [error] = _errors(caplog, "face0.png")
+    assert "RuntimeError: boom" in error and ("(-v logs the traceback)" in error) is not verbose
+    traced = [r for r in caplog.records if r.exc_info]
+    assert len(traced) == (1 if verbose else 0)
+    assert ("Traceback" in caplog.text) is verbose
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("exc", [KeyboardInterrupt(), BundleError("bundle X has no face detection graphs")])
+def test_an_interrupt_or_a_bundle_error_stops_the_whole_run(photos, tmp_path, monkeypatch, caplog, exc):
+    fitted = []
+
+    def fit_image(self, image, *args, **kwargs):
+        fitted.append(image.name)
+        raise exc
+
+    monkeypatch.setattr(Fitter, "fit_image", fit_image)
+    out = tmp_path / "out"
+    argv = ["-q", "fit", str(photos / "face0.png"), str(photos / "face1.png"), "-o", str(out), *FAST]
+    if isinstance(exc, KeyboardInterrupt):
+        with pytest.raises(KeyboardInterrupt):
+            main(argv)
+    else:
+        assert main(argv) == 1
+        assert _errors(caplog, "") == ["fv-runtime fit: error: bundle X has no face detection graphs"]
+    assert fitted == ["face0.png"] and not out.exists()

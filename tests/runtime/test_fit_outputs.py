@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from types import SimpleNamespace
 
 import cv2
@@ -63,13 +64,14 @@ def make_result(vertices, triangles, yaw_deg=0.0, light=None):
     rng = np.random.default_rng(1)
     idx = rng.choice(min(N * N, len(vertices)), 468)
     detected = screen[idx, :2]  # continuous pixel convention, as FitResult
+    refined = detected + rng.normal(0, 0.5, detected.shape)
     result = FitResult(
         image_name="photo.png", image_size=(W, H),
         params={"shape": np.zeros(6, np.float32), "exp": np.zeros(4, np.float32),
                 "tex": np.zeros(5, np.float32), "pose": pose.astype(np.float32),
                 "light": ambient_light(0.9) if light is None else light},
         camera=camera, vertices=vertices, colours=np.tile(np.float32(ALBEDO), (len(vertices), 1)),
-        landmarks_detected=detected.astype(np.float32),
+        landmarks_mediapipe=detected.astype(np.float32), landmarks_refined=refined.astype(np.float32),
         landmarks_fitted=(detected + rng.normal(0, 1, detected.shape)).astype(np.float32),
         landmark_weight=np.ones(468, np.float32), detection_score=0.97, presence=0.99,
         stages=(StageReport("fit_landmarks", 3, 10.0, 2.0, 0.01, (10.0, 5.0, 2.0)),),
@@ -183,10 +185,14 @@ def test_params_and_landmarks_are_json_with_the_right_lengths():
     assert p["bundle_sha256"] == "ab" * 32
     assert set(p["versions"]) == {"fv_runtime", "numpy", "onnxruntime", "opencv", "python"}
     lm = json.loads(json.dumps(landmarks_dict(result)))
-    assert len(lm["detected"]) == len(lm["fitted"]) == len(lm["weight"]) == 468
-    assert all(len(q) == 2 for q in lm["detected"] + lm["fitted"])
+    assert len(lm["mediapipe"]) == len(lm["refined"]) == len(lm["fitted"]) == len(lm["weight"]) == 468
+    assert all(len(q) == 2 for q in lm["mediapipe"] + lm["refined"] + lm["target"] + lm["fitted"])
     assert "OpenCV" in lm["pixel_convention"]
-    np.testing.assert_allclose(lm["detected"], result.landmarks_detected, atol=1e-3)
+    np.testing.assert_allclose(lm["mediapipe"], result.landmarks_mediapipe, atol=1e-3)
+    np.testing.assert_allclose(lm["refined"], result.landmarks_refined, atol=1e-3)
+    np.testing.assert_allclose(lm["target"], result.landmarks_refined, atol=1e-3)  # the refined ones were fitted
+    unrefined = landmarks_dict(replace(result, landmarks_refined=None))
+    assert unrefined["refined"] is None and unrefined["target"] == unrefined["mediapipe"]
 
 
 @parametrize_impl

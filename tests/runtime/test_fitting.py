@@ -11,7 +11,7 @@ from fv_runtime.camera import euler_to_matrix, model_to_screen
 from fv_runtime.contract import BundleError
 from fv_runtime.detect import NoFaceError
 from fv_runtime.fit_config import FitConfig
-from fv_runtime.fitting import Fitter, initial_pose, make_crop, run_stage
+from fv_runtime.fitting import Fitter, StageStop, frontal_pose, initial_pose, run_stage
 from fv_runtime.image_io import ImageError, as_rgb_image
 from fv_training.landmark_embedding import render_view
 
@@ -34,31 +34,6 @@ def rendered(fitter):
     return {"image": img, "pose": pose, "camera": cam, "face": face}
 
 
-def test_crop_maps_between_image_and_crop():
-    rng = np.random.default_rng(0)
-    image = rng.integers(0, 255, (300, 400, 3), np.uint8)
-    pts = rng.uniform([-20, 10], [120, 200], (50, 2))  # partly outside the image
-    crop = make_crop(image, pts, 96)
-    assert crop.rgb.shape == (96, 96, 3) and crop.rgb.dtype == np.float32
-    np.testing.assert_allclose(crop.crop_to_image(crop.image_to_crop(pts)), pts, atol=1e-9)
-    assert not crop.valid.all() and crop.valid.any()  # the left part lies outside the photo
-    # a crop pixel centre samples the photo where image_to_crop says
-    one = make_crop(image, np.array([[100.0, 100.0], [196.0, 196.0]]), 144)  # side 144: scale 1
-    assert one.scale == 1.0
-    x, y = one.crop_to_image([[10.5, 20.5]])[0]
-    np.testing.assert_allclose(one.rgb[20, 10] * 255, image[int(y), int(x)], atol=0.51)
-
-
-def test_crop_camera_projects_like_the_photo_camera():
-    image = np.zeros((240, 320, 3), np.uint8)
-    crop = make_crop(image, np.array([[100.0, 60.0], [180.0, 150.0]]), 128)
-    cam = np.array([640.0, 160.0, 120.0], np.float32)
-    pts = np.random.default_rng(1).normal(0, 5, (20, 3)) + [0, 0, -60]
-    screen = model_to_screen(pts, np.zeros(6), cam)[:, :2]
-    screen_crop = model_to_screen(pts, np.zeros(6), crop.camera(cam))[:, :2]
-    np.testing.assert_allclose(crop.image_to_crop(screen), screen_crop, rtol=1e-4, atol=1e-3)
-
-
 def test_initial_pose_recovers_a_known_pose():
     rng = np.random.default_rng(2)
     pts = rng.normal(0, 5, (60, 3))
@@ -67,6 +42,40 @@ def test_initial_pose_recovers_a_known_pose():
     found = initial_pose(pts, model_to_screen(pts, pose, cam)[:, :2].astype(np.float64), cam)
     np.testing.assert_allclose(euler_to_matrix(found[:3]), euler_to_matrix(pose[:3]), atol=1e-4)
     np.testing.assert_allclose(found[3:], pose[3:], atol=1e-3)
+
+
+def _frontal_points(rng):
+    """A face-sized point cloud (cm) seen frontally at 60 cm right of a principal point far to
+    the left (a face right of the crop centre has cx < 0 in crop pixels)."""
+    pts = rng.normal(0, [4.0, 5.0, 1.5], (60, 3))
+    cam = np.array([400.0, -150.0, 80.0])
+    pose = np.array([0.0, 0.0, 0.0, 9.0, 1.0, -60.0])
+    return pts, model_to_screen(pts, pose, cam)[:, :2].astype(np.float64), cam, pose
+
+
+def test_frontal_pose_recovers_position_and_distance(rng):
+    pts, xy, cam, pose = _frontal_points(rng)
+    found = frontal_pose(pts, xy, cam)
+    assert np.all(found[:3] == 0)
+    assert abs(found[5] / pose[5] - 1) < 0.05
+    reproj = model_to_screen(pts, found, cam)[:, :2]
+    spread = np.sqrt(((xy - xy.mean(0)) ** 2).sum(1).mean())
+    assert np.linalg.norm(reproj.mean(0) - xy.mean(0)) < 0.01 * spread
+    assert np.sqrt(((reproj - xy) ** 2).sum(1).mean()) < 0.1 * spread
+
+
+def test_initial_pose_falls_back_soundly_when_solvepnp_fails(rng, monkeypatch, caplog):
+    from fv_runtime import fitting
+
+    pts, xy, cam, pose = _frontal_points(rng)
+    monkeypatch.setattr(fitting.cv2, "solvePnP", lambda *a, **k: (False, None, None))
+    found = initial_pose(pts, xy, cam)
+    assert "solvePnP failed" in caplog.text
+    assert abs(found[5] / pose[5] - 1) < 0.05, found
+    np.testing.assert_allclose(found[3:5], pose[3:5], atol=0.05 * 60)
+    # a solution behind the camera is refused the same way
+    monkeypatch.setattr(fitting.cv2, "solvePnP", lambda *a, **k: (True, np.zeros((3, 1)), np.array([[0.0], [0.0], [-5.0]])))
+    np.testing.assert_allclose(initial_pose(pts, xy, cam), frontal_pose(pts, xy, cam))
 
 
 def quadratic(target):
@@ -83,7 +92,39 @@ def test_run_stage_converges_and_reports():
                             progress=lambda *a: seen.append(a))
     np.testing.assert_allclose(params["x"], [1, -2, 0.5], atol=0.05)
     assert report.iterations == 300 and report.loss_end < 1e-2 < report.loss_start and not report.stopped
-    assert len(report.history) == 300 and aux == (299,) and seen[-1][:3] == ("q", 300, 300)
+    assert len(report.history) == 300 and seen[-1][:3] == ("q", 300, 300)
+    assert report.loss_end == min(report.history) and aux == (report.best_step,)
+
+
+def test_run_stage_returns_the_best_evaluated_parameters_with_their_loss():
+    """Adam with a large step overshoots a quadratic and oscillates: the stage returns the
+    parameters of its lowest evaluated loss (not Adam's last, never evaluated iterate)."""
+    evaluated = []
+
+    def step(p, it):
+        evaluated.append(p["x"].copy())
+        return quadratic(np.array([0.3]))(p, it)
+
+    params = {"x": np.zeros(1, np.float32)}
+    report, aux = run_stage("q", step, params, {"x": 0.25}, 12, 1e6)
+    losses = np.array(report.history)
+    best = int(np.argmin(losses))
+    assert len(evaluated) == 12 and best < 11  # the last step is not the best here
+    np.testing.assert_array_equal(params["x"], evaluated[best])
+    assert report.best_step == best and aux == (best,) and report.loss_end == losses[best]
+    assert report.loss_start == losses[0] and not report.stopped
+
+
+def test_a_step_can_stop_the_stage_with_a_reason():
+    def step(p, it):
+        if it == 3:
+            raise StageStop("the mesh covers only 7 pixels")
+        return quadratic(np.ones(2))(p, it)
+
+    params = {"x": np.zeros(2, np.float32)}
+    report, aux = run_stage("q", step, params, {"x": 0.1}, 50, 10.0)
+    assert report.iterations == 3 and report.stopped == "the mesh covers only 7 pixels at step 3"
+    assert report.best_step == 2 and aux == (2,) and np.isfinite(report.loss_end)
 
 
 def test_run_stage_stops_on_nan_and_keeps_the_best():
@@ -120,7 +161,8 @@ def test_fit_of_a_rendered_face(fitter, rendered):
     assert [s.name for s in result.stages] == ["fit_landmarks", "fit_photo"]
     for s in result.stages:
         assert s.loss_end < s.loss_start and not s.stopped
-    assert result.landmarks_fitted.shape == result.landmarks_detected.shape == (468, 2)
+    assert result.landmarks_fitted.shape == result.landmarks_mediapipe.shape == (468, 2)
+    assert result.landmarks_refined is not None and result.landmarks_target is result.landmarks_refined
     # fitted landmarks follow the detected ones: within 2% of the image side (weighted mean)
     assert result.landmark_error() < 0.02 * 512
     # pose: the render's rotation within 10 degrees, distance within 10%
@@ -140,8 +182,10 @@ def test_fit_is_deterministic(fitter, rendered):
         np.testing.assert_array_equal(a.params[k], b.params[k])
 
 
-def test_fit_api_takes_paths_and_arrays(tmp_path, rendered):
+def test_fit_api_takes_paths_arrays_and_loaded_images(tmp_path, rendered):
     import cv2
+
+    from fv_runtime.image_io import read_image
 
     path = tmp_path / "face.png"
     cv2.imwrite(str(path), rendered["image"][..., ::-1])
@@ -151,6 +195,13 @@ def test_fit_api_takes_paths_and_arrays(tmp_path, rendered):
     assert from_path.image_name == "face.png" and from_array.image_name == "image"
     np.testing.assert_allclose(from_path.params["pose"], from_array.params["pose"], atol=1e-5)
     assert len(from_path.stages) == 1
+    fitter = Fitter(None, config)
+    for given in (str(path), path, read_image(path), rendered["image"]):
+        (result,) = fitter.fit_image(given)
+        np.testing.assert_allclose(result.params["pose"], from_path.params["pose"], atol=1e-5)
+    assert len(fitter.find_faces(str(path))) == 1
+    with pytest.raises(ImageError, match="expected an image file path"):
+        fitter.fit_image(42)
 
 
 def test_fit_errors(tmp_path, tiny_bundle_dir):

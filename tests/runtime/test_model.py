@@ -13,8 +13,7 @@ def model(tiny_bundle_dir):
     return FaceModel.load(tiny_bundle_dir)
 
 
-def test_onnx_matches_numpy_on_fresh_random_inputs(model):
-    rng = np.random.default_rng()  # fresh inputs on every run
+def test_onnx_matches_numpy_on_fresh_random_inputs(model, rng):
     for _ in range(5):
         c = model.random_coefficients(rng, scale=3.0)
         a, b = model.evaluate(**c, impl="onnx"), model.evaluate(**c, impl="numpy")

@@ -21,12 +21,11 @@ def test_closest_surface_points_on_a_plane():
     assert (bary >= -1e-12).all()
 
 
-def test_point_on_surface_inverts_the_projection():
+def test_point_on_surface_inverts_the_projection(rng):
     verts, _ = grid_face(12)
     tris = grid_triangles(12)
     pose = np.array([0.1, -0.3, 0.05, 0.5, -0.2, -40.0])
     screen = model_to_screen(verts, pose, np.array([900.0, 200, 200]))
-    rng = np.random.default_rng()
     for t in rng.integers(0, len(tris), 20):
         lam = rng.dirichlet([2, 2, 2])
         point = lam @ verts[tris[t]].astype(np.float64)

@@ -122,9 +122,10 @@ def test_refiner_graph_matches_torch_and_the_runtime_uses_it(bundle_with_refiner
     # crop, graph and back-projection give what torch gives on the same crop
     want = predict(net, warp_crop(image.rgb, face.crop)[None],
                    image_to_crop_points(face.landmarks, face.crop)[None].astype(np.float32))[0]
-    got = image_to_crop_points(moved.landmarks, moved.crop)
+    got = image_to_crop_points(moved.refined, moved.crop)
+    np.testing.assert_array_equal(moved.landmarks, face.landmarks)  # MediaPipe's points are kept
     assert np.abs(got - want).max() < 1e-3
-    shift = np.linalg.norm(moved.landmarks[:, :2] - face.landmarks[:, :2], axis=1).mean()
+    shift = np.linalg.norm(moved.target[:, :2] - face.target[:, :2], axis=1).mean()
     assert shift > 0.05, shift
     with pytest.raises(ValueError, match="crop"):
         refine_landmarks(image.rgb, dataclasses.replace(face, crop=None), bundle.session(Names.LANDMARK_REFINER))

@@ -21,11 +21,10 @@ def bundle():
 
 
 @pytest.mark.parametrize("stage_name", sorted(STAGES))
-def test_torch_backend_matches_onnx_on_fresh_inputs(bundle, stage_name):
+def test_torch_backend_matches_onnx_on_fresh_inputs(bundle, stage_name, rng):
     stage = STAGES[stage_name]
     arrays = {n: np.array(bundle.array(n)) for n in bundle.manifest.arrays}
     onnx_backend, torch_backend = OnnxBackend(bundle), TorchBackend(bundle)
-    rng = np.random.default_rng()
     for _ in range(3):
         feeds = realistic_inputs(stage, arrays, rng, n_pixels=int(rng.integers(200, 4000)))
         for name, a, b in zip(stage.outputs, onnx_backend(stage_name, feeds), torch_backend(stage_name, feeds)):

@@ -41,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from fv_runtime.bundle import Bundle, load_bundle
-from fv_runtime.contract import Names
+from fv_runtime.contract import Names, NoLandmarks68Error
 from fv_runtime.detect import NoFaceError, find_faces
 from fv_runtime.raster import rasterize
 from fv_runtime.refine import refine_landmarks
@@ -203,7 +203,8 @@ class Template:
         vertices: ``[n, 3] float64`` the mean face, cm.
         triangles: ``[t, 3] int64``.
         mediapipe: :class:`LandmarkSet` of the 468 MediaPipe landmarks (the bundle's embedding).
-        multipie: :class:`LandmarkSet` of the 68 Multi-PIE landmark vertices.
+        multipie: :class:`LandmarkSet` of the 68 Multi-PIE landmark vertices, ``None`` for a
+            bundle without them (its source model had none, a FaceVerse v3 import).
         basis: ``[k, 3n] float64`` shape and expression directions scaled by their std.
     """
 
@@ -218,9 +219,11 @@ class Template:
         self.triangles = a(Names.TRIANGLES).astype(np.int64)
         self.mediapipe = LandmarkSet(a(Names.LM_VERTICES).astype(np.int64), a(Names.LM_BARY).astype(np.float64),
                                      a(Names.LM_WEIGHT).astype(np.float64))
-        lm68 = a(Names.LANDMARKS_68).astype(np.int64)
-        self.multipie = LandmarkSet(np.repeat(lm68[:, None], 3, 1), np.tile([1.0, 0.0, 0.0], (len(lm68), 1)),
-                                    np.ones(len(lm68)))
+        self.multipie = None
+        if Names.LANDMARKS_68 in self.bundle.manifest.arrays:
+            lm68 = a(Names.LANDMARKS_68).astype(np.int64)
+            self.multipie = LandmarkSet(np.repeat(lm68[:, None], 3, 1), np.tile([1.0, 0.0, 0.0], (len(lm68), 1)),
+                                        np.ones(len(lm68)))
         shape = a(Names.SHAPE_BASIS).astype(np.float64) * a(Names.SHAPE_STD).astype(np.float64)[:, None]
         exp = a(Names.EXP_BASIS).astype(np.float64) * a(Names.EXP_STD).astype(np.float64)[:, None]
         self.basis = np.concatenate([shape, exp])
@@ -260,7 +263,7 @@ class Template:
             raise RegistrationError(str(exc)) from None
         if refine and Names.LANDMARK_REFINER in self.bundle.manifest.graphs:
             face = refine_landmarks(rgb, face, self.bundle.session(Names.LANDMARK_REFINER))
-        return face.landmarks[:, :2].astype(np.float64) + 0.5
+        return face.target[:, :2].astype(np.float64) + 0.5
 
 
 # ------------------------------------------------------------------ 3-D landmarks
@@ -724,6 +727,9 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
         lm = np.asarray(landmarks, np.float64)
         valid = np.ones(len(lm), bool)
         if len(lm) == 68:
+            if template.multipie is None:
+                raise RegistrationError(f"{NoLandmarks68Error.of(template.bundle.root)}: give the scan's 468 "
+                                        "MediaPipe landmarks instead of 68")
             lm_set = template.multipie
     elif triangles is None or colors is None:
         what = "a point cloud" if triangles is None else "a mesh without colours"
