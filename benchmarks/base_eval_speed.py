@@ -54,8 +54,8 @@ def main() -> None:
     coeffs = [model.random_coefficients(rng) for _ in range(args.repeats)]
     run_torch, torch_version = torch_evaluator(model)
     impls = {
-        "numpy (baseline)": lambda c: model.evaluate(**c, impl="numpy"),
-        "onnxruntime": lambda c: model.evaluate(**c, impl="onnx"),
+        "numpy (baseline)": lambda c: model.evaluate(**c, engine="numpy"),
+        "onnxruntime": lambda c: model.evaluate(**c, engine="onnx"),
     }
     if run_torch is not None:
         impls["torch"] = lambda c: run_torch(c["shape"], c["exp"], c["tex"])

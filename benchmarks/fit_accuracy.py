@@ -10,7 +10,7 @@ Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
 (:class:`fv_runtime.Fitter`, the sessions of :func:`fv_runtime.fit` kept for all faces, default
 :class:`~fv_runtime.FitConfig`), and compared with its ground truth:
 
-- 3-D error (DESIGN §7, :func:`fv_training.face_metric.face_error_mm`): the ground-truth region
+- 3-D error (docs/design.md §7, :func:`fv_training.face_metric.face_error_mm`): the ground-truth region
   (``narrow``: ICT's forehead-to-chin face, vertices 0..6705; ``face``: the whole face area) scaled
   to 200 mm, the prediction aligned by ICP with one global scale, distances from the ground-truth
   vertices to the predicted surface; the ICP starts from the corresponding vertices when the

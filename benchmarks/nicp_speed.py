@@ -36,6 +36,7 @@ import scipy
 from scipy.spatial import cKDTree
 
 import fv_training.nonrigid_icp as nicp
+from fv_runtime.render import vertex_normals
 from fv_training.ict_prior import load_face_prior
 from fv_training.sampling import expression_weights, sample_identities
 
@@ -79,7 +80,7 @@ def make_scene(prior, lm_tri, lm_bary, rng: np.random.Generator, n_points: int) 
     f = rng.choice(len(tri), n_points, p=area / area.sum())
     b = rng.dirichlet(np.ones(3), n_points)
     points = np.einsum("kj,kjd->kd", b, gt[tri[f]]) + rng.normal(scale=0.02, size=(n_points, 3))
-    normals = np.einsum("kj,kjd->kd", b, nicp.vertex_normals(gt, tri)[tri[f]])
+    normals = np.einsum("kj,kjd->kd", b, vertex_normals(gt, tri, dtype=np.float64)[tri[f]])
     lm = np.einsum("kj,kjd->kd", lm_bary, gt[tri[lm_tri]]) + rng.normal(scale=0.1, size=(len(lm_tri), 3))
     dense_f = rng.integers(0, len(tri), 300_000)
     dense = np.einsum("kj,kjd->kd", rng.dirichlet(np.ones(3), 300_000), gt[tri[dense_f]])

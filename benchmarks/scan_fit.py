@@ -13,7 +13,7 @@ through closest-point correspondences refreshed every iteration. Two reference r
 (the first model's mean, only the rigid pose fitted) and "ICT PCA" (the raw ICT prior: neutral +
 100 identity modes + its expression blendshapes as a linear model; left out when ``--ict`` is
 missing). Scoring (:mod:`fv_training.scan_eval`): the scan cropped to the narrow face through its
-ground-truth correspondences is both the fitting target and the ground truth; DESIGN §7 error
+ground-truth correspondences is both the fitting target and the ground truth; docs/design.md §7 error
 (200 mm scale, rigid ICP); MAE and Var pool the distances of all scans' region vertices.
 
 BLAS runs one thread per process unless OPENBLAS_NUM_THREADS / OMP_NUM_THREADS say otherwise (the
@@ -115,7 +115,7 @@ def print_table(info: dict, summary: dict, n_scans: int, args, config: ScanFitCo
               f"{s['scan_worst_mm']:.3f} | {s['scans']} | {s['failures']} | {s['median_fit_s']:.2f} | "
               f"{s['median_fit_cpu_s']:.2f} | {s['median_metric_s']:.2f} |")
     print("\n(median, mm, median mm, p95 mm: means over the scans of the per-scan values; times: medians per fit, "
-          "wall and process CPU, and per DESIGN §7 evaluation)")
+          "wall and process CPU, and per docs/design.md §7 evaluation)")
     print("\npaper (FaceVerse, real scans, 200 mm): " + "; ".join(f"{k} {m:.2f} mm / {v:.2f} mm²"
                                                           for k, (m, v) in PAPER.items()))
 

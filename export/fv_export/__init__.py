@@ -1,1 +1,1 @@
-"""fv exporter: torch -> ONNX graphs and bundles (see DESIGN §3, §4)."""
+"""fv exporter: torch -> ONNX graphs and bundles (see docs/design.md §3, §4)."""

@@ -1,4 +1,4 @@
-"""Writing a bundle (DESIGN §3): arrays, the forward graph, licences, manifest, and where the
+"""Writing a bundle (docs/design.md §3): arrays, the forward graph, licences, manifest, and where the
 model has a landmark embedding, the fitting graphs (:mod:`fv_export.fit_bundle`).
 
 The bundle is assembled in a staging directory and moved into place only after the runtime
@@ -178,8 +178,8 @@ def check_parity(bundle_dir: Path, model: BaseModelArrays, rng: np.random.Genera
     worst = 0.0
     for _ in range(n):
         coeffs = face_model.random_coefficients(rng, 2.0)
-        a = face_model.evaluate(**coeffs, impl="onnx")
-        b = face_model.evaluate(**coeffs, impl="numpy")
+        a = face_model.evaluate(**coeffs, engine="onnx")
+        b = face_model.evaluate(**coeffs, engine="numpy")
         worst = max(worst, relative_error(a.vertices, b.vertices), relative_error(a.colours, b.colours))
     if worst > PARITY_TOLERANCE:
         raise ExportError(f"ONNX forward differs from the numpy model: relative error {worst:.2e}")

@@ -3,7 +3,7 @@
 One place for the losses: :mod:`fv_export.grad_graphs` traces them (with their gradients)
 into ONNX, and the torch reference fitter runs them through autograd.
 
-Conventions (also recorded in the bundle manifest):
+Conventions (docs/design.md §6; also recorded in the bundle manifest):
 - model frame: x to the subject's left, y up, z out of the face; centimetres;
 - pose ``[6]``: Euler angles ``(rx, ry, rz)`` in radians, ``R = Rz @ Ry @ Rx``, then the
   translation ``(tx, ty, tz)``: ``X_cam = R @ v + t``;
@@ -14,7 +14,7 @@ Conventions (also recorded in the bundle manifest):
   (``light.reshape(3, 9)``), applied to camera-space normals.
 
 Layout. Inside the losses, per-point quantities are coordinate-major, ``[k, m]`` (one row per
-coordinate or attribute, one column per vertex, landmark or pixel; the ``_cm`` functions), and
+coordinate or attribute, one column per vertex, landmark or pixel: the ``_cols`` functions), and
 gathers and scatters over the mesh work on row-major ``[m, k]`` tables (transposed at the
 boundary). onnxruntime broadcasts ``[m, k]`` against ``[m, 1]``, ``[1, k]`` or a scalar, for
 small ``k``, one row at a time (30 to 100 times slower than the same work in ``[k, m]``:
@@ -51,12 +51,12 @@ def rows(x: torch.Tensor, idx: tuple[int, ...], scale: tuple[float, ...] | None 
     return torch.tensor(sel, dtype=x.dtype) @ x
 
 
-def model_to_camera_cm(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
+def model_to_camera_cols(points: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """``[3, m]`` model-frame points -> ``[3, m]`` camera-frame points under ``pose [6]``."""
     return euler_to_matrix(pose[:3]) @ points + pose[3:].reshape(3, 1)
 
 
-def camera_to_screen_cm(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+def camera_to_screen_cols(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``[3, m]`` camera-frame points -> (``[2, m]`` image pixels, ``[1, m]`` positive depth)."""
     depth = rows(points, (2,), (-1.0,))
     uv = camera[1:3].reshape(2, 1) + camera[0] * rows(points, (0, 1), (1.0, -1.0)) / depth
@@ -65,12 +65,12 @@ def camera_to_screen_cm(points: torch.Tensor, camera: torch.Tensor) -> tuple[tor
 
 def model_to_camera(vertices: torch.Tensor, pose: torch.Tensor) -> torch.Tensor:
     """``[n, 3]`` model-frame points -> ``[n, 3]`` camera-frame points under ``pose [6]``."""
-    return model_to_camera_cm(vertices.T, pose).T
+    return model_to_camera_cols(vertices.T, pose).T
 
 
 def camera_to_screen(points: torch.Tensor, camera: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """``[n, 3]`` camera-frame points -> (``[n, 2]`` image pixels, ``[n]`` positive depth)."""
-    uv, depth = camera_to_screen_cm(points.T, camera)
+    uv, depth = camera_to_screen_cols(points.T, camera)
     return uv.T, depth.reshape(-1)
 
 
@@ -85,7 +85,7 @@ def face_vertices(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp
     return flat.reshape(-1, 3)
 
 
-def landmark_points_cm(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
+def landmark_points_cols(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
                        lm_vertices, lm_bary) -> torch.Tensor:
     """The landmarks on the surface, ``[3, L]``, computed from the basis columns of their
     triangles' corners only (the landmark stage needs no other vertex). ``lm_vertices [L, 3]``
@@ -97,7 +97,7 @@ def landmark_points_cm(shape, exp, mean_shape, shape_basis, shape_std, exp_basis
     return (flat.reshape(3, 3, -1) * lm_bary.T.reshape(1, 3, -1)).sum(dim=1)
 
 
-def surface_points_cm(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
+def surface_points_cols(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
     """Landmarks on the surface: ``vertices [n, 3]``, ``lm_vertices [L, 3]`` int, ``lm_bary [L, 3]`` -> ``[3, L]``."""
     corners = vertices[lm_vertices].permute(2, 1, 0)  # [3 coordinates, 3 corners, L]
     return (corners * lm_bary.T.reshape(1, 3, -1)).sum(dim=1)
@@ -105,7 +105,7 @@ def surface_points_cm(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary
 
 def landmark_points(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
     """Landmarks on the surface: ``vertices [n,3]``, ``lm_vertices [L,3]`` int, ``lm_bary [L,3]`` -> ``[L,3]``."""
-    return surface_points_cm(vertices, lm_vertices, lm_bary).T
+    return surface_points_cols(vertices, lm_vertices, lm_bary).T
 
 
 def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
@@ -113,33 +113,33 @@ def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
     return (mean_tex.reshape(-1) + linear_offset(tex, tex_std, tex_basis)).reshape(-1, 3)
 
 
-def safe_normalize_cm(v: torch.Tensor) -> torch.Tensor:
+def safe_normalize_cols(v: torch.Tensor) -> torch.Tensor:
     """Columns of ``v [3, m]`` scaled to unit length; zero columns stay zero with finite gradients."""
     return v * torch.rsqrt((v * v).sum(dim=0, keepdim=True) + EPS)
 
 
-def cross_cm(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+def cross_cols(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
     """Column-wise cross product of ``[3, m]`` tensors."""
     return rows(a, (1, 2, 0)) * rows(b, (2, 0, 1)) - rows(a, (2, 0, 1)) * rows(b, (1, 2, 0))
 
 
-def vertex_normals_cm(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
+def vertex_normals_cols(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals ``[3, n]`` of ``vertices [3, n]``, ``triangles [t, 3]``."""
     table = vertices.T  # [n, 3]: rows are gathered and scattered
     a, b, c = (table[triangles[:, k]].T for k in range(3))  # [3, t] each
-    face_n = cross_cm(b - a, c - a).T  # [t, 3]
+    face_n = cross_cols(b - a, c - a).T  # [t, 3]
     acc = torch.zeros_like(table)
     for k in range(3):
         acc = acc.index_add(0, triangles[:, k], face_n)
-    return safe_normalize_cm(acc.T)
+    return safe_normalize_cols(acc.T)
 
 
 def vertex_normals(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals ``[n, 3]`` of ``vertices [n, 3]``, ``triangles [t, 3]``."""
-    return vertex_normals_cm(vertices.T, triangles).T
+    return vertex_normals_cols(vertices.T, triangles).T
 
 
-def sh_basis_cm(normals: torch.Tensor) -> torch.Tensor:
+def sh_basis_cols(normals: torch.Tensor) -> torch.Tensor:
     """Real spherical harmonics up to band 2 (Lambertian-convolved, Ramamoorthi & Hanrahan
     2001 constants folded in) of unit normals ``[3, p]`` -> ``[9, p]``:
     ``[1, y, z, x, xy, yz, 3z^2 - 1, xz, x^2 - y^2]`` times their constants."""
@@ -161,8 +161,8 @@ def sh_basis_cm(normals: torch.Tensor) -> torch.Tensor:
 
 
 def sh_basis(normals: torch.Tensor) -> torch.Tensor:
-    """:func:`sh_basis_cm` of row-major unit normals: ``[p, 3]`` -> ``[p, 9]``."""
-    return sh_basis_cm(normals.T).T
+    """:func:`sh_basis_cols` of row-major unit normals: ``[p, 3]`` -> ``[p, 9]``."""
+    return sh_basis_cols(normals.T).T
 
 
 def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_depth
@@ -175,7 +175,7 @@ def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_d
     camera), and ``lm_depth [L]`` minus its weighted mean (the MediaPipe landmarks' z, which
     uses the scale of x); weights ``lm_weight [L]``.
     """
-    uv, depth = camera_to_screen_cm(model_to_camera_cm(points, pose), camera)  # [2, L], [1, L]
+    uv, depth = camera_to_screen_cols(model_to_camera_cols(points, pose), camera)  # [2, L], [1, L]
     depth = depth.reshape(-1)
     total = lm_weight.sum() + EPS
     l_2d = (((uv - lm_target.T) ** 2).sum(dim=0) * lm_weight).sum() / total
@@ -186,8 +186,8 @@ def landmark_term(points: torch.Tensor, pose, camera, lm_target, lm_weight, lm_d
     return l_2d, l_depth, uv.T
 
 
-def shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
-    """Render given pixels with SH lighting: the differentiable shading of DESIGN §5.
+def shade_pixels_cols(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
+    """Render given pixels with SH lighting: the differentiable shading of docs/design.md §5.
 
     Args:
         vertices: ``[n, 3]`` model frame; colours: ``[n, 3]`` albedo.
@@ -199,9 +199,9 @@ def shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy,
     Returns ``[3, p]`` shaded colour (coordinate-major): albedo (perspective-correct
     barycentric interpolation) times the SH irradiance of the interpolated camera-space normal.
     """
-    cam = model_to_camera_cm(vertices.T, pose)  # [3, n]
-    screen, depth = camera_to_screen_cm(cam, camera)
-    normals = vertex_normals_cm(cam, triangles)
+    cam = model_to_camera_cols(vertices.T, pose)  # [3, n]
+    screen, depth = camera_to_screen_cols(cam, camera)
+    normals = vertex_normals_cols(cam, triangles)
     corners = triangles[pixel_tri]  # [p, 3]
     # one row-major table of per-vertex attributes, gathered once per corner, then [9, p]
     table = torch.cat([screen, depth, normals, colours.T], dim=0).T  # [n, 9]
@@ -224,14 +224,14 @@ def shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy,
     w0, w1, w2 = w0 / total, w1 / total, w2 / total  # perspective-correct barycentrics, [1, p] each
     attrs = (3, 4, 5, 6, 7, 8)  # normal, albedo
     mixed = rows(t0, attrs) * w0 + rows(t1, attrs) * w1 + rows(t2, attrs) * w2  # [6, p]
-    normal = safe_normalize_cm(rows(mixed, (0, 1, 2)))
+    normal = safe_normalize_cols(rows(mixed, (0, 1, 2)))
     albedo = rows(mixed, (3, 4, 5))
-    return albedo * (light.reshape(3, 9) @ sh_basis_cm(normal))
+    return albedo * (light.reshape(3, 9) @ sh_basis_cols(normal))
 
 
 def shade_pixels(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri) -> torch.Tensor:
-    """:func:`shade_pixels_cm` transposed: ``[p, 3]``."""
-    return shade_pixels_cm(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri).T
+    """:func:`shade_pixels_cols` transposed: ``[p, 3]``."""
+    return shade_pixels_cols(vertices, colours, pose, light, camera, triangles, pixel_xy, pixel_tri).T
 
 
 def photometric_term(rendered, pixel_rgb, pixel_weight) -> torch.Tensor:

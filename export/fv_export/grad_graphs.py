@@ -1,4 +1,4 @@
-"""Gradient graphs for fitting (DESIGN §4): one ONNX graph per stage returning the loss and
+"""Gradient graphs for fitting (docs/design.md §4): one ONNX graph per stage returning the loss and
 its gradients with respect to the stage's parameters.
 
 Each stage is a torch loss function over named inputs (parameters, per-call data, and bundle
@@ -35,7 +35,7 @@ LANDMARK_ARRAYS = ("lm_vertices", "lm_bary")
 def landmarks_loss(shape, exp, pose, lm_target, lm_weight, lm_depth, camera, w_lms, w_depth, w_shape, w_exp,
                    mean_shape, shape_basis, shape_std, exp_basis, exp_std, lm_vertices, lm_bary):
     """Stage (a): landmarks (2-D and relative depth) only. Returns (loss, projected landmarks ``[L, 2]``)."""
-    points = fl.landmark_points_cm(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
+    points = fl.landmark_points_cols(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std,
                                    lm_vertices.long(), lm_bary)
     l_2d, l_depth, uv = fl.landmark_term(points, pose, camera, lm_target, lm_weight, lm_depth)
     return w_lms * l_2d + w_depth * l_depth + w_shape * fl.l2(shape) + w_exp * fl.l2(exp), uv
@@ -49,9 +49,9 @@ def photometric_loss(shape, exp, tex, pose, light, pixel_xy, pixel_tri, pixel_rg
     projected landmarks ``[L, 2]``)."""
     verts = fl.face_vertices(shape, exp, mean_shape, shape_basis, shape_std, exp_basis, exp_std)
     cols = fl.face_colours(tex, mean_tex, tex_basis, tex_std)
-    rendered = fl.shade_pixels_cm(verts, cols, pose, light, camera, triangles.long(), pixel_xy, pixel_tri.long())
+    rendered = fl.shade_pixels_cols(verts, cols, pose, light, camera, triangles.long(), pixel_xy, pixel_tri.long())
     l_photo = fl.photometric_term(rendered, pixel_rgb, pixel_weight)
-    l_2d, l_depth, uv = fl.landmark_term(fl.surface_points_cm(verts, lm_vertices.long(), lm_bary), pose, camera,
+    l_2d, l_depth, uv = fl.landmark_term(fl.surface_points_cols(verts, lm_vertices.long(), lm_bary), pose, camera,
                                          lm_target, lm_weight, lm_depth)
     loss = (w_photo * l_photo + w_lms * l_2d + w_depth * l_depth + w_shape * fl.l2(shape) + w_exp * fl.l2(exp)
             + w_tex * fl.l2(tex))

@@ -1,7 +1,7 @@
 """Torch modules -> ONNX graphs whose large constants live in the bundle's ``.npy`` files.
 
 :func:`export_module` traces a module with the dynamo exporter (``optimize=False``: see
-DESIGN §4) and then :func:`link_arrays` turns every initializer that is one of the bundle's
+docs/design.md §4) and then :func:`link_arrays` turns every initializer that is one of the bundle's
 arrays into an ONNX external-data reference into that array's ``.npy`` file (offset = the
 ``.npy`` header length). Several graphs can so share one copy of each basis, and the arrays
 stay readable with ``numpy.load``.

@@ -1,5 +1,5 @@
-"""Pose and pinhole camera in numpy: the runtime's side of the conventions that
-``fv_export.fit_losses`` implements in torch (a test checks that both agree).
+"""Pose and pinhole camera in numpy: the runtime's side of the conventions (docs/design.md §6)
+that ``fv_export.fit_losses`` implements in torch (a test checks that both agree).
 
 - pose ``[6]``: Euler angles (rx, ry, rz) in radians, ``R = Rz @ Ry @ Rx``, then translation;
 - camera ``[3] = (f, cx, cy)`` pixels; the camera looks down -z with y up; a camera-frame

@@ -1,4 +1,4 @@
-"""Validated configuration objects of the runtime's commands (DESIGN §8).
+"""Validated configuration objects of the runtime's commands (docs/design.md §8).
 
 CLI options arrive as ``None`` when not given; ``from_options`` fills defaults, validates,
 and raises :class:`ConfigError` with a message the CLI prints as it is.

@@ -1,4 +1,4 @@
-"""The validated configuration of a fit (DESIGN §8): ``fv-runtime fit`` options -> :class:`FitConfig`.
+"""The validated configuration of a fit (docs/design.md §8): ``fv-runtime fit`` options -> :class:`FitConfig`.
 
 Units: the fit works in a square crop around the face resampled to ``render_size`` pixels, so
 loss weights do not depend on the photo's resolution (landmark errors are in crop pixels,

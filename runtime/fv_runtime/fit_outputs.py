@@ -29,7 +29,7 @@ from .fit_result import FitResult
 from .meshio import obj_text
 from .model import FaceModel
 from .raster import rasterize
-from .render import render_mesh, vertex_normals
+from .render import render_colours, render_texture, vertex_normals
 from .sh import shade
 
 MESH_OBJ, MESH_MTL, TEXTURE_PNG, MATERIAL = "mesh.obj", "mesh.mtl", "texture.png", "face"
@@ -399,7 +399,7 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     for pts, colour in ((result.landmarks_target, (0, 255, 0)), (result.landmarks_fitted, (255, 0, 0))):
         _dots(marks, (np.asarray(pts, np.float64) - [x0, y0]) * s - 0.5, colour, radius)
 
-    grey = render_mesh(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+    grey = render_colours(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
     overlay = crop.copy()
     on = grey[..., 3] > 0
     overlay[on] = np.round(0.6 * grey[on, :3] + 0.4 * crop[on]).astype(np.uint8)
@@ -414,8 +414,8 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
         w = np.zeros(len(normals), np.float32)
         w[np.asarray(triangles).reshape(-1)] = vis[row, col]
         factor = w[:, None] + (1.0 - w[:, None]) * factor
-    lit = render_mesh(screen, triangles, panel, panel, vertex_colours=np.clip(factor / 2.0, 0, 1), impl=impl)
-    tex = render_mesh(screen, triangles, panel, panel, texture=texture, uv=uv, tri_uv=tri_uv, impl=impl)
+    lit = render_colours(screen, triangles, panel, panel, np.clip(factor / 2.0, 0, 1), impl=impl)
+    tex = render_texture(screen, triangles, panel, panel, texture, uv, tri_uv, impl=impl)
     textured = np.full((panel, panel, 3), PREVIEW_BACKGROUND, np.uint8)
     on = tex[..., 3] > 0
     textured[on] = np.clip(tex[on, :3] * (lit[on, :3] * (2.0 / 255.0)) + 0.5, 0, 255).astype(np.uint8)

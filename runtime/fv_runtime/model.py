@@ -4,8 +4,9 @@
     colours  = mean_tex + (tex * tex_std) @ tex_basis
 
 Coefficients are unit-variance (a face drawn from N(0, 1) is a plausible face). The ONNX
-forward graph of the bundle is the fast path (``impl="onnx"``); the same formula in numpy over
-the bundle's arrays is the reference path (``impl="numpy"``).
+forward graph of the bundle is the fast path (``engine="onnx"``); the same formula in numpy over
+the bundle's arrays is the reference path (``engine="numpy"``). (``engine``, not ``impl``: in
+the rasterizer and renderer ``impl`` chooses between EGL and numpy.)
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import numpy as np
 from .bundle import Bundle, load_bundle
 from .contract import Names, NoLandmarks68Error
 
-IMPLS = ("onnx", "numpy")
+ENGINES = ("onnx", "numpy")
 
 
 class ParameterError(ValueError):
@@ -120,22 +121,22 @@ class FaceModel:
         """Coefficients drawn from N(0, scale^2): ``{"shape", "exp", "tex"}`` float32 arrays."""
         return {k: (rng.standard_normal(n) * scale).astype(np.float32) for k, n in self.dims.items()}
 
-    def evaluate(self, shape=None, exp=None, tex=None, impl: str = "onnx") -> Face:
+    def evaluate(self, shape=None, exp=None, tex=None, engine: str = "onnx") -> Face:
         """Vertices and colours for the given coefficients (``None`` = zeros).
 
         Args:
             shape: ``[n_shape]`` identity coefficients.
             exp: ``[n_exp]`` expression coefficients.
             tex: ``[n_tex]`` albedo coefficients.
-            impl: ``"onnx"`` (the bundle's forward graph) or ``"numpy"`` (reference).
+            engine: ``"onnx"`` (the bundle's forward graph) or ``"numpy"`` (reference).
         """
         coeffs = self.coefficients(shape, exp, tex)
-        if impl == "onnx":
+        if engine == "onnx":
             verts, cols = self.bundle.session(Names.BASE_FORWARD).run(None, coeffs)
-        elif impl == "numpy":
+        elif engine == "numpy":
             verts, cols = self._evaluate_numpy(coeffs)
         else:
-            raise ValueError(f"impl must be one of {', '.join(IMPLS)}, got {impl!r}")
+            raise ValueError(f"engine must be one of {', '.join(ENGINES)}, got {engine!r}")
         return Face(np.asarray(verts, np.float32), np.asarray(cols, np.float32))
 
     def _evaluate_numpy(self, coeffs: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """Triangle-id rasterization: which triangle is nearest at each pixel centre, and its depth.
 
-Visibility is discrete (DESIGN §5): fitting rasterizes outside the gradient graph and feeds the
+Visibility is discrete (docs/design.md §5): fitting rasterizes outside the gradient graph and feeds the
 triangle-id image into it; the graph recomputes barycentrics from the pixel centres and the
 projected vertices. :func:`barycentrics` is the numpy reference of that computation.
 
@@ -380,17 +380,35 @@ def barycentrics(screen: np.ndarray, triangles: np.ndarray, tri_id: np.ndarray) 
     t = tri_id[ii, jj].astype(np.int64)
     if t.max() >= len(triangles):
         raise ValueError(f"tri_id refers to triangle {t.max()} but there are {len(triangles)}")
-    v = screen.astype(np.float64)[triangles[t]]  # [m, 3, 3]
-    px, py = jj + 0.5, ii + 0.5
+    out[ii, jj] = point_barycentrics(screen, triangles, t, np.stack([jj + 0.5, ii + 0.5], 1))
+    return out
+
+
+def point_barycentrics(screen: np.ndarray, triangles: np.ndarray, tri: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    """Perspective-correct barycentric coordinates of image points in given triangles (the
+    numpy reference of the gradient graphs' interpolation, docs/design.md §5).
+
+    Args:
+        screen: ``[n, 3]`` as for :func:`rasterize` (pixels, positive depth).
+        triangles: ``[t, 3] int``.
+        tri: ``[m] int`` a triangle per point.
+        xy: ``[m, 2]`` image points (continuous pixels).
+
+    Returns:
+        ``[m, 3] float64``: ``b_k = (l_k / z_k) / sum_j (l_j / z_j)`` with ``l`` the screen-space
+        (affine) barycentrics; zeros for a degenerate triangle.
+    """
+    v = np.asarray(screen, np.float64)[np.asarray(triangles)[np.asarray(tri)]]  # [m, 3, 3]
+    xy = np.asarray(xy, np.float64)
+    px, py = xy[:, 0], xy[:, 1]
     area = _double_area(v[..., :2])
     lam = []
-    for a, b in ((1, 2), (2, 0), (0, 1)):
+    for a, b in ((1, 2), (2, 0), (0, 1)):  # edge function opposite vertex 0, 1, 2
         dx, dy = v[:, b, 0] - v[:, a, 0], v[:, b, 1] - v[:, a, 1]
         lam.append(dx * (py - v[:, a, 1]) - dy * (px - v[:, a, 0]))
     lam = np.stack(lam, axis=1)
     with np.errstate(divide="ignore", invalid="ignore"):
         lam = lam / area[:, None]
         w = lam / v[:, :, 2]
-        b = w / w.sum(axis=1, keepdims=True)
-    out[ii, jj] = np.nan_to_num(b, nan=0.0, posinf=0.0, neginf=0.0)
-    return out
+        bary = w / w.sum(axis=1, keepdims=True)
+    return np.nan_to_num(bary, nan=0.0, posinf=0.0, neginf=0.0)

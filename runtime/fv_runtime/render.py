@@ -1,4 +1,6 @@
-"""Offscreen preview rendering: a shaded, optionally textured mesh composited over an image.
+"""Offscreen preview rendering: a mesh with per-vertex colours (:func:`render_colours`) or a
+texture (:func:`render_texture`), optionally shaded, composited over an image; and the vertex
+normals every part of fv uses (:func:`vertex_normals`).
 
 ``impl="egl"`` draws with moderngl on the process-wide EGL context of :mod:`fv_runtime.raster`;
 ``impl="numpy"`` (and the fallback where no EGL context can be made) is built on
@@ -23,16 +25,18 @@ DIFFUSE = 0.7
 DEFAULT_COLOUR = (0.8, 0.8, 0.8)
 
 
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals.
+def vertex_normals(vertices: np.ndarray, triangles: np.ndarray, dtype=np.float32) -> np.ndarray:
+    """Area-weighted unit vertex normals (the one numpy implementation; the gradient graphs'
+    torch one, ``fv_export.fit_losses.vertex_normals``, is tied to it by a test).
 
     Args:
         vertices: ``[n, 3] float`` positions.
         triangles: ``[t, 3] int`` vertex indices; counter-clockwise seen from outside gives
             outward normals.
+        dtype: of the result (computed in float64).
 
     Returns:
-        ``[n, 3] float32``; zeros for vertices used by no triangle of non-zero area.
+        ``[n, 3] dtype``; zeros for vertices used by no triangle of non-zero area.
     """
     vertices = np.asarray(vertices, dtype=np.float64)
     triangles = np.asarray(triangles)
@@ -48,7 +52,7 @@ def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     n = np.stack([np.bincount(idx, np.repeat(face[:, k], 3), minlength=len(vertices))
                   for k in range(3)], axis=1)
     length = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(np.float32)
+    return np.divide(n, length, out=np.zeros_like(n), where=length > 0).astype(dtype, copy=False)
 
 
 def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
@@ -67,44 +71,28 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def _corner_attributes(screen, triangles, vertex_colours, normals, texture, uv, tri_uv):
-    """Validate the optional inputs and expand them to per-corner arrays ``[t, 3, k]``."""
-    n, t = len(screen), len(triangles)
-    if vertex_colours is not None and texture is not None:
-        raise ValueError("give vertex_colours or texture, not both")
-    out = {}
-    if vertex_colours is not None:
-        c = np.asarray(vertex_colours, dtype=np.float32)
-        if c.shape != (n, 3):
-            raise ValueError(f"vertex_colours must be [{n}, 3], got shape {c.shape}")
-        out["colour"] = c[triangles]
-    else:
-        out["colour"] = np.broadcast_to(np.float32(DEFAULT_COLOUR), (t, 3, 3))
-    if normals is not None:
-        nm = np.asarray(normals, dtype=np.float32)
-        if nm.shape != (n, 3):
-            raise ValueError(f"normals must be [{n}, 3], got shape {nm.shape}")
-        out["normal"] = nm[triangles]
-    if texture is not None:
-        tex = np.asarray(texture)
-        if tex.ndim != 3 or tex.shape[2] != 3 or tex.dtype != np.uint8:
-            raise ValueError(f"texture must be [Ht, Wt, 3] uint8, got {tex.dtype} {tex.shape}")
-        if uv is None or tri_uv is None:
-            raise ValueError("a texture needs uv [n_uv, 2] and tri_uv [t, 3]")
-        uv = np.asarray(uv, dtype=np.float32)
-        tri_uv = np.asarray(tri_uv)
-        if uv.ndim != 2 or uv.shape[1] != 2:
-            raise ValueError(f"uv must be [n_uv, 2], got shape {uv.shape}")
-        if tri_uv.shape != (t, 3) or not np.issubdtype(tri_uv.dtype, np.integer):
-            raise ValueError(f"tri_uv must be integer [{t}, 3], got {tri_uv.dtype} "
-                             f"{tri_uv.shape}")
-        if tri_uv.size and (tri_uv.min() < 0 or tri_uv.max() >= len(uv)):
-            raise ValueError(f"tri_uv indexes UVs out of range (there are {len(uv)})")
-        out["uv"] = uv[tri_uv]
-        out["texture"] = np.ascontiguousarray(tex)
-    elif uv is not None or tri_uv is not None:
-        raise ValueError("uv and tri_uv are only used with a texture")
-    return out
+def _per_vertex(name: str, values, n: int, triangles: np.ndarray) -> np.ndarray:
+    """``values [n, 3]`` checked and expanded to corners ``[t, 3, 3] float32``."""
+    v = np.asarray(values, dtype=np.float32)
+    if v.shape != (n, 3):
+        raise ValueError(f"{name} must be [{n}, 3], got shape {v.shape}")
+    return v[triangles]
+
+
+def _texture_attributes(texture, uv, tri_uv, t: int) -> dict:
+    """Check a texture and its UV layout; ``{"texture": [Ht, Wt, 3] uint8, "uv": [t, 3, 2]}``."""
+    tex = np.asarray(texture)
+    if tex.ndim != 3 or tex.shape[2] != 3 or tex.dtype != np.uint8:
+        raise ValueError(f"texture must be [Ht, Wt, 3] uint8, got {tex.dtype} {tex.shape}")
+    uv = np.asarray(uv, dtype=np.float32)
+    tri_uv = np.asarray(tri_uv)
+    if uv.ndim != 2 or uv.shape[1] != 2:
+        raise ValueError(f"uv must be [n_uv, 2], got shape {uv.shape}")
+    if tri_uv.shape != (t, 3) or not np.issubdtype(tri_uv.dtype, np.integer):
+        raise ValueError(f"tri_uv must be integer [{t}, 3], got {tri_uv.dtype} {tri_uv.shape}")
+    if tri_uv.size and (tri_uv.min() < 0 or tri_uv.max() >= len(uv)):
+        raise ValueError(f"tri_uv indexes UVs out of range (there are {len(uv)})")
+    return {"texture": np.ascontiguousarray(tex), "uv": uv[tri_uv]}
 
 
 def _check_light(light_dir) -> np.ndarray:
@@ -124,12 +112,10 @@ def _check_background(background, width, height):
     return bg
 
 
-def render_mesh(screen: np.ndarray, triangles: np.ndarray, width: int, height: int,
-                vertex_colours: np.ndarray | None = None, normals: np.ndarray | None = None,
-                light_dir=(0.0, 0.0, 1.0), texture: np.ndarray | None = None,
-                uv: np.ndarray | None = None, tri_uv: np.ndarray | None = None,
-                background: np.ndarray | None = None, impl: str = "egl") -> np.ndarray:
-    """Render a mesh offscreen.
+def render_colours(screen: np.ndarray, triangles: np.ndarray, width: int, height: int,
+                   colours: np.ndarray | None = None, normals: np.ndarray | None = None,
+                   light_dir=(0.0, 0.0, 1.0), background: np.ndarray | None = None, impl: str = "egl") -> np.ndarray:
+    """Render a mesh with per-vertex colours offscreen.
 
     Args:
         screen: ``[n, 3] float32`` as for :func:`~fv_runtime.raster.rasterize` (pixels, top-left
@@ -137,10 +123,9 @@ def render_mesh(screen: np.ndarray, triangles: np.ndarray, width: int, height: i
             no back-face culling.
         triangles: ``[t, 3] int32``.
         width, height: image size in pixels.
-        vertex_colours: ``[n, 3] float`` in [0, 1] (default light grey), or
-        texture: ``[Ht, Wt, 3] uint8`` (row 0 at the top) sampled bilinearly at ``uv [n_uv, 2]``
-            (v up, OBJ convention) through per-corner indices ``tri_uv [t, 3]``.
-        normals: ``[n, 3] float`` camera-space vertex normals; ``None`` draws unlit.
+        colours: ``[n, 3] float`` in [0, 1]; ``None`` draws light grey (:data:`DEFAULT_COLOUR`).
+        normals: ``[n, 3] float`` camera-space vertex normals: Lambert plus ambient shading;
+            ``None`` draws unlit (the colours as they are).
         light_dir: direction towards the light in camera space; ``(0, 0, 1)`` is from the camera.
         background: ``[H, W, 3] uint8`` image shown where no surface is.
         impl: ``"egl"`` (moderngl; falls back to numpy with a warning) or ``"numpy"``.
@@ -152,10 +137,31 @@ def render_mesh(screen: np.ndarray, triangles: np.ndarray, width: int, height: i
     Raises:
         ValueError: bad shapes, ranges, dtypes, or impl.
     """
+    screen, triangles = check_mesh(screen, triangles)
+    n, t = len(screen), len(triangles)
+    attrs = {"colour": (np.broadcast_to(np.float32(DEFAULT_COLOUR), (t, 3, 3)) if colours is None
+                        else _per_vertex("colours", colours, n, triangles))}
+    return _render(screen, triangles, width, height, attrs, normals, light_dir, background, impl)
+
+
+def render_texture(screen: np.ndarray, triangles: np.ndarray, width: int, height: int, texture: np.ndarray,
+                   uv: np.ndarray, tri_uv: np.ndarray, normals: np.ndarray | None = None,
+                   light_dir=(0.0, 0.0, 1.0), background: np.ndarray | None = None, impl: str = "egl") -> np.ndarray:
+    """Render a textured mesh offscreen: as :func:`render_colours`, with the colour sampled
+    bilinearly from ``texture [Ht, Wt, 3] uint8`` (row 0 at the top) at ``uv [n_uv, 2]`` (v up,
+    OBJ convention) through per-corner indices ``tri_uv [t, 3]``."""
+    screen, triangles = check_mesh(screen, triangles)
+    attrs = _texture_attributes(texture, uv, tri_uv, len(triangles))
+    return _render(screen, triangles, width, height, attrs, normals, light_dir, background, impl)
+
+
+def _render(screen, triangles, width, height, attrs, normals, light_dir, background, impl) -> np.ndarray:
+    """Check the shared arguments and render ``attrs`` (per-corner ``colour`` or ``texture`` +
+    ``uv``) with either implementation; composite over ``background``."""
     width, height = raster._check_size(width, height)
     raster._check_impl(impl)
-    screen, triangles = check_mesh(screen, triangles)
-    attrs = _corner_attributes(screen, triangles, vertex_colours, normals, texture, uv, tri_uv)
+    if normals is not None:
+        attrs["normal"] = _per_vertex("normals", normals, len(screen), triangles)
     light = _check_light(light_dir)
     bg = _check_background(background, width, height)
     if raster.resolve_impl(impl) == "egl":
@@ -265,7 +271,7 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
     if len(kept):
         k = len(kept)
         pos = screen[triangles[kept]].reshape(-1, 3)
-        colour = np.asarray(attrs["colour"])[kept].reshape(-1, 3)
+        colour = np.asarray(attrs["colour"])[kept].reshape(-1, 3) if "colour" in attrs else np.zeros((3 * k, 3))
         normal = attrs["normal"][kept].reshape(-1, 3) if "normal" in attrs else np.zeros((3 * k, 3))
         uvs = attrs["uv"][kept].reshape(-1, 2) if "uv" in attrs else np.zeros((3 * k, 2))
         data = np.concatenate([pos, colour, normal, uvs], axis=1).astype(np.float32)

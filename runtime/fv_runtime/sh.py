@@ -1,5 +1,6 @@
 """Second-order spherical-harmonics lighting in numpy: the runtime's copy of the shading that
-``fv_export.fit_losses.sh_basis`` puts in the gradient graphs (a test checks they agree).
+``fv_export.fit_losses.sh_basis`` puts in the gradient graphs (a test checks they agree). The
+albedo is sRGB and multiplied by the irradiance as it is, without linearisation (docs/design.md §6).
 
 ``light [27]`` holds 9 coefficients per RGB channel (``light.reshape(3, 9)``); a surface with
 albedo ``a`` and unit camera-space normal ``n`` has colour ``a * (sh_basis(n) @ light.reshape(3, 9).T)``.

@@ -172,7 +172,7 @@ def test_torch_losses_agree_with_the_runtime_numpy_shading(arrays, rng):
     np.testing.assert_allclose(lm, (verts[arrays["lm_vertices"]] * arrays["lm_bary"][..., None]).sum(1), atol=1e-5)
     geometry = (torch.from_numpy(d["shape"]).float(), torch.from_numpy(d["exp"]).float(), t["mean_shape"],
                 t["shape_basis"], t["shape_std"], t["exp_basis"], t["exp_std"])
-    from_basis = fl.landmark_points_cm(*geometry, t["lm_vertices"].long(), t["lm_bary"]).numpy().T
+    from_basis = fl.landmark_points_cols(*geometry, t["lm_vertices"].long(), t["lm_bary"]).numpy().T
     full = fl.face_vertices(*geometry).numpy()
     np.testing.assert_allclose(from_basis, (full[arrays["lm_vertices"]] * arrays["lm_bary"][..., None]).sum(1),
                                atol=1e-5)

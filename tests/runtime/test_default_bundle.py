@@ -58,6 +58,28 @@ def test_default_bundle_can_fit_photos():
     assert w.shape == (468,) and 0 <= w.min() and 0.3 < w.max() <= 1 and np.median(w) > 0.05
     offset = b.array("lm_depth_offset")
     assert offset.shape == (468,) and np.isfinite(offset).all() and 0 < np.sqrt((offset ** 2).mean()) < 0.2
-    emb = b.manifest.provenance["landmark_embedding"]
-    assert emb["faces"] > 1 and emb["median_residual_iod"] < 0.05
     assert b.manifest.model["camera"]["focal_factor"] > 0
+
+
+@pytest.mark.parametrize("yaw, pitch", [(0, 0), (-20, 5), (15, -8)])
+def test_the_shipped_embedding_lies_under_mediapipes_landmarks(model, yaw, pitch):
+    """Recomputed, not read from the provenance: renders of the mean face, MediaPipe's landmarks
+    (the bundle's converted graphs, no refiner) against the embedding's points projected by the
+    render's camera: weighted median distance under 5 % of the eye-corner distance."""
+    from fv_runtime.camera import model_to_screen
+    from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, find_faces
+    from fv_training.landmark_embedding import render_view
+
+    b = model.bundle
+    face = model.evaluate()
+    image, _, pose, camera = render_view(face.vertices, face.colours, model.triangles, yaw, pitch, size=384)
+    (found,) = find_faces(image, b.session("face_detector"), b.session("face_landmarks"))
+    detected = found.landmarks[:, :2] + 0.5  # OpenCV indices -> continuous, as the renders' camera
+    points = (face.vertices[b.array("lm_vertices")] * b.array("lm_bary")[..., None]).sum(1)
+    err = np.linalg.norm(model_to_screen(points, pose, camera)[:, :2] - detected, axis=1)
+    iod = np.linalg.norm(detected[RIGHT_EYE_OUTER] - detected[LEFT_EYE_OUTER])
+    w = b.array("lm_weight")
+    order = np.argsort(err)
+    median = err[order][np.searchsorted(np.cumsum(w[order]), 0.5 * w.sum())]
+    print(f"yaw {yaw} pitch {pitch}: weighted median {median / iod:.4f} IOD")
+    assert median < 0.05 * iod

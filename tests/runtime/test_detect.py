@@ -8,7 +8,6 @@ Pixel convention: OpenCV's, the top-left pixel's centre at (0, 0).
 from __future__ import annotations
 
 import math
-import time
 from types import SimpleNamespace
 
 import cv2
@@ -329,10 +328,7 @@ def test_rotated_synthetic_face_end_to_end(sessions):
     # the detector's eye keypoints are coarse (a few degrees); the refined crop below is tighter
     assert math.degrees(crop.rotation) == pytest.approx(-20.0, abs=7.0)  # eye line rises on screen
 
-    t0 = time.perf_counter()
-    (face,) = find_faces(image, detector, landmarker)
-    elapsed = time.perf_counter() - t0
-    assert elapsed < 2.0, f"find_faces took {elapsed:.2f} s"
+    (face,) = find_faces(image, detector, landmarker)  # its speed: benchmarks/fit_speed.py
     assert face.presence > 0.9 and face.detection.score == pytest.approx(det.score)
     lm = face.landmarks
     assert lm.shape == (468, 3) and lm.dtype == np.float32 and np.isfinite(lm).all()

@@ -21,7 +21,7 @@ from fv_runtime.fit_outputs import (
 )
 from fv_runtime.fit_result import FitResult, StageReport
 from fv_runtime.meshio import read_obj
-from fv_runtime.render import render_mesh, vertex_normals
+from fv_runtime.render import render_colours, vertex_normals
 from fv_runtime.sh import ambient_light
 from impls import parametrize_impl
 from synthetic import grid_face, grid_triangles
@@ -80,8 +80,8 @@ def make_result(vertices, triangles, yaw_deg=0.0, light=None):
 
 
 def photo_of(result, triangles, pattern, impl):
-    rgba = render_mesh(result.screen(), triangles, W, H, vertex_colours=pattern,
-                       background=np.full((H, W, 3), 30, np.uint8), impl=impl)
+    rgba = render_colours(result.screen(), triangles, W, H, pattern, background=np.full((H, W, 3), 30, np.uint8),
+                          impl=impl)
     return rgba[..., :3].copy()
 
 

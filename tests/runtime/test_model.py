@@ -16,7 +16,7 @@ def model(tiny_bundle_dir):
 def test_onnx_matches_numpy_on_fresh_random_inputs(model, rng):
     for _ in range(5):
         c = model.random_coefficients(rng, scale=3.0)
-        a, b = model.evaluate(**c, impl="onnx"), model.evaluate(**c, impl="numpy")
+        a, b = model.evaluate(**c, engine="onnx"), model.evaluate(**c, engine="numpy")
         for x, y in ((a.vertices, b.vertices), (a.colours, b.colours)):
             assert x.shape == (40, 3) and x.dtype == np.float32
             assert np.abs(x - y).max() <= 1e-5 * np.abs(y).max()
@@ -26,7 +26,7 @@ def test_numpy_reference_is_the_model_formula(model):
     src = tiny_model()  # the float32 model the bundle was exported from
     rng = np.random.default_rng(1)
     c = model.random_coefficients(rng)
-    face = model.evaluate(**c, impl="numpy")
+    face = model.evaluate(**c, engine="numpy")
     expected = (src.mean_shape.reshape(-1) + (c["shape"] * src.shape_std) @ src.shape_basis
                 + (c["exp"] * src.exp_std) @ src.exp_basis).reshape(-1, 3)
     # bases are stored as float16: agreement to half precision, not bit-exact
@@ -63,8 +63,8 @@ def test_bad_parameters_are_named(model, kwargs, message):
 
 
 def test_unknown_impl(model):
-    with pytest.raises(ValueError, match="impl must be one of onnx, numpy"):
-        model.evaluate(impl="cuda")
+    with pytest.raises(ValueError, match="engine must be one of onnx, numpy"):
+        model.evaluate(engine="cuda")
 
 
 def test_integer_and_float64_inputs_are_accepted(model):

@@ -9,7 +9,7 @@ from impls import parametrize_impl  # noqa: F401  (with the impl fixture of conf
 
 from fv_runtime import raster
 from fv_runtime.raster import rasterize
-from fv_runtime.render import render_mesh, sample_bilinear, vertex_normals
+from fv_runtime.render import render_colours, render_texture, sample_bilinear, vertex_normals
 
 W, H, F = 120, 100, 200.0
 
@@ -67,7 +67,7 @@ def test_vertex_normals_are_area_weighted():
 @parametrize_impl
 def test_lit_sphere_is_brightest_facing_the_light_and_alpha_is_coverage(impl):
     dirs, tris, screen = sphere_scene()
-    img = render_mesh(screen, tris, W, H, normals=dirs, light_dir=(0, 0, 1), impl=impl)
+    img = render_colours(screen, tris, W, H, normals=dirs, light_dir=(0, 0, 1), impl=impl)
     assert img.shape == (H, W, 4) and img.dtype == np.uint8
     cov = rasterize(screen, tris, W, H, impl=impl).tri_id >= 0
     np.testing.assert_array_equal(img[..., 3] > 0, cov)
@@ -84,7 +84,7 @@ def test_lit_sphere_is_brightest_facing_the_light_and_alpha_is_coverage(impl):
 @parametrize_impl
 def test_light_from_the_side_lights_that_side(impl):
     dirs, tris, screen = sphere_scene()
-    img = render_mesh(screen, tris, W, H, normals=dirs, light_dir=(1, 0, 0.3), impl=impl)
+    img = render_colours(screen, tris, W, H, normals=dirs, light_dir=(1, 0, 0.3), impl=impl)
     lum = img[..., :3].astype(float).mean(-1)
     dx = int(0.5 * F / np.sqrt(15.0))
     assert lum[H // 2, W // 2 + dx] > lum[H // 2, W // 2 - dx] + 60  # +x is image right
@@ -99,7 +99,7 @@ def test_textured_quad_shows_texture_quadrants_v_up(impl):
     tris = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
     uv = np.array([[0, 1], [1, 1], [1, 0], [0, 1], [1, 0], [0, 0]], np.float32)  # v up
     tri_uv = np.array([[0, 1, 2], [3, 4, 5]], np.int32)
-    img = render_mesh(screen, tris, W, H, texture=tex, uv=uv, tri_uv=tri_uv, impl=impl)
+    img = render_texture(screen, tris, W, H, tex, uv, tri_uv, impl=impl)
     assert np.all(img[..., 3] == 255)
     quadrant = {(0, 0): (255, 0, 0), (0, 1): (0, 255, 0), (1, 0): (0, 0, 255),
                 (1, 1): (255, 255, 255)}
@@ -122,9 +122,9 @@ def test_egl_and_numpy_previews_agree():
     rng = np.random.default_rng(1)
     colours = rng.uniform(0.2, 1.0, dirs.shape)
     bg = rng.integers(0, 256, (H, W, 3), dtype=np.uint8)
-    kw = {"vertex_colours": colours, "normals": dirs, "light_dir": (0.3, 0.5, 1.0), "background": bg}
-    a = render_mesh(screen, tris, W, H, impl="egl", **kw).astype(int)
-    b = render_mesh(screen, tris, W, H, impl="numpy", **kw).astype(int)
+    kw = {"colours": colours, "normals": dirs, "light_dir": (0.3, 0.5, 1.0), "background": bg}
+    a = render_colours(screen, tris, W, H, impl="egl", **kw).astype(int)
+    b = render_colours(screen, tris, W, H, impl="numpy", **kw).astype(int)
     diff = np.abs(a - b).max(-1)
     assert (diff <= 2).mean() >= 0.99
     assert np.abs(a - b).mean() < 1.0
@@ -134,8 +134,7 @@ def test_egl_and_numpy_previews_agree():
 def test_background_is_composited_where_there_is_no_surface(impl):
     dirs, tris, screen = sphere_scene()
     bg = np.full((H, W, 3), 7, np.uint8)
-    img = render_mesh(screen, tris, W, H, vertex_colours=np.ones_like(dirs), background=bg,
-                      impl=impl)
+    img = render_colours(screen, tris, W, H, np.ones_like(dirs), background=bg, impl=impl)
     out = img[..., 3] == 0
     assert out.any() and np.all(img[out, :3] == 7)
     assert np.all(img[~out, :3] == 255)  # unlit white
@@ -144,15 +143,18 @@ def test_background_is_composited_where_there_is_no_surface(impl):
 def test_bad_inputs_raise():
     dirs, tris, screen = sphere_scene()
     tex = np.zeros((2, 2, 3), np.uint8)
-    with pytest.raises(ValueError, match="not both"):
-        render_mesh(screen, tris, W, H, vertex_colours=dirs, texture=tex, impl="numpy")
-    with pytest.raises(ValueError, match="needs uv"):
-        render_mesh(screen, tris, W, H, texture=tex, impl="numpy")
-    with pytest.raises(ValueError, match="vertex_colours"):
-        render_mesh(screen, tris, W, H, vertex_colours=dirs[:5], impl="numpy")
+    with pytest.raises(ValueError, match="texture must be"):
+        render_texture(screen, tris, W, H, tex[..., :2], np.zeros((3, 2)), np.zeros((len(tris), 3), int), impl="numpy")
+    with pytest.raises(ValueError, match="tri_uv indexes UVs out of range"):
+        render_texture(screen, tris, W, H, tex, np.zeros((3, 2)), np.full((len(tris), 3), 5), impl="numpy")
+    with pytest.raises(ValueError, match="colours must be"):
+        render_colours(screen, tris, W, H, dirs[:5], impl="numpy")
+    with pytest.raises(ValueError, match="normals must be"):
+        render_texture(screen, tris, W, H, tex, np.zeros((3, 2)), np.zeros((len(tris), 3), int), normals=dirs[:5],
+                       impl="numpy")
     with pytest.raises(ValueError, match="light_dir"):
-        render_mesh(screen, tris, W, H, normals=dirs, light_dir=(0, 0, 0), impl="numpy")
+        render_colours(screen, tris, W, H, normals=dirs, light_dir=(0, 0, 0), impl="numpy")
     with pytest.raises(ValueError, match="background"):
-        render_mesh(screen, tris, W, H, background=np.zeros((H, W), np.uint8), impl="numpy")
+        render_colours(screen, tris, W, H, background=np.zeros((H, W), np.uint8), impl="numpy")
     with pytest.raises(ValueError, match="impl"):
-        render_mesh(screen, tris, W, H, impl="vulkan")
+        render_colours(screen, tris, W, H, impl="vulkan")

@@ -99,7 +99,7 @@ def test_fusion_recovers_the_head_motion_and_the_surface(capture):
     assert len(cloud.points) < cloud.frame_points.sum()
     np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1.0, atol=1e-5)
     assert (np.einsum("ij,ij->i", cloud.normals, -cloud.points) > 0).mean() > 0.99
-    assert cloud.colors.min() >= 0 and cloud.colors.max() <= 1 and 0.3 < cloud.colors.mean() < 0.8
+    assert cloud.colours.min() >= 0 and cloud.colours.max() <= 1 and 0.3 < cloud.colours.mean() < 0.8
 
 
 def test_fusion_covers_more_than_one_frame(capture):

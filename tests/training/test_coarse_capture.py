@@ -40,7 +40,7 @@ def test_capture_layout_and_ground_truth(prior):
     s = make_coarse_capture(prior, 1, cfg)
     p = len(s.points)
     assert s.name == "c00001" and p > 500
-    assert s.points.shape == s.normals.shape == s.colors.shape == (p, 3)
+    assert s.points.shape == s.normals.shape == s.colours.shape == (p, 3)
     assert s.rgb.shape == (3, 120, 160, 3) and s.rgb.dtype == np.uint8
     assert s.depth.shape == (3, 120, 160) and s.depth.dtype == np.float32
     assert s.frame_poses.shape == (3, 4, 4)
@@ -63,7 +63,7 @@ def test_capture_layout_and_ground_truth(prior):
     # the fused cloud lies on the truth and is a face at 60..80 cm
     assert m["gt_distance_mm"]["median"] < 1.5
     assert 55 < -np.median(s.points[:, 2]) < 90
-    assert 0 <= s.colors.min() and s.colors.max() <= 1
+    assert 0 <= s.colours.min() and s.colours.max() <= 1
 
 
 def test_captures_depend_on_seed_and_index_only(prior):

@@ -14,7 +14,7 @@ from fv_training.expressions import expression_index
 from fv_training.hybrid_dataset import DatasetError, load_sample, open_dataset, sample_to_bytes
 from fv_training.ict_prior import load_face_prior
 from fv_training.identity_variation import apply_variation
-from fv_training.nonrigid_icp import vertex_normals
+from fv_runtime.render import vertex_normals
 from synthetic import write_synthetic_prior
 
 TINY = {"n_train": 2, "n_test": 1, "grid_width": 96, "grid_height": 96, "texture_size": 64, "pore_resolution": 256}
@@ -94,7 +94,7 @@ def test_ground_truth_reproduces_the_scan_up_to_detail(prior, config):
     assert np.sqrt(np.mean(dist ** 2)) > 5e-4  # cm: the detail is there ...
     assert dist.max() < 0.12  # ... within pores + wrinkles + noise (< 1.2 mm)
     # ... and along the surface normal
-    n = vertex_normals(s.gt_vertices, prior.triangles)
+    n = vertex_normals(s.gt_vertices, prior.triangles, dtype=np.float64)
     normal = np.einsum("mk,mkc->mc", s.gt_bary, n[prior.triangles[s.gt_triangle]])
     normal /= np.linalg.norm(normal, axis=1, keepdims=True)
     big = dist > 1e-3

@@ -1,4 +1,4 @@
-"""The DESIGN §7 face metric: exact point-to-surface distances, ICP alignment, the reported error."""
+"""The docs/design.md §7 face metric: exact point-to-surface distances, ICP alignment, the reported error."""
 
 import numpy as np
 import pytest

@@ -15,8 +15,8 @@ from fv_training.nonrigid_icp import (
     nonrigid_icp,
     prepare_template,
     rigid_align,
-    vertex_normals,
 )
+from fv_runtime.render import vertex_normals
 
 
 def _grid(n, lo, hi, jitter=0.0, rng=None):
@@ -52,7 +52,7 @@ def scene():
     gt = _deform(tmpl)
     tuv, ttri = _grid(120, -1.15, 1.15, jitter=0.3, rng=rng)  # denser, jittered, larger: no exact match
     tgt = _deform(_surface(tuv))
-    return tmpl, tri, gt, tgt, ttri, vertex_normals(tgt, ttri)
+    return tmpl, tri, gt, tgt, ttri, vertex_normals(tgt, ttri, dtype=np.float64)
 
 
 def test_registration_recovers_deformation(scene):

@@ -231,10 +231,10 @@ def test_data_errors(world):
         build_paper_base_model(world.coarse[:1], world.detailed, t, CONFIG)
     with pytest.raises(PaperBaseError, match="needs the coarse registrations"):
         build_paper_base_model(None, world.detailed, t, CONFIG)
-    grey = [Registration(**{**r.__dict__, "colors": np.zeros_like(r.colors)}) for r in world.coarse]
+    grey = [Registration(**{**r.__dict__, "colours": np.zeros_like(r.colours)}) for r in world.coarse]
     with pytest.raises(PaperBaseError, match="no colours"):
         build_paper_base_model(grey, world.detailed, t, CONFIG)
-    small = [Registration(**{**r.__dict__, "vertices": r.vertices[:10], "colors": r.colors[:10]}) for r in world.coarse]
+    small = [Registration(**{**r.__dict__, "vertices": r.vertices[:10], "colours": r.colours[:10]}) for r in world.coarse]
     with pytest.raises(PaperBaseError, match="has \\(10, 3\\) vertices"):
         build_paper_base_model(small, world.detailed, t, CONFIG)
     neutral_only = [r for r in world.detailed if r.expression == 0]

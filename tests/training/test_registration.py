@@ -121,7 +121,7 @@ def test_register_a_detailed_scan(prior, template):
     assert reg.meta["surface_error_mean_mm"] < 1.5
     assert reg.meta["nicp_residuals_cm"][-1] < 0.05
     assert reg.observed.shape == (template.n_vertices,) and reg.observed[:6706].mean() > 0.8  # a dense scan
-    assert np.all((reg.colors >= 0) & (reg.colors <= 1)) and reg.colors.std() > 0.01
+    assert np.all((reg.colours >= 0) & (reg.colours <= 1)) and reg.colours.std() > 0.01
     # step 5, up-sampling in UV: the dense registration follows the scan much closer than the
     # template-resolution one
     assert reg.displacement.shape == (256, 256) and reg.displacement.dtype == np.float16
@@ -175,11 +175,11 @@ def test_register_user_scans(prior, template, tmp_path):
     import trimesh
 
     from fv_training.detailed_scan import DetailedConfig, make_detailed_scan
-    from fv_training.registration import texture_colors
+    from fv_training.registration import texture_colours
 
     scan = make_detailed_scan(prior, 0, DetailedConfig(n_train=1, n_test=0, grid_width=128, grid_height=160,
                                                        texture_size=256, pore_resolution=512))
-    colours = (255 * texture_colors(scan.uv, scan.texture)).astype(np.uint8)
+    colours = (255 * texture_colours(scan.uv, scan.texture)).astype(np.uint8)
     trimesh.Trimesh(scan.vertices, scan.triangles, vertex_colors=colours, process=False).export(tmp_path / "mesh.ply")
     trimesh.PointCloud(scan.vertices).export(tmp_path / "cloud.ply")
     np.savetxt(tmp_path / "cloud.txt", scan.gt_vertices[prior.landmarks])  # 68 Multi-PIE points

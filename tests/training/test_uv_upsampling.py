@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from fv_training.nonrigid_icp import mesh_edges, vertex_normals
+from fv_runtime.render import vertex_normals
+from fv_training.nonrigid_icp import mesh_edges
 from fv_training.registration import Template, surface_distance_mm
 from fv_training.uv_upsampling import DetailConfig, UVGridError, build_uv_grid, refine_detail
 
@@ -36,8 +37,8 @@ def test_grid_samples_the_template_surface_in_uv(template, grid):
     assert counts.max() <= 2
     lengths = np.linalg.norm(dense[edges[:, 0]] - dense[edges[:, 1]], axis=1)
     assert lengths.max() <= 3.0 * np.median(lengths) + 1e-9
-    ref = np.asarray(grid.matrix @ vertex_normals(template.vertices, template.triangles))
-    assert (np.einsum("ij,ij->i", vertex_normals(dense, grid.triangles), ref) > 0).mean() > 0.99
+    ref = np.asarray(grid.matrix @ vertex_normals(template.vertices, template.triangles, dtype=np.float64))
+    assert (np.einsum("ij,ij->i", vertex_normals(dense, grid.triangles, dtype=np.float64), ref) > 0).mean() > 0.99
     # maps: per-vertex values to an image and back
     values = np.arange(grid.n_vertices, dtype=np.float64)
     image = grid.to_map(values)
@@ -57,10 +58,10 @@ def test_grid_errors(template):
 def _bumpy_scan(grid, template, centre, height_mm, sigma_cm=0.6):
     """The up-sampled template with a Gaussian bump along the normal, and its normals."""
     dense = grid.upsample(template.vertices)
-    normal = vertex_normals(dense, grid.triangles)
+    normal = vertex_normals(dense, grid.triangles, dtype=np.float64)
     bump = height_mm / 10.0 * np.exp(-np.sum((dense - dense[centre]) ** 2, 1) / (2 * sigma_cm**2))
     points = dense + bump[:, None] * normal
-    return points, vertex_normals(points, grid.triangles), bump
+    return points, vertex_normals(points, grid.triangles, dtype=np.float64), bump
 
 
 def test_detail_stage_recovers_a_bump_and_fills_holes(template, grid):
@@ -68,11 +69,11 @@ def test_detail_stage_recovers_a_bump_and_fills_holes(template, grid):
     # a flat spot of the forehead, facing the viewer
     face = template.vertices[template.face_region]
     spot = np.array([face[:, 0].mean(), np.percentile(face[:, 1], 85), face[:, 2].max()])
-    flat = vertex_normals(dense, grid.triangles)[:, 2] > 0.95
+    flat = vertex_normals(dense, grid.triangles, dtype=np.float64)[:, 2] > 0.95
     centre = int(np.flatnonzero(flat)[np.argmin(np.linalg.norm(dense[flat] - spot, axis=1))])
     points, normals, bump = _bumpy_scan(grid, template, centre, 0.5)
     # the registration is a little off (0.1 mm along the normal everywhere) and the scan has a hole
-    off = template.vertices - 0.01 * vertex_normals(template.vertices, template.triangles)
+    off = template.vertices - 0.01 * vertex_normals(template.vertices, template.triangles, dtype=np.float64)
     hole = np.linalg.norm(dense - dense[centre], axis=1) < 1.0  # about four grid spacings
     keep = ~hole
     res = refine_detail(grid, off, points[keep], normals[keep], DetailConfig(smoothness=0.2))
@@ -101,7 +102,7 @@ def test_registrations_store_the_displacement_map_and_older_files_load(tmp_path)
     disp = np.full((8, 8), np.nan, np.float16)
     disp[2:5, 3:6] = 0.25
     reg = Registration(name="r", source_kind="user", vertices=np.zeros((4, 3), np.float32),
-                       colors=np.zeros((4, 3), np.float32), landmarks=np.zeros((2, 3), np.float32), identity="r",
+                       colours=np.zeros((4, 3), np.float32), landmarks=np.zeros((2, 3), np.float32), identity="r",
                        displacement=disp)
     (tmp_path / "r.npz").write_bytes(sample_to_bytes(reg))
     back = load_sample(tmp_path / "r.npz", "registered")
@@ -111,3 +112,7 @@ def test_registrations_store_the_displacement_map_and_older_files_load(tmp_path)
         old = {k: npz[k] for k in npz.files if k != "displacement"}
     np.savez(tmp_path / "old.npz", **old)
     assert load_sample(tmp_path / "old.npz", "registered").displacement.shape == (0, 0)
+    # ... and one written when the colours were stored as "colors"
+    old["colors"] = old.pop("colours") + 0.5
+    np.savez(tmp_path / "older.npz", **old)
+    np.testing.assert_array_equal(load_sample(tmp_path / "older.npz", "registered").colours, 0.5)

@@ -3,7 +3,7 @@ for each volunteer ... fused by ICP registration to generate a smooth facial poi
 
 1. :func:`depth_to_points`: each depth frame to camera-frame points and normals (normals from
    the cross product of neighbour differences of a locally smoothed depth, oriented towards
-   the camera), :func:`sample_colors` their colour in the frame's RGB image.
+   the camera), :func:`sample_colours` their colour in the frame's RGB image.
 2. :func:`fuse_frames`: frame 0 starts the cloud; each further frame is aligned to the cloud
    grown so far by point-to-plane ICP (:func:`icp_point_to_plane`, Chen & Medioni 1992, the
    linearised least-squares step of Low 2004, with a shrinking rejection distance). The start
@@ -83,7 +83,7 @@ class FusedCloud:
     Attributes:
         points: ``[p, 3] float32`` cm, camera-0 frame.
         normals: ``[p, 3] float32`` unit normals towards the cameras.
-        colors: ``[p, 3] float32`` sRGB in [0, 1].
+        colours: ``[p, 3] float32`` sRGB in [0, 1].
         poses: ``[k, 4, 4] float64`` camera-j-to-cloud transforms (``poses[0]`` = identity).
         residuals: ``[k] float64`` final point-to-plane RMS of each frame's ICP, cm (0 for frame 0).
         frame_points: ``[k] int64`` points of each frame before the merge.
@@ -91,7 +91,7 @@ class FusedCloud:
 
     points: np.ndarray
     normals: np.ndarray
-    colors: np.ndarray
+    colours: np.ndarray
     poses: np.ndarray
     residuals: np.ndarray
     frame_points: np.ndarray
@@ -146,7 +146,7 @@ def depth_to_points(depth: np.ndarray, intrinsics: np.ndarray, radius: int = 2) 
     return p, n, np.stack([rows, cols], 1).astype(np.int64)
 
 
-def sample_colors(points: np.ndarray, rgb: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
+def sample_colours(points: np.ndarray, rgb: np.ndarray, intrinsics: np.ndarray) -> np.ndarray:
     """Bilinear colour of camera-frame ``points [m, 3]`` in ``rgb [H, W, 3] uint8`` with
     ``intrinsics [3]`` (same camera centre): ``[m, 3] float32`` in [0, 1] (border-clamped)."""
     p = np.asarray(points, np.float64)
@@ -234,11 +234,11 @@ def icp_point_to_plane(source: np.ndarray, target: np.ndarray, target_normals: n
     return t, rms, used
 
 
-def voxel_merge(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, voxel_cm: float,
+def voxel_merge(points: np.ndarray, normals: np.ndarray, colours: np.ndarray, voxel_cm: float,
                 weights: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Average points, normals (renormalised) and colours per voxel of side ``voxel_cm``.
 
-    ``points, normals, colors [m, 3]``, ``weights [m]`` (default 1). Returns three ``[v, 3]
+    ``points, normals, colours [m, 3]``, ``weights [m]`` (default 1). Returns three ``[v, 3]
     float32`` arrays, one row per occupied voxel, in voxel order.
     """
     p = np.asarray(points, np.float64)
@@ -260,7 +260,7 @@ def voxel_merge(points: np.ndarray, normals: np.ndarray, colors: np.ndarray, vox
     n = mean(np.asarray(normals, np.float64))
     n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     return (mean(p).astype(np.float32), n.astype(np.float32),
-            mean(np.asarray(colors, np.float64)).astype(np.float32))
+            mean(np.asarray(colours, np.float64)).astype(np.float32))
 
 
 def voxel_subsample(points: np.ndarray, voxel_cm: float) -> np.ndarray:
@@ -362,7 +362,7 @@ def fuse_frames(depths: np.ndarray, rgbs: np.ndarray, depth_intrinsics: np.ndarr
         if len(p) < 50:
             raise ValueError(f"depth frame {j} has only {len(p)} usable points")
         view = np.abs((n * p).sum(1)) / np.linalg.norm(p, axis=1)  # cos of the viewing angle
-        frames.append((p, n, sample_colors(p, rgbs[j], rgb_intrinsics), view))
+        frames.append((p, n, sample_colours(p, rgbs[j], rgb_intrinsics), view))
     poses = np.tile(np.eye(4), (k, 1, 1))
     residuals = np.zeros(k)
     samples = [_strided(len(f[0]), config.samples) for f in frames]
@@ -388,8 +388,8 @@ def fuse_frames(depths: np.ndarray, rgbs: np.ndarray, depth_intrinsics: np.ndarr
     nrm = np.concatenate([f[1] @ poses[j][:3, :3].T for j, f in enumerate(frames)])
     col = np.concatenate([f[2] for f in frames])
     wgt = np.concatenate([f[3] for f in frames])
-    points, normals, colors = voxel_merge(pts, nrm, col, config.voxel_cm, wgt)
-    return FusedCloud(points=points, normals=normals, colors=colors, poses=poses, residuals=residuals,
+    points, normals, colours = voxel_merge(pts, nrm, col, config.voxel_cm, wgt)
+    return FusedCloud(points=points, normals=normals, colours=colours, poses=poses, residuals=residuals,
                       frame_points=np.array([len(f[0]) for f in frames], np.int64))
 
 
@@ -423,4 +423,4 @@ def pose_error(estimated: np.ndarray, true: np.ndarray, centre: np.ndarray) -> t
 
 
 __all__ = ["FusedCloud", "FusionConfig", "consistency", "depth_to_points", "fuse_frames", "icp_point_to_plane", "pose_error",
-           "rotation_from_vector", "sample_colors", "surface_distance", "transform_points", "voxel_merge"]
+           "rotation_from_vector", "sample_colours", "surface_distance", "transform_points", "voxel_merge"]

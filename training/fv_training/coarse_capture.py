@@ -283,7 +283,7 @@ def make_coarse_capture(prior: FacePrior, index: int, config: CoarseConfig, name
     }
     return CoarseCapture(
         name=name or sample_name(index, config.n), points=cloud.points, normals=cloud.normals,
-        colors=cloud.colors, rgb=rgbs, rgb_intrinsics=sensor.rgb_intrinsics.astype(np.float32),
+        colours=cloud.colours, rgb=rgbs, rgb_intrinsics=sensor.rgb_intrinsics.astype(np.float32),
         depth=depths.astype(np.float32), depth_intrinsics=sensor.depth_intrinsics.astype(np.float32),
         frame_poses=cloud.poses.astype(np.float32), gt_vertices=gt.astype(np.float32),
         gt_albedo=albedo.astype(np.float32), meta=meta)

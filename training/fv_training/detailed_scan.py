@@ -47,7 +47,7 @@ from .expressions import EXPRESSION_NAMES, expression_weight_dict, offsets_from_
 from .hybrid_dataset import DatasetWriter, DetailedScan, build_samples
 from .ict_prior import FacePrior
 from .identity_variation import sample_extended_identity
-from .nonrigid_icp import vertex_normals
+from fv_runtime.render import vertex_normals
 from .scan_detail import PersonDetail, darken_pores, pore_map, sample_detail_params, uv_scale, wrinkle_activations
 
 log = logging.getLogger(__name__)
@@ -339,7 +339,7 @@ def make_detailed_scan(prior: FacePrior, index: int, config: DetailedConfig) -> 
     t_id = kept_ids[t_local]
     corners = tris[t_id]
     point = np.einsum("mk,mkc->mc", bary, surface.astype(np.float64)[corners])
-    normals = vertex_normals(surface, tris)
+    normals = vertex_normals(surface, tris, dtype=np.float64)
     normal = np.einsum("mk,mkc->mc", bary, normals[corners])
     normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-12)
     tuv = np.einsum("mk,mkc->mc", bary, prior.uv.astype(np.float64)[prior.tri_uv[t_id]])

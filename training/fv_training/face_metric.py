@@ -1,4 +1,4 @@
-"""The reconstruction error of DESIGN §7 (as in the FaceVerse paper), in numpy.
+"""The reconstruction error of docs/design.md §7 (as in the FaceVerse paper), in numpy.
 
 Scale the ground-truth face region so that its largest bounding-box extent is 200 mm (the same
 factor goes to the prediction), align the prediction to it (a similarity from corresponding
@@ -329,7 +329,7 @@ def _icp(pred_grid: TriangleGrid, target: np.ndarray, init: tuple, scale_align: 
 def face_error_mm(gt_vertices: np.ndarray, gt_triangles: np.ndarray, pred_vertices: np.ndarray,
                   pred_triangles: np.ndarray, region: np.ndarray | None = None, scale_align: bool = True,
                   iterations: int = 30, correspondence: bool = False, icp: str = "plane") -> dict:
-    """The DESIGN §7 error of a predicted face mesh against a ground-truth one.
+    """The docs/design.md §7 error of a predicted face mesh against a ground-truth one.
 
     Args:
         gt_vertices: ``[n, 3] float`` ground truth (any unit: it is rescaled).

@@ -54,7 +54,7 @@ class CoarseCapture:
         name: sample name (the file stem).
         points: ``[p, 3] float32`` fused point cloud, cm, in the frame of camera 0.
         normals: ``[p, 3] float32`` unit normals of ``points`` (towards the cameras).
-        colors: ``[p, 3] float32`` sRGB in [0, 1] of ``points``.
+        colours: ``[p, 3] float32`` sRGB in [0, 1] of ``points``.
         rgb: ``[k, H, W, 3] uint8`` colour frames.
         rgb_intrinsics: ``[3] float32`` (f, cx, cy) of the colour frames, pixels.
         depth: ``[k, h, w] float32`` depth frames in cm along the view axis, 0 = no data.
@@ -70,7 +70,7 @@ class CoarseCapture:
     name: str
     points: np.ndarray
     normals: np.ndarray
-    colors: np.ndarray
+    colours: np.ndarray
     rgb: np.ndarray
     rgb_intrinsics: np.ndarray
     depth: np.ndarray
@@ -124,7 +124,7 @@ class Registration:
         name: the registered sample's name.
         source_kind: ``"coarse"``, ``"detailed"`` or ``"user"``.
         vertices: ``[n, 3] float32`` template-topology vertices, cm, in the sample's frame.
-        colors: ``[n, 3] float32`` sRGB in [0, 1] sampled from the sample's colours, or zeros
+        colours: ``[n, 3] float32`` sRGB in [0, 1] sampled from the sample's colours, or zeros
             when the sample has none.
         landmarks: ``[k, 3] float32`` the 3-D landmarks used (target side), in the sample's frame.
         identity: identity name (detailed scans; the sample name otherwise).
@@ -145,7 +145,7 @@ class Registration:
     name: str
     source_kind: str
     vertices: np.ndarray
-    colors: np.ndarray
+    colours: np.ndarray
     landmarks: np.ndarray
     identity: str
     expression: int = 0
@@ -160,6 +160,7 @@ class Registration:
 SAMPLE_TYPES = {"coarse": CoarseCapture, "detailed": DetailedScan, "registered": Registration}
 _IMAGE_FIELDS = {"rgb", "texture"}  # stored PNG-encoded (lossless, several times smaller)
 _LATER_FIELDS = {"displacement", "observed"}  # fields added after the first datasets: their default when absent
+_OLD_KEYS = {"colours": "colors"}  # field -> the key files written before its rename hold it under
 
 
 def _encode_images(images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -234,7 +235,8 @@ def load_sample(path: Path | str, kind: str | None = None):
                     values[f.name] = _decode_images(npz[f"{f.name}_png"], npz[f"{f.name}_offsets"],
                                                     tuple(npz[f"{f.name}_shape"]))
                 else:
-                    a = npz[f.name]
+                    key = f.name if f.name in npz or f.name not in _OLD_KEYS else _OLD_KEYS[f.name]
+                    a = npz[key]
                     values[f.name] = a.item() if a.ndim == 0 else a
             except KeyError:
                 if f.name in _LATER_FIELDS:  # added later: older files lack it

@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from .ict_prior import FacePrior
-from .nonrigid_icp import vertex_normals
+from fv_runtime.render import vertex_normals
 
 NARROW_FACE_VERTICES = 6706
 """ICT vertices ``0..6705`` are the narrow face (no ears, neck, back of the head)."""
@@ -68,7 +68,7 @@ def apply_variation(prior: FacePrior, identity: np.ndarray, params: dict) -> np.
     """
     x = np.asarray(identity, np.float64)
     ref = prior.neutral.astype(np.float64)
-    normals = vertex_normals(x, prior.triangles)
+    normals = vertex_normals(x, prior.triangles, dtype=np.float64)
     out = x.copy()
     for c, r, a in zip(params["bump_centres"], params["bump_radii"], params["bump_amplitudes"]):
         g = np.exp(-np.sum((ref - ref[c]) ** 2, axis=1) / (2.0 * r * r))

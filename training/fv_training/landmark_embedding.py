@@ -31,8 +31,8 @@ import numpy as np
 
 from fv_runtime.camera import euler_to_matrix, model_to_screen
 from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, NoFaceError, find_faces
-from fv_runtime.raster import rasterize
-from fv_runtime.render import render_mesh, vertex_normals
+from fv_runtime.raster import point_barycentrics, rasterize
+from fv_runtime.render import render_colours, vertex_normals
 
 from .synthetic_faces import render_photo_like
 
@@ -88,8 +88,8 @@ def render_view(vertices, colours, triangles, yaw_deg, pitch_deg, size=512, foca
     cam_normals = vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T
     if background is None:
         background = np.full((size, size, 3), BACKGROUND_GREY, np.uint8)
-    rgba = render_mesh(screen, triangles, size, size, vertex_colours=np.clip(colours, 0, 1),
-                       normals=cam_normals.astype(np.float32), light_dir=(0.3, 0.4, 1.0), background=background)
+    rgba = render_colours(screen, triangles, size, size, np.clip(colours, 0, 1),
+                          normals=cam_normals.astype(np.float32), light_dir=(0.3, 0.4, 1.0), background=background)
     return rgba[..., :3].copy(), screen, pose, camera
 
 
@@ -150,12 +150,7 @@ def _closest_on_triangle(p, a, b, c):
 
 def _bary_on_surface(xy, tri, screen, triangles) -> np.ndarray:
     """Perspective-correct barycentrics ``[3]`` of image point ``xy`` in triangle ``tri``."""
-    corners = triangles[tri]
-    a, b, c = screen[corners, :2].astype(np.float64)
-    m = np.array([[a[0] - c[0], b[0] - c[0]], [a[1] - c[1], b[1] - c[1]]])
-    l0, l1 = np.linalg.solve(m, np.asarray(xy, np.float64) - c)
-    lam = np.array([l0, l1, 1 - l0 - l1]) / screen[corners, 2]
-    return lam / lam.sum()
+    return point_barycentrics(screen, triangles, np.array([tri]), np.asarray(xy, np.float64)[None])[0]
 
 
 def build_landmark_embedding(vertices, colours, triangles, detector_session, landmark_session,

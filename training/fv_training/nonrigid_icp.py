@@ -255,18 +255,6 @@ def boundary_vertices(triangles: np.ndarray, n_vertices: int) -> np.ndarray:
     return mask
 
 
-def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals ``[n, 3] float64`` (zero for unused vertices)."""
-    v = np.asarray(vertices, np.float64)
-    tri = np.asarray(triangles, np.int64)
-    fn = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
-    n = np.zeros_like(v)
-    for k in range(3):
-        np.add.at(n, tri[:, k], fn)
-    norm = np.linalg.norm(n, axis=1, keepdims=True)
-    return np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-
-
 def barycentric_matrix(corners: np.ndarray, bary: np.ndarray, n_vertices: int):
     """``[k, n_vertices]`` csr matrix whose row ``j`` is the point ``sum_c bary[j, c] *
     vertex[corners[j, c]]``: points on the surface (``corners [k, 3] int``, ``bary [k, 3]``) as

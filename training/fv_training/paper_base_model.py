@@ -251,7 +251,7 @@ def _registrations(source, kind: str, n_vertices: int) -> tuple[list[Registratio
         if r.source_kind != kind:
             skipped += 1
             continue
-        if np.shape(r.vertices) != (n_vertices, 3) or np.shape(r.colors) != (n_vertices, 3):
+        if np.shape(r.vertices) != (n_vertices, 3) or np.shape(r.colours) != (n_vertices, 3):
             raise PaperBaseError(f"{described}: registration {r.name} has {np.shape(r.vertices)} vertices, "
                                  f"the template {n_vertices}")
         if not np.isfinite(r.vertices).all():
@@ -426,7 +426,7 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
         mean, shape_basis, shape_std = shape_pca.mean, shape_pca.components, shape_pca.std
         bases["shape"] = _basis_record(shape_pca)
         explained["shape"] = shape_pca.explained_table()
-        colours = np.stack([neutrals[k].colors for k in det_names])
+        colours = np.stack([neutrals[k].colours for k in det_names])
         tex_what = "texture (detailed neutral train registrations' colours)"
         tex_source = "detailed neutral train registrations"
     else:
@@ -484,7 +484,7 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
             bases["shape_detailed"] = {"kept": 0, "requested": config.n_detailed_shape, "samples": len(det_stack)}
         bases["shape"] = {"kept": len(shape_std), "requested": config.n_coarse_shape + config.n_detailed_shape,
                           "samples": len(coarse) + len(det_stack)}
-        colours = np.stack([r.colors for r in coarse])
+        colours = np.stack([r.colours for r in coarse])
         tex_what = "texture (coarse registrations' colours)"
         tex_source = "coarse registrations"
 

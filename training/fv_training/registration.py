@@ -50,7 +50,9 @@ from .hybrid_dataset import CoarseCapture, DetailedScan, Registration
 from .identity_variation import NARROW_FACE_VERTICES
 from .landmark_embedding import BACKGROUND_GREY, _bary_on_surface, render_view
 from .face_metric import umeyama
-from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template, vertex_normals
+from fv_runtime.render import vertex_normals
+
+from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template
 from .uv_upsampling import DetailConfig, DetailResult, UVGrid, build_uv_grid, refine_detail
 
 log = logging.getLogger(__name__)
@@ -87,7 +89,7 @@ class RegisterConfig:
         nicp_max_distance: NICP correspondence rejection distance, fraction of the template's
             bounding-box diagonal.
         render_size: size of the frontal rendering of a scan for landmark detection.
-        color_neighbours: sample points averaged for a registered vertex's colour.
+        colour_neighbours: sample points averaged for a registered vertex's colour.
         uv_size: side of the UV grid of step 5 (texels; 256 spaces the dense vertices about
             1.3 mm apart on the default template, like the synthesized scans); 0 skips step 5.
         detail_smoothness: membrane weight of step 5 (larger: smoother, less scanner noise).
@@ -114,7 +116,7 @@ class RegisterConfig:
     nicp_iterations: int = 3
     nicp_max_distance: float = 0.05
     render_size: int = 512
-    color_neighbours: int = 4
+    colour_neighbours: int = 4
     uv_size: int = 256
     detail_smoothness: float = 0.5
     detail_max_mm: float = 3.0
@@ -134,8 +136,8 @@ class RegisterConfig:
             raise RegistrationError("base-fit-rounds must be >= 0, base-fit-sigma > 0, base-fit-landmark-share >= 0")
         if not self.observed_mm > 0:
             raise RegistrationError(f"observed-mm must be positive, got {self.observed_mm}")
-        if self.color_neighbours < 1:
-            raise RegistrationError(f"color-neighbours must be at least 1, got {self.color_neighbours}")
+        if self.colour_neighbours < 1:
+            raise RegistrationError(f"colour-neighbours must be at least 1, got {self.colour_neighbours}")
         try:
             self.nicp_config()
         except ValueError as exc:
@@ -337,7 +339,7 @@ SCAN_VIEWS = ((0.0, 0.0), (-15.0, 0.0), (15.0, 0.0), (0.0, -10.0), (0.0, 10.0))
 """(yaw, pitch) degrees of the renderings a scan's landmarks are detected on."""
 
 
-def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarray, template: Template,
+def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colours: np.ndarray, template: Template,
                    name: str, size: int = 512, views=SCAN_VIEWS, impl: str = "egl",
                    paint_holes: bool = True, refine: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """3-D landmarks of a coloured mesh facing +z: detected on renderings from a few views
@@ -357,7 +359,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
     distance = 3.0 * extent  # the face fills about half the image at focal 1.4 size
     per_view = []
     for yaw, pitch in views:
-        rgb, screen, _, _ = render_view(v.astype(np.float32), colors, triangles, yaw, pitch, size=size,
+        rgb, screen, _, _ = render_view(v.astype(np.float32), colours, triangles, yaw, pitch, size=size,
                                         focal=1.4 * size, distance=distance)
         label = f"{name} (yaw {yaw:g}, pitch {pitch:g})"
         try:
@@ -366,7 +368,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colors: np.ndarr
                 background = paint_eyes_and_mouth(np.full_like(rgb, BACKGROUND_GREY),
                                                   [xy[list(e)] for e in EYE_CONTOURS], xy[list(INNER_LIPS)],
                                                   np.random.default_rng(0))
-                rgb, _, _, _ = render_view(v.astype(np.float32), colors, triangles, yaw, pitch, size=size,
+                rgb, _, _, _ = render_view(v.astype(np.float32), colours, triangles, yaw, pitch, size=size,
                                            focal=1.4 * size, distance=distance, background=background)
                 xy = template.detect(rgb, label, refine)
         except RegistrationError:
@@ -479,7 +481,7 @@ def fit_base_model(template: Template, points: np.ndarray, normals: np.ndarray |
 
 
 # ------------------------------------------------------------------ the pipeline
-def sample_colors(points: np.ndarray, colors: np.ndarray, vertices: np.ndarray, k: int = 4) -> np.ndarray:
+def sample_colours(points: np.ndarray, colours: np.ndarray, vertices: np.ndarray, k: int = 4) -> np.ndarray:
     """Colour of each vertex: inverse-distance mean of its ``k`` nearest points: ``[n, 3] float32``."""
     from scipy.spatial import cKDTree
 
@@ -487,7 +489,7 @@ def sample_colors(points: np.ndarray, colors: np.ndarray, vertices: np.ndarray, 
     dist, idx = cKDTree(points).query(vertices, k=k)
     dist, idx = dist.reshape(len(vertices), k), idx.reshape(len(vertices), k)
     wt = 1.0 / np.maximum(dist, 1e-6)
-    return ((colors[idx] * wt[..., None]).sum(1) / wt.sum(1, keepdims=True)).astype(np.float32)
+    return ((colours[idx] * wt[..., None]).sum(1) / wt.sum(1, keepdims=True)).astype(np.float32)
 
 
 def observed_vertices(vertices: np.ndarray, points: np.ndarray, max_mm: float) -> np.ndarray:
@@ -504,7 +506,7 @@ def surface_distance_mm(points: np.ndarray, vertices: np.ndarray, triangles: np.
     from scipy.spatial import cKDTree
 
     _, j = cKDTree(vertices).query(points)
-    return 10.0 * np.abs(np.einsum("ij,ij->i", points - vertices[j], vertex_normals(vertices, triangles)[j]))
+    return 10.0 * np.abs(np.einsum("ij,ij->i", points - vertices[j], vertex_normals(vertices, triangles, dtype=np.float64)[j]))
 
 
 def ground_truth_error(vertices: np.ndarray, gt_vertices: np.ndarray,
@@ -610,13 +612,13 @@ def register_capture(capture: CoarseCapture, template: Template, config: Registe
     mean, p95, _ = ground_truth_error(verts, capture.gt_vertices)
     record.update(_error_meta(verts, capture.gt_vertices, template.triangles))
     return Registration(name=capture.name, source_kind="coarse", vertices=verts.astype(np.float32),
-                        colors=sample_colors(capture.points, capture.colors, verts, config.color_neighbours),
+                        colours=sample_colours(capture.points, capture.colours, verts, config.colour_neighbours),
                         landmarks=lm.astype(np.float32), identity=capture.name, error_mean=mean, error_p95=p95,
                         meta={**record, "config": asdict(config)},
                         observed=observed_vertices(verts, capture.points, config.observed_mm))
 
 
-def texture_colors(uv: np.ndarray, texture: np.ndarray) -> np.ndarray:
+def texture_colours(uv: np.ndarray, texture: np.ndarray) -> np.ndarray:
     """Per-vertex colours ``[m, 3] float32`` in [0, 1] sampled (bilinear) from ``texture [T, T, 3]
     uint8`` at ``uv [m, 2]`` (v up, row 0 = top)."""
     import cv2
@@ -631,12 +633,12 @@ def texture_colors(uv: np.ndarray, texture: np.ndarray) -> np.ndarray:
 def register_scan(scan: DetailedScan, template: Template, config: RegisterConfig) -> Registration:
     """Register the template to a detailed scan (base-model fit first, then NICP)."""
     t0 = time.perf_counter()
-    colors = texture_colors(scan.uv, scan.texture)
-    lm, valid = mesh_landmarks(scan.vertices, scan.triangles.astype(np.int64), colors, template, scan.name,
+    colours = texture_colours(scan.uv, scan.texture)
+    lm, valid = mesh_landmarks(scan.vertices, scan.triangles.astype(np.int64), colours, template, scan.name,
                                config.render_size, refine=config.refine_landmarks)
     t1 = time.perf_counter()
     v = scan.vertices.astype(np.float64)
-    normals = vertex_normals(v, scan.triangles)
+    normals = vertex_normals(v, scan.triangles, dtype=np.float64)
     verts, record = register_points(template, v, normals, lm, valid, config, config.base_fit_detailed,
                                     triangles=scan.triangles)
     record["seconds_landmarks"] = t1 - t0
@@ -645,7 +647,7 @@ def register_scan(scan: DetailedScan, template: Template, config: RegisterConfig
     mean, p95, _ = ground_truth_error(verts, scan.gt_vertices)
     record.update(_error_meta(verts, scan.gt_vertices, template.triangles))
     return Registration(name=scan.name, source_kind="detailed", vertices=verts.astype(np.float32),
-                        colors=sample_colors(v, colors, verts, config.color_neighbours),
+                        colours=sample_colours(v, colours, verts, config.colour_neighbours),
                         landmarks=lm.astype(np.float32), identity=scan.identity, expression=int(scan.expression),
                         split=scan.split, error_mean=mean, error_p95=p95, meta={**record, "config": asdict(config)},
                         displacement=displacement_map(template, detail, config.uv_size),
@@ -693,7 +695,7 @@ def read_scan(path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
     if vertices.ndim != 2 or len(vertices) < 100 or not np.isfinite(vertices).all():
         raise RegistrationError(f"{path}: need at least 100 finite vertices, got {len(vertices)}")
     triangles = np.asarray(geom.faces, np.int64) if isinstance(geom, trimesh.Trimesh) and len(geom.faces) else None
-    colors = None
+    colours = None
     visual = getattr(geom, "visual", None)
     if isinstance(geom, trimesh.PointCloud):
         raw = getattr(geom, "colors", None)
@@ -708,8 +710,8 @@ def read_scan(path) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         raw = None
     raw = None if raw is None else np.asarray(raw)
     if raw is not None and raw.ndim == 2 and raw.shape[0] == len(vertices) and raw.shape[1] >= 3:
-        colors = raw[:, :3].astype(np.float64) / 255.0
-    return vertices, triangles, colors
+        colours = raw[:, :3].astype(np.float64) / 255.0
+    return vertices, triangles, colours
 
 
 def register_user_scan(path, template: Template, config: RegisterConfig,
@@ -721,7 +723,7 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
     with y up.
     """
     name = Path(path).stem
-    vertices, triangles, colors = read_scan(path)
+    vertices, triangles, colours = read_scan(path)
     lm_set = template.mediapipe
     if landmarks is not None:
         lm = np.asarray(landmarks, np.float64)
@@ -731,13 +733,13 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
                 raise RegistrationError(f"{NoLandmarks68Error.of(template.bundle.root)}: give the scan's 468 "
                                         "MediaPipe landmarks instead of 68")
             lm_set = template.multipie
-    elif triangles is None or colors is None:
+    elif triangles is None or colours is None:
         what = "a point cloud" if triangles is None else "a mesh without colours"
         raise RegistrationError(f"{path} is {what}: landmarks cannot be detected on it; give them with --landmarks")
     else:
-        lm, valid = mesh_landmarks(vertices, triangles, colors, template, name, config.render_size,
+        lm, valid = mesh_landmarks(vertices, triangles, colours, template, name, config.render_size,
                                    refine=config.refine_landmarks)
-    normals = vertex_normals(vertices, triangles) if triangles is not None else None
+    normals = vertex_normals(vertices, triangles, dtype=np.float64) if triangles is not None else None
     verts, record = register_points(template, vertices, normals, lm, valid, config, config.base_fit_user,
                                     triangles=triangles,
                                     landmark_set=lm_set)
@@ -746,7 +748,7 @@ def register_user_scan(path, template: Template, config: RegisterConfig,
         detail, detail_record = add_detail(template, verts, vertices, normals, config)
         record.update(detail_record)
     return Registration(name=name, source_kind="user", vertices=verts.astype(np.float32),
-                        colors=(sample_colors(vertices, colors, verts, config.color_neighbours) if colors is not None
+                        colours=(sample_colours(vertices, colours, verts, config.colour_neighbours) if colours is not None
                                 else np.zeros_like(verts, np.float32)),
                         landmarks=lm.astype(np.float32), identity=name, meta={**record, "source": str(path),
                                                                                "config": asdict(config)},
@@ -819,7 +821,7 @@ def register_scan_files(paths, out_dir, config: RegisterConfig, bundle=None, lan
             log.error("register %s: %s", path, exc)
             continue
         write_text_atomic(Path(out_dir) / "meshes" / f"{reg.name}.obj",
-                          obj_text(reg.vertices, template.triangles, colours=reg.colors,
+                          obj_text(reg.vertices, template.triangles, colours=reg.colours,
                                    header=f"fv registration of {path.name} (template topology)"))
         if reg.displacement.size:
             write_detail_files(Path(out_dir) / "meshes", reg, template, path.name)

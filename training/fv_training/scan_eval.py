@@ -1,5 +1,5 @@
 """The scan-fitting evaluation of the paper's base-model table (§5.2): fit linear models to the
-detailed test scans (:func:`fv_training.scan_fitting.fit_scan`) and score them by DESIGN §7.
+detailed test scans (:func:`fv_training.scan_fitting.fit_scan`) and score them by docs/design.md §7.
 
 Ground truth and fitting target are the same: a scan restricted to the face region, i.e. the
 scan vertices whose ground-truth correspondence (``gt_triangle``, a template triangle) has its

@@ -11,7 +11,7 @@ face fills 40 to 60 % of the image.
 
 Shading is per vertex, as the fitting graphs model it (:func:`fv_runtime.sh.shade`: albedo times
 the SH irradiance at the camera-space normal, clipped to [0, 1]) and interpolated over the
-triangles by :func:`fv_runtime.render.render_mesh`. The face area has holes at the eyes and the
+triangles by :func:`fv_runtime.render.render_colours`. The face area has holes at the eyes and the
 mouth (ICT keeps eyeballs and the mouth socket apart): they are painted on the background layer
 as a sclera with an iris and as a dark mouth interior, so that only the holes show them.
 
@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 from fv_runtime.camera import camera_to_screen, euler_to_matrix, model_to_screen
-from fv_runtime.render import render_mesh, vertex_normals
+from fv_runtime.render import render_colours, vertex_normals
 from fv_runtime.sh import sh_basis, shade
 
 from .albedo import generate_vertex_albedo
@@ -224,7 +224,7 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
         rng: the only source of randomness (a seed range distinct from training's).
         size: image side in pixels.
         focal_factor: focal length in units of ``size``.
-        impl: renderer, ``"egl"`` or ``"numpy"`` (:func:`fv_runtime.render.render_mesh`).
+        impl: renderer, ``"egl"`` or ``"numpy"`` (:func:`fv_runtime.render.render_colours`).
     """
     if not isinstance(size, (int, np.integer)) or size < 32:
         raise ValueError(f"size must be an integer >= 32, got {size!r}")
@@ -241,7 +241,7 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
     colours = np.clip(shade(albedo, normals, light), 0.0, 1.0).astype(np.float32)
     lm2d = screen[prior.landmarks, :2].astype(np.float32)
     background = _paint_holes(sample_background(rng, size), lm2d, rng)
-    rgba = render_mesh(screen, prior.triangles, size, size, vertex_colours=colours, background=background, impl=impl)
+    rgba = render_colours(screen, prior.triangles, size, size, colours, background=background, impl=impl)
     return TestFace(
         image=np.ascontiguousarray(rgba[..., :3]), mask=rgba[..., 3] > 0, vertices=vertices,
         triangles=prior.triangles.astype(np.int32), albedo=albedo.astype(np.float32), pose=pose,
@@ -266,7 +266,7 @@ def render_photo_like(vertices: np.ndarray, albedo: np.ndarray, triangles: np.nd
     if background is None:
         background = sample_background(rng, size)
     background = _paint_holes(background, screen[landmarks_68, :2], rng)
-    rgba = render_mesh(screen, triangles, size, size, vertex_colours=colours, background=background, impl=impl)
+    rgba = render_colours(screen, triangles, size, size, colours, background=background, impl=impl)
     return np.ascontiguousarray(rgba[..., :3]), screen
 
 

@@ -25,7 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .nonrigid_icp import mesh_edges, vertex_normals
+from fv_runtime.render import vertex_normals
+
+from .nonrigid_icp import mesh_edges
 
 #: a dense edge longer than this many grid spacings (in 3-D) crosses a seam or a hole.
 MAX_EDGE_FACTOR = 3.0
@@ -95,7 +97,7 @@ class UVGrid:
         d = np.asarray(displacement_mm, np.float64)
         d = self.from_map(d) if d.ndim == 2 else d
         base = self.upsample(vertices)
-        return base + np.nan_to_num(d / 10.0)[:, None] * vertex_normals(base, self.triangles)
+        return base + np.nan_to_num(d / 10.0)[:, None] * vertex_normals(base, self.triangles, dtype=np.float64)
 
 
 def _uv_triangle_coverage(uv_tri: np.ndarray, size: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -193,7 +195,7 @@ def build_uv_grid(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, t
     faces, t_of, cell, bary, m = remap[faces], t_of[used], cell[used], bary[used], len(used)
     matrix, dense = matrix[used], dense[used]
     # orient like the template: the dense face normal against the template normal at its corners
-    tn = vertex_normals(v, tri)
+    tn = vertex_normals(v, tri, dtype=np.float64)
     ref = np.asarray(matrix @ tn)[faces].sum(1)
     fn = np.cross(dense[faces[:, 1]] - dense[faces[:, 0]], dense[faces[:, 2]] - dense[faces[:, 0]])
     flip = np.einsum("ij,ij->i", fn, ref) < 0
@@ -258,7 +260,7 @@ def refine_detail(grid: UVGrid, registered: np.ndarray, points: np.ndarray, norm
     from scipy.spatial import cKDTree
 
     base = grid.upsample(registered)
-    normal = vertex_normals(base, grid.triangles)
+    normal = vertex_normals(base, grid.triangles, dtype=np.float64)
     m = len(base)
     spacing = grid.spacing(base)
     tree = cKDTree(np.asarray(points, np.float64))
