@@ -208,3 +208,23 @@ def test_traced_graphs_broadcast_only_along_long_rows(exported):
         if any(s is not None and not (node.op_type == "Expand" and not s) and not _same_shape(s, out) for s in ins):
             slow.append((node.op_type, ins, out))
     assert not slow, f"{stage.name}: row-wise broadcasts {slow[:5]}"
+
+
+def test_stages_are_what_the_default_bundle_was_traced_with_and_the_runtime_unpacks():
+    """The fitter (fv_runtime.fitting) unpacks each stage's outputs by position, as the parameter
+    names of the stage: loss, one gradient per parameter in that order, then the auxiliary
+    outputs; the default bundle's graphs were traced from these stage definitions."""
+    from fv_runtime.bundle import load_bundle
+
+    expected = {
+        "fit_landmarks": (("shape", "exp", "pose"), ("landmarks_2d",)),
+        "fit_photo": (("shape", "exp", "tex", "pose", "light"), ("rendered", "landmarks_2d")),
+    }
+    graphs = load_bundle().manifest.graphs
+    assert sorted(STAGES) == sorted(expected)
+    for name, (params, aux) in expected.items():
+        stage = STAGES[name]
+        assert stage.params == params and stage.aux == aux, name
+        assert stage.outputs == ("loss", *(f"grad_{p}" for p in params), *aux), name
+        assert [t.name for t in graphs[name].outputs] == list(stage.outputs), name
+        assert [t.name for t in graphs[name].inputs] == list(stage.params + stage.data), name

@@ -21,6 +21,7 @@ from fv_runtime.fit_outputs import (
 )
 from fv_runtime.fit_result import FitResult, StageReport
 from fv_runtime.meshio import read_obj
+from fv_runtime.raster import rasterize
 from fv_runtime.render import render_colours, vertex_normals
 from fv_runtime.sh import ambient_light
 from impls import parametrize_impl
@@ -150,6 +151,65 @@ def test_unwrap_gives_the_albedo_where_the_surface_faces_away(impl):
     assert np.median(vis[ii[toward], jj[toward]]) == 1.0
 
 
+QUAD_W, QUAD_H, QUAD_N = 7.0, 6.1, 9  # cm: its edges fall at fractional pixels of the photo
+
+
+def flat_scene():
+    """A flat ``QUAD_W x QUAD_H`` cm rectangle facing the camera, a ``QUAD_N x QUAD_N`` grid, its
+    UVs spanning [0, 1]^2 with v up (model y up); ``vertices, triangles, uv, tri_uv``."""
+    u, v = np.meshgrid(np.linspace(0, 1, QUAD_N), np.linspace(0, 1, QUAD_N))
+    uv = np.column_stack([u.ravel(), v.ravel()]).astype(np.float32)
+    vertices = np.column_stack([(uv[:, 0] - 0.5) * QUAD_W, (uv[:, 1] - 0.5) * QUAD_H, np.zeros(len(uv))])
+    triangles = grid_triangles(QUAD_N)
+    return vertices.astype(np.float32), triangles, uv, triangles.copy()
+
+
+def texel_photo_xy(result, size):
+    """By hand: where each texel centre's surface point lies in the photo (continuous pixels)."""
+    j, i = np.meshgrid(np.arange(size), np.arange(size))
+    u, v = (j + 0.5) / size, 1.0 - (i + 0.5) / size  # row 0 of the texture is v = 1
+    points = np.column_stack([((u - 0.5) * QUAD_W).ravel(), ((v - 0.5) * QUAD_H).ravel(), np.zeros(u.size)])
+    xy = model_to_screen(points, result.params["pose"], result.camera)[:, :2].astype(np.float64)
+    return xy[:, 0].reshape(size, size), xy[:, 1].reshape(size, size)
+
+
+def bilinear(image, x, y):
+    """``image [H, W, C]`` sampled bilinearly at continuous pixels (centres at j + 0.5)."""
+    x, y = x - 0.5, y - 0.5
+    x0, y0 = np.floor(x).astype(int), np.floor(y).astype(int)
+    fx, fy = (x - x0)[..., None], (y - y0)[..., None]
+    im = image.astype(np.float64)
+    top = im[y0, x0] * (1 - fx) + im[y0, x0 + 1] * fx
+    bottom = im[y0 + 1, x0] * (1 - fx) + im[y0 + 1, x0 + 1] * fx
+    return top * (1 - fy) + bottom * fy
+
+
+@parametrize_impl
+def test_unwrap_takes_the_photo_at_the_texels_surface_point_and_visibility_by_its_pixel(impl):
+    vertices, triangles, uv, tri_uv = flat_scene()
+    result = make_result(vertices, triangles)
+    # a sharp pattern (periods of 7 to 11 pixels): half a pixel off shows as tens of levels
+    i, j = np.mgrid[0:H, 0:W]
+    photo = np.stack([128 + 100 * np.sin(2 * np.pi * j / 8), 128 + 100 * np.sin(2 * np.pi * i / 7),
+                      128 + 90 * np.sin(2 * np.pi * (i + j) / 11)], -1).round().astype(np.uint8)
+    texture, vis = unwrap_texture(result, photo, triangles, uv, tri_uv, size=TEX, impl=impl)
+    sx, sy = texel_photo_xy(result, TEX)
+    # visible: the photo pixel containing the point, and its 8 neighbours, show the surface
+    # (everything faces the camera: the weight is 1 there)
+    covered = rasterize(result.screen(), triangles, W, H, impl="numpy").tri_id >= 0
+    steady = cv2.erode(covered.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
+    expected = steady[np.floor(sy).astype(int), np.floor(sx).astype(int)]
+    clear = (np.abs(sx - np.round(sx)) > 0.02) & (np.abs(sy - np.round(sy)) > 0.02)  # not on a pixel edge
+    assert 0.5 * TEX * TEX < expected.sum() < 0.95 * TEX * TEX
+    np.testing.assert_array_equal(vis[clear], expected[clear].astype(np.float32))
+    # where visible, the texel is the photo sampled bilinearly at its point (OpenCV's remap
+    # resolves positions to 1/32 pixel: a level or two on this pattern)
+    seen = vis == 1
+    err = np.abs(texture[seen].astype(float) - bilinear(photo, sx[seen], sy[seen]))
+    assert err.max() <= 3.0 and np.median(err) <= 1.0
+    assert_albedo(texture[vis == 0])
+
+
 def test_mesh_files_reference_each_other_and_parse_back(tmp_path):
     vertices, triangles, uv, tri_uv, _ = scene()
     result = make_result(vertices, triangles)
@@ -214,6 +274,80 @@ def test_preview_has_four_panels_and_the_overlay_shows_the_mesh(impl):
     # without visibility the whole texture is lit by the SH light (brighter here)
     lit = make_preview(result, photo, triangles, uv, tri_uv, texture, impl=impl)[:, 3 * 384:]
     assert lit.astype(float)[centre].mean() > d[centre].mean() + 5
+
+
+@parametrize_impl
+def test_preview_lights_the_albedo_part_of_the_texture_by_its_uv_row(impl):
+    # the photo is visible in the texture's top half (v > 1/2: the rectangle's upper half, model
+    # y up): the textured panel shows the texture as it is there, and lit by the SH irradiance
+    # (0.5 for every normal) below
+    vertices, triangles, uv, tri_uv = flat_scene()
+    result = make_result(vertices, triangles, light=ambient_light(0.5))
+    photo = np.full((H, W, 3), 60, np.uint8)
+    texture = np.full((TEX, TEX, 3), 200, np.uint8)
+    vis = np.zeros((TEX, TEX), np.float32)
+    vis[: TEX // 2] = 1.0
+    d = make_preview(result, photo, triangles, uv, tri_uv, texture, impl=impl, visibility=vis)[:, 3 * 384:]
+    d = d.astype(float).mean(-1)
+    on = np.abs(d - fit_outputs.PREVIEW_BACKGROUND) > 3
+    on[:30] = False  # the label
+    rows, cols = np.nonzero(on)  # the rectangle
+    top, bottom = rows.min(), rows.max() + 1  # v = 1 and v = 0
+    v = (bottom - (np.arange(384) + 0.5)) / (bottom - top)
+    lum = d[:, cols.min() + 3:cols.max() - 2].mean(1)
+    upper = (v > 0.55) & (v < 0.97)  # the vertices from v = 1/2 up see the photo
+    lower = (v > 0.03) & (v < 0.35)  # those from v = 3/8 down hold the albedo
+    assert upper.sum() > 20 and lower.sum() > 20
+    np.testing.assert_allclose(lum[upper], 201, atol=2)  # 200 * (2 * 128 / 255)
+    np.testing.assert_allclose(lum[lower], 100, atol=2)  # 200 * (2 * 64 / 255)
+
+
+@parametrize_impl
+def test_preview_renders_lie_on_the_photo_of_the_mesh(impl):
+    # the photo shows the mesh (white on black); in the preview the overlay's and the textured
+    # render's mesh lie where the photo panel shows it, up to the edge (the photo's pixels are
+    # about 4 panel pixels: its silhouette is that coarse)
+    vertices, triangles, uv, tri_uv = flat_scene()
+    result = make_result(vertices, triangles, light=ambient_light(1.0))
+    photo = render_colours(result.screen(), triangles, W, H, np.ones((len(vertices), 3)), impl=impl)[..., :3].copy()
+    texture = np.full((TEX, TEX, 3), 200, np.uint8)
+    prev = make_preview(result, photo, triangles, uv, tri_uv, texture, impl=impl).astype(int)
+    a, c, d = prev[30:, :384], prev[30:, 768:1152], prev[30:, 1152:]  # below the labels
+    in_photo = a.min(-1) > 127
+    box = np.ones((7, 7), np.uint8)
+    edge = cv2.dilate(in_photo.astype(np.uint8), box) != cv2.erode(in_photo.astype(np.uint8), box)
+    assert in_photo.sum() > 0.2 * in_photo.size
+    for name, on in (("overlay", np.abs(c - a).max(-1) > 0), ("textured", np.abs(d - 201).max(-1) <= 2)):
+        assert not (on != in_photo)[~edge].any(), name
+
+
+def test_preview_dots_sit_at_the_landmarks(rng):
+    # 156 landmarks, each given 3 times, far enough apart that every dot stands alone; a dot's
+    # intensity-weighted centroid is where it was drawn
+    vertices, triangles, uv, tri_uv = flat_scene()
+    result = make_result(vertices, triangles)
+    gx, gy = np.meshgrid(np.linspace(55, 145, 12), np.linspace(45, 135, 13))
+    points = np.column_stack([gx.ravel(), gy.ravel()]) + rng.uniform(-0.5, 0.5, (156, 2))
+    points = np.tile(points, (3, 1)).astype(np.float32)
+    result = replace(result, landmarks_refined=points, landmarks_fitted=points)
+    photo = np.full((H, W, 3), 128, np.uint8)
+    prev = make_preview(result, photo, triangles, uv, tri_uv, np.full((8, 8, 3), 128, np.uint8), impl="numpy")
+    a, b = prev[:, :384].astype(float), prev[:, 384:768].astype(float)
+    x0, y0, side = fit_outputs.preview_box(points.astype(np.float64), W, H)
+    want = (points[:156] - [x0, y0]) * (384 / side) - 0.5  # continuous -> OpenCV pixel indices
+    weight = np.abs(b - a).sum(-1)
+    n, labels = cv2.connectedComponents((weight > 0).astype(np.uint8))
+    ii, jj = np.mgrid[0:384, 0:384]
+    got = []
+    for k in range(1, n):
+        m = labels == k
+        if ii[m].min() < 30 or ii[m].max() > 380 or jj[m].min() < 3 or jj[m].max() > 380:
+            continue  # the panels' labels differ, or cut by the panel's edge
+        w = weight[m]
+        got.append([(jj[m] * w).sum() / w.sum(), (ii[m] * w).sum() / w.sum()])
+    assert len(got) > 140
+    dist = np.linalg.norm(np.array(got)[:, None] - want[None], axis=2).min(1)
+    assert dist.max() < 0.25 and np.median(dist) < 0.1, (dist.max(), np.median(dist))
 
 
 def stand_in_model(vertices, triangles, uv, tri_uv):

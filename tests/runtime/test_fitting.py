@@ -9,9 +9,9 @@ import pytest
 from fv_runtime import fit
 from fv_runtime.camera import euler_to_matrix, model_to_screen
 from fv_runtime.contract import BundleError
-from fv_runtime.detect import NoFaceError
+from fv_runtime.detect import Detection, FaceLandmarks, NoFaceError
 from fv_runtime.fit_config import FitConfig
-from fv_runtime.fitting import Fitter, StageStop, frontal_pose, initial_pose, run_stage
+from fv_runtime.fitting import Fitter, OnnxBackend, StageStop, frontal_pose, initial_pose, run_stage
 from fv_runtime.image_io import ImageError, as_rgb_image
 from fv_training.landmark_embedding import render_view
 
@@ -173,6 +173,58 @@ def test_fit_of_a_rendered_face(fitter, rendered):
     np.testing.assert_allclose(result.camera, rendered["camera"], rtol=1e-6)
     assert all(np.isfinite(v).all() for v in result.params.values())
     assert result.params["light"].shape == (27,) and result.bundle_sha256 == fitter.bundle.sha256
+
+
+class NamedRecorder:
+    """A backend that runs the bundle's graphs and keeps, per call, the graph name, copies of the
+    feeds and the outputs under the manifest's output names."""
+
+    def __init__(self, bundle):
+        self.inner, self.bundle, self.calls = OnnxBackend(bundle), bundle, []
+
+    def __call__(self, name, feeds):
+        out = self.inner(name, feeds)
+        names = [t.name for t in self.bundle.manifest.graphs[name].outputs]
+        assert len(names) == len(out)
+        self.calls.append((name, {k: np.array(v) for k, v in feeds.items()}, dict(zip(names, out))))
+        return out
+
+
+def test_each_gradient_of_the_photometric_graph_moves_its_own_parameter():
+    # the fitter unpacks the graph's outputs by position; Adam's first step moves each element
+    # by lr * sign(gradient), so the first photometric update shows which gradient reached which
+    # parameter (the light's included: it must change in the photometric stage)
+    config = FitConfig(refine_landmarks=False, landmark_iterations=3, rigid_iterations=0, photo_iterations=2,
+                       render_size=96)
+    fitter = Fitter(None, config)
+    recorder = NamedRecorder(fitter.bundle)
+    fitter.backend = recorder
+    width, height = 240, 220
+    camera = fitter.camera(width, height)
+    face = fitter.model.evaluate()
+    angles = np.array([0.05, 0.2, -0.03])
+    pose = np.concatenate([angles, -euler_to_matrix(angles) @ face.vertices.mean(0) + [1.0, -2.0, -110.0]])
+    xy = model_to_screen(fitter._landmark_points(face.vertices), pose, camera)[:, :2]
+    landmarks = np.column_stack([xy - 0.5, np.zeros(len(xy))]).astype(np.float32)
+    detection = Detection(np.zeros(4, np.float32), np.zeros((6, 2), np.float32), 1.0)
+    photo = np.zeros((height, width, 3), np.uint8)
+    photo[:, :, 0], photo[:, :, 1], photo[:, :, 2] = 190, 140, 110
+    photo[: height // 2, :, 1] = 90  # some structure for the shape and pose
+    fitter.fit_face(as_rgb_image(photo), FaceLandmarks(detection, landmarks, 1.0))
+    calls = [(feeds, out) for graph, feeds, out in recorder.calls if graph == "fit_photo"]
+    assert len(calls) == 2
+    (before, grads), (after, _) = calls
+    lr = {"shape": config.lr_shape, "exp": config.lr_exp, "tex": config.lr_tex, "light": config.lr_light,
+          "pose": np.array([config.lr_angle] * 3 + [config.lr_translation] * 3)}
+    for name in ("shape", "exp", "tex", "pose", "light"):
+        g = grads[f"grad_{name}"].astype(np.float64)
+        assert g.shape == before[name].shape, name
+        clear = np.abs(g) > 1e-4  # lr * g / (|g| + eps) is lr * sign(g) to 1e-4
+        assert clear.sum() >= min(3, g.size), name
+        step = after[name].astype(np.float64) - before[name]
+        want = -np.broadcast_to(lr[name], g.shape) * np.sign(g)
+        np.testing.assert_allclose(step[clear], want[clear], rtol=2e-3, atol=1e-6, err_msg=name)
+    assert np.abs(after["light"] - before["light"]).max() > 0.5 * config.lr_light
 
 
 def test_fit_is_deterministic(fitter, rendered):

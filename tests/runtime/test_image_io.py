@@ -110,6 +110,23 @@ def test_16_bit(tmp_path):
     assert img.notes == ("scaled 16-bit to 8-bit",)
 
 
+def test_16_bit_rgba_composited_over_white(tmp_path):
+    # colour (1, 0.5, 0) at alpha 0, 1/4, 3/4 and 1 (16-bit), over white: c * a + (1 - a)
+    rgba = np.zeros((40, 40, 4), np.uint16)
+    rgba[..., 0], rgba[..., 1] = 65535, 128 * 257  # 0.50196 = 128 / 255
+    rgba[:10, :, 3], rgba[10:20, :, 3], rgba[20:30, :, 3], rgba[30:, :, 3] = 0, 16384, 49151, 65535
+    expected = {0: (255, 255, 255),
+                10: (255, 223, 191),  # g: 128 * 0.25 + 255 * 0.75 = 223.25; b: 255 * 0.75 = 191.25
+                20: (255, 160, 64),  # g: 128 * 0.75 + 255 * 0.25 = 159.75; b: 255 * 0.25 = 63.75
+                30: (255, 128, 0)}
+    img = as_rgb_image(rgba)
+    assert img.notes == ("scaled 16-bit to 8-bit", "dropped the alpha channel (composited over white)")
+    read = read_image(_write(tmp_path / "deep.png", rgba[..., [2, 1, 0, 3]]))  # BGRA on disk
+    for got in (img.rgb, read.rgb):
+        for row, colour in expected.items():
+            assert (got[row:row + 10] == colour).all(), (row, got[row, 0])
+
+
 def test_float_tiff(tmp_path):
     img = read_image(_write(tmp_path / "f.tiff", np.full((40, 40, 3), 0.5, np.float32)))
     assert (img.rgb == 128).all() and img.notes == ("scaled float values in [0, 1] to 8-bit",)

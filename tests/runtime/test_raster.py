@@ -85,6 +85,44 @@ def test_quad_split_in_two_covers_each_pixel_once(impl):
     assert np.all(np.isin(r.tri_id[inside & (j == i)], [0, 1]))
 
 
+def centre_aligned_meshes():
+    """Meshes whose every edge runs through pixel centres (vertices on centres too).
+
+    Returns ``[(screen [n, 2], triangles [t, 3], area)]``: a square fan of 8 triangles around
+    its centre (vertical, horizontal and both diagonal edges), and a parallelogram strip of 8
+    triangles whose slanted edges pass through a centre every second or fourth row."""
+    c = [[5.5, 5.5], [1.5, 1.5], [5.5, 1.5], [9.5, 1.5], [9.5, 5.5], [9.5, 9.5], [5.5, 9.5], [1.5, 9.5],
+         [1.5, 5.5]]
+    fan = np.array([[0, 1 + k, 1 + (k + 1) % 8] for k in range(8)], np.int32)
+    bottom = [[2.5 + 2 * k, 9.5] for k in range(5)]  # a strip between y = 1.5 and y = 9.5 ...
+    top = [[6.5 + 2 * k, 1.5] for k in range(5)]  # ... slanted by 4 px over 8 rows
+    strip = np.array([t for k in range(4) for t in ([k, k + 1, 5 + k], [k + 1, 6 + k, 5 + k])], np.int32)
+    return [(np.array(c, np.float32), fan, 64), (np.array(bottom + top, np.float32), strip, 64)]
+
+
+@parametrize_impl
+@pytest.mark.parametrize("mesh", range(2), ids=["fan", "strip"])
+def test_centres_on_shared_edges_belong_to_exactly_one_triangle(impl, mesh):
+    # every edge passes through pixel centres: with a consistent fill rule each centre on a
+    # shared edge goes to one of its two triangles, and of two opposite unshared edges through
+    # centres only one takes them (both meshes tile the plane by translation), so the
+    # triangles, each rasterized alone, cover every centre at most once and the area exactly.
+    # (A power-of-two image keeps the centres exact in GL's clip space too.)
+    xy, tris, area = centre_aligned_meshes()[mesh]
+    screen = np.column_stack([xy, np.full(len(xy), 3.0, np.float32)])
+    alone = np.stack([rasterize(screen, tris[k:k + 1], 16, 16, impl=impl).tri_id >= 0 for k in range(len(tris))])
+    counts = alone.sum(0)
+    assert counts.max() == 1
+    assert counts.sum() == area
+    e1, e2 = xy[tris[:, 1]] - xy[tris[:, 0]], xy[tris[:, 2]] - xy[tris[:, 0]]
+    assert np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]).sum() == 2 * area
+    whole = rasterize(screen, tris, 16, 16, impl=impl).tri_id
+    np.testing.assert_array_equal(whole >= 0, counts == 1)
+    owner = np.argmax(alone, axis=0)
+    np.testing.assert_array_equal(whole[counts == 1], owner[counts == 1])
+    assert len(np.unique(whole[whole >= 0])) == len(tris)
+
+
 @parametrize_impl
 def test_background_is_minus_one(impl):
     empty = rasterize(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.int32), 5, 4, impl=impl)

@@ -108,6 +108,45 @@ def test_textured_quad_shows_texture_quadrants_v_up(impl):
         np.testing.assert_allclose(img[i, j, :3], colour, atol=8, err_msg=f"quadrant {qi, qj}")
 
 
+@parametrize_impl
+def test_interpolated_normals_are_renormalised_per_pixel(impl):
+    # a flat fan of 3 triangles around a centre vertex facing the camera, its outer corners'
+    # normals tilted 80 degrees outwards: between two outer corners the interpolated normal is
+    # much shorter than 1 (about 0.5 at an edge's midpoint), and only renormalised does it give
+    # the expected brightness there
+    ring = np.radians([90.0, 210.0, 330.0])
+    xy = np.vstack([[60.0, 50.0], np.column_stack([60 + 45 * np.cos(ring), 50 - 45 * np.sin(ring)])])
+    screen = np.column_stack([xy, np.full(4, 3.0)]).astype(np.float32)
+    tris = np.array([[0, 1, 2], [0, 2, 3], [0, 3, 1]], np.int32)
+    tilt = np.radians(80.0)
+    normals = np.vstack([[0.0, 0.0, 1.0], np.column_stack([np.sin(tilt) * np.cos(ring), np.sin(tilt) * np.sin(ring),
+                                                           np.full(3, np.cos(tilt))])])
+    light = np.array([0.0, 0.0, 1.0])
+    img = render_colours(screen, tris, W, H, np.ones((4, 3)), normals=normals, light_dir=light, impl=impl)
+    # by hand: the pixel centre's barycentrics in its triangle (a flat triangle: affine)
+    i, j = np.mgrid[0:H, 0:W]
+    px = np.stack([j + 0.5, i + 0.5], -1).reshape(-1, 1, 2)
+    expected = np.full(H * W, -1.0)
+    shortest = np.full(H * W, np.inf)
+    for t in tris:
+        a, b, c = xy[t]
+        m = np.array([b - a, c - a]).T
+        l12 = np.linalg.solve(m, (px[:, 0] - a).T).T
+        bary = np.column_stack([1 - l12.sum(1), l12])
+        inside = (bary > 1e-6).all(1)
+        n = bary[inside] @ normals[t]
+        length = np.linalg.norm(n, axis=1)
+        expected[inside] = 0.3 + 0.7 * np.maximum(n @ light / length, 0.0)
+        shortest[inside] = length
+    expected, shortest = expected.reshape(H, W), shortest.reshape(H, W)
+    seen = (expected >= 0) & (img[..., 3] == 255)
+    assert seen.sum() > 0.95 * (expected >= 0).sum() > 2000
+    lum = img[..., :3].astype(float)
+    np.testing.assert_allclose(lum[seen], np.repeat(np.round(expected[seen] * 255)[:, None], 3, 1),
+                               atol=1 if impl == "numpy" else 3)
+    assert shortest[seen].min() < 0.6  # where an unnormalised normal would be much darker
+
+
 def test_sample_bilinear_matches_texel_centres_and_clamps():
     tex = np.arange(2 * 3 * 3, dtype=np.uint8).reshape(2, 3, 3) * 10
     uv = np.array([[0.5 / 3, 1 - 0.25], [2.5 / 3, 0.25], [-1.0, 2.0]])
