@@ -5,12 +5,12 @@
                                       [--landmarks detected|oracle] [--error-scale A] [--decompose]
                                       [--set NAME=VALUE ...]
 
-Face ``i`` is :func:`fv_training.synthetic_faces.make_test_face` drawn from
+Face ``i`` is :func:`fv_training.synth.synthetic_faces.make_test_face` drawn from
 ``default_rng(seed + i)`` (seeds training never uses). Each is fitted with the runtime
 (:class:`fv_runtime.Fitter`, the sessions of :func:`fv_runtime.fit` kept for all faces, default
 :class:`~fv_runtime.FitConfig`), and compared with its ground truth:
 
-- 3-D error (docs/design.md §7, :func:`fv_training.face_metric.face_error_mm`): the ground-truth region
+- 3-D error (docs/design.md §7, :func:`fv_training.evaluation.face_metric.face_error_mm`): the ground-truth region
   (``narrow``: ICT's forehead-to-chin face, vertices 0..6705; ``face``: the whole face area) scaled
   to 200 mm, the prediction aligned by ICP with one global scale, distances from the ground-truth
   vertices to the predicted surface; the ICP starts from the corresponding vertices when the
@@ -60,11 +60,11 @@ import onnxruntime as ort
 from fv_runtime import FaceModel, FitConfig, Fitter, NoFaceError
 from fv_runtime.camera import model_to_screen
 from fv_runtime.image_io import as_rgb_image
-from fv_training.face_metric import face_error_mm
-from fv_training.ict_prior import PriorError, load_face_prior
-from fv_training.landmark_refiner import landmark_error
-from fv_training.refiner_data import truth_landmarks
-from fv_training.synthetic_faces import NARROW_FACE_VERTICES, make_test_face
+from fv_training.evaluation.face_metric import face_error_mm
+from fv_training.models.ict_prior import PriorError, load_face_prior
+from fv_training.refiner.landmark_refiner import landmark_error
+from fv_training.refiner.refiner_data import truth_landmarks
+from fv_training.synth.synthetic_faces import NARROW_FACE_VERTICES, make_test_face
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"

@@ -30,7 +30,7 @@ from fv_runtime.bundle import load_bundle
 from fv_runtime.fit_outputs import write_fit_outputs
 from fv_runtime.fitting import Fitter
 from fv_runtime.image_io import read_image
-from fv_training.reference_fit import reference_fitter
+from fv_training.evaluation.reference_fit import reference_fitter
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "face.jpg"
 

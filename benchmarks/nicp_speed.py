@@ -35,10 +35,10 @@ import numpy as np
 import scipy
 from scipy.spatial import cKDTree
 
-import fv_training.nonrigid_icp as nicp
+import fv_training.registration.nonrigid_icp as nicp
 from fv_runtime.render import vertex_normals
-from fv_training.ict_prior import load_face_prior
-from fv_training.sampling import expression_weights, sample_identities
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.models.sampling import expression_weights, sample_identities
 
 PRIOR = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ict-facekit-light"
 N_LANDMARKS = 468

@@ -7,12 +7,12 @@
 
 Each model (``--model NAME=PATH``, base-model ``.npz`` files in the template topology) is fitted
 to every test scan of the ``detailed`` dataset (18 identities x 21 expressions in the paper) by
-:func:`fv_training.scan_fitting.fit_scan`: a landmark-free rigid start (principal axes, four
+:func:`fv_training.evaluation.scan_fitting.fit_scan`: a landmark-free rigid start (principal axes, four
 sign hypotheses, rigid ICP against the mean face) then shape, expression and pose by Gauss-Newton
 through closest-point correspondences refreshed every iteration. Two reference rows: "mean face"
 (the first model's mean, only the rigid pose fitted) and "ICT PCA" (the raw ICT prior: neutral +
 100 identity modes + its expression blendshapes as a linear model; left out when ``--ict`` is
-missing). Scoring (:mod:`fv_training.scan_eval`): the scan cropped to the narrow face through its
+missing). Scoring (:mod:`fv_training.evaluation.scan_eval`): the scan cropped to the narrow face through its
 ground-truth correspondences is both the fitting target and the ground truth; docs/design.md §7 error
 (200 mm scale, rigid ICP); MAE and Var pool the distances of all scans' region vertices.
 
@@ -45,10 +45,10 @@ import torch
 
 import fv_runtime
 from fv_export.base_model_file import BaseModelArrays, ModelFileError
-from fv_training.hybrid_dataset import DatasetError, open_dataset
-from fv_training.ict_prior import PriorError, load_face_prior
-from fv_training.scan_eval import evaluate_scan, select_scans, summarise
-from fv_training.scan_fitting import LinearFaceModel, ScanFitConfig, ScanFitError, SurfaceQuery
+from fv_training.synth.hybrid_dataset import DatasetError, open_dataset
+from fv_training.models.ict_prior import PriorError, load_face_prior
+from fv_training.evaluation.scan_eval import evaluate_scan, select_scans, summarise
+from fv_training.evaluation.scan_fitting import LinearFaceModel, ScanFitConfig, ScanFitError, SurfaceQuery
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"

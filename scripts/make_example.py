@@ -1,6 +1,6 @@
 """Render the example photo the quickstart fits: ``examples/face.jpg``.
 
-A held-out synthetic face from the ICT prior (``fv_training.synthetic_faces``: ICT identity and
+A held-out synthetic face from the ICT prior (``fv_training.synth.synthetic_faces``: ICT identity and
 expression, procedural albedo, SH light, procedural background), our own rendering, so the
 repository can ship it under its MIT licence. Needs the training extras and ../shared/data.
 
@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from fv_training.ict_prior import load_face_prior
-from fv_training.synthetic_faces import make_test_face
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.synth.synthetic_faces import make_test_face
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -1,7 +1,7 @@
 """The landmark refiner's network and its ONNX graph in a bundle.
 
 :class:`LandmarkRefiner` moves MediaPipe's 468 landmarks onto the bundle's landmark embedding
-(trained by :mod:`fv_training.landmark_refiner`; run by :mod:`fv_runtime.refine`). On the
+(trained by :mod:`fv_training.refiner.landmark_refiner`; run by :mod:`fv_runtime.refine`). On the
 192 x 192 crop of MediaPipe's second landmark pass:
 
 - a convolutional trunk: a 4 x 4 stride-4 stem, then three stages of two 3 x 3 convolutions

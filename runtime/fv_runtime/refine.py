@@ -1,6 +1,6 @@
 """Run a bundle's landmark refiner on MediaPipe's landmarks (numpy pre- and post-processing).
 
-The refiner (graph ``landmark_refiner``, trained by :mod:`fv_training.landmark_refiner`) sees
+The refiner (graph ``landmark_refiner``, trained by :mod:`fv_training.refiner.landmark_refiner`) sees
 the 192 x 192 crop of MediaPipe's second landmark pass and MediaPipe's 468 points in that crop,
 and returns the points moved to where the bundle's landmark embedding lies on the face in the
 photo. It is optional: a bundle without it fits to MediaPipe's points.

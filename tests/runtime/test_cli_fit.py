@@ -20,7 +20,7 @@ from fv_runtime.cli import main
 from fv_runtime.contract import BundleError
 from fv_runtime.fitting import Fitter
 from fv_runtime.model import FaceModel
-from fv_training.landmark_embedding import render_view
+from fv_training.models.landmark_embedding import render_view
 
 FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128"]
 OUTPUTS = ["landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]

@@ -68,7 +68,7 @@ def test_the_shipped_embedding_lies_under_mediapipes_landmarks(model, yaw, pitch
     render's camera: weighted median distance under 5 % of the eye-corner distance."""
     from fv_runtime.camera import model_to_screen
     from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, find_faces
-    from fv_training.landmark_embedding import render_view
+    from fv_training.models.landmark_embedding import render_view
 
     b = model.bundle
     face = model.evaluate()

@@ -13,7 +13,7 @@ from fv_runtime.detect import Detection, FaceLandmarks, NoFaceError
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter, OnnxBackend, StageStop, frontal_pose, initial_pose, run_stage
 from fv_runtime.image_io import ImageError, as_rgb_image
-from fv_training.landmark_embedding import render_view
+from fv_training.models.landmark_embedding import render_view
 
 FAST = FitConfig(landmark_iterations=40, rigid_iterations=10, photo_iterations=6)
 

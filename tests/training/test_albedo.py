@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from fv_training.albedo import (
+from fv_training.synth.albedo import (
     AlbedoParams,
     UVLayout,
     bake_to_vertices,

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fv_export.base_model_file import BaseModelArrays
-from fv_training.base_model import BaseBuildConfig, BuildConfigError, build_base_model
-from fv_training.ict_prior import load_face_prior
+from fv_training.models.base_model import BaseBuildConfig, BuildConfigError, build_base_model
+from fv_training.models.ict_prior import load_face_prior
 from synthetic import write_synthetic_prior
 
 SMALL = dict(n_identities=30, n_expressions=40, n_expression_identities=5, n_textures=12,

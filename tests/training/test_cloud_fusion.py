@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 from fv_runtime.camera import euler_to_matrix
 from fv_runtime.sh import ambient_light
-from fv_training.cloud_fusion import (
+from fv_training.synth.cloud_fusion import (
     FusionConfig,
     consistency,
     depth_to_points,
@@ -15,7 +15,7 @@ from fv_training.cloud_fusion import (
     transform_points,
     voxel_merge,
 )
-from fv_training.rgbd_sensor import SensorConfig, capture_frame
+from fv_training.synth.rgbd_sensor import SensorConfig, capture_frame
 from synthetic import grid_triangles
 
 SENSOR = SensorConfig(rgb_width=160, rgb_height=120, rgb_focal=131.0)

@@ -4,10 +4,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from fv_training.cloud_fusion import surface_distance
-from fv_training.coarse_capture import CoarseConfig, CoarseConfigError, make_coarse_capture, synth_coarse
-from fv_training.hybrid_dataset import DatasetError, open_dataset
-from fv_training.ict_prior import load_face_prior
+from fv_training.synth.cloud_fusion import surface_distance
+from fv_training.synth.coarse_capture import CoarseConfig, CoarseConfigError, make_coarse_capture, synth_coarse
+from fv_training.synth.hybrid_dataset import DatasetError, open_dataset
+from fv_training.models.ict_prior import load_face_prior
 from synthetic import write_synthetic_prior
 
 ICT_DIR = Path(__file__).resolve().parents[2] / "../shared/data/ict-facekit-light"

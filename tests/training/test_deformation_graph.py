@@ -1,11 +1,11 @@
-"""Tests of fv_training.deformation_graph: node sampling, blend weights, ordering, block patterns."""
+"""Tests of fv_training.registration.deformation_graph: node sampling, blend weights, ordering, block patterns."""
 
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from scipy.sparse.csgraph import dijkstra
 
-from fv_training.deformation_graph import (
+from fv_training.registration.deformation_graph import (
     BlockPattern,
     edge_graph,
     factor_spd,
@@ -13,7 +13,7 @@ from fv_training.deformation_graph import (
     nested_dissection,
     node_blend_weights,
 )
-from fv_training.nonrigid_icp import mesh_edges
+from fv_training.registration.nonrigid_icp import mesh_edges
 
 
 def _grid(n):

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from fv_training.detailed_scan import (
+from fv_training.synth.detailed_scan import (
     DetailedConfig,
     DetailedConfigError,
     cylinder_grid,
@@ -10,10 +10,10 @@ from fv_training.detailed_scan import (
     surface_to_grid,
     synth_detailed,
 )
-from fv_training.expressions import expression_index
-from fv_training.hybrid_dataset import DatasetError, load_sample, open_dataset, sample_to_bytes
-from fv_training.ict_prior import load_face_prior
-from fv_training.identity_variation import apply_variation
+from fv_training.synth.expressions import expression_index
+from fv_training.synth.hybrid_dataset import DatasetError, load_sample, open_dataset, sample_to_bytes
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.synth.identity_variation import apply_variation
 from fv_runtime.render import vertex_normals
 from synthetic import write_synthetic_prior
 

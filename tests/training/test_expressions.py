@@ -4,7 +4,7 @@ of what the expressions look like need the real ICT prior and skip without it)."
 
 import numpy as np
 import pytest
-from fv_training.expressions import (
+from fv_training.synth.expressions import (
     EXPRESSION_NAMES,
     EXPRESSION_WEIGHTS,
     blink_scale,
@@ -14,7 +14,7 @@ from fv_training.expressions import (
     offsets_from_weights,
     transfer_jacobians,
 )
-from fv_training.ict_prior import load_face_prior
+from fv_training.models.ict_prior import load_face_prior
 from synthetic import find_ict_prior_dir, write_synthetic_prior
 
 
@@ -107,7 +107,7 @@ def test_ict_expressions_look_right(ict):
 
 
 def test_ict_eyes_close_on_other_people(ict):
-    from fv_training.identity_variation import sample_extended_identity
+    from fv_training.synth.identity_variation import sample_extended_identity
 
     up, lo = ict.landmarks[[37, 38, 43, 44]], ict.landmarks[[41, 40, 47, 46]]
     i = expression_index("eyes_closed")

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 from fv_runtime.camera import euler_to_matrix
-from fv_training.face_metric import TriangleGrid, border_mask, closest_on_triangles, face_error_mm, umeyama
-from fv_training.landmark_embedding import _closest_on_triangle
+from fv_training.evaluation.face_metric import TriangleGrid, border_mask, closest_on_triangles, face_error_mm, umeyama
+from fv_training.models.landmark_embedding import _closest_on_triangle
 from synthetic import grid_face, grid_triangles
 
 

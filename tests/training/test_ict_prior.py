@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from fv_training.ict_prior import PriorError, load_face_prior, polygons_to_triangles
+from fv_training.models.ict_prior import PriorError, load_face_prior, polygons_to_triangles
 from synthetic import write_synthetic_prior
 
 

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from fv_runtime.camera import model_to_screen
-from fv_training.landmark_embedding import _point_on_surface, closest_surface_points, render_view
+from fv_training.models.landmark_embedding import _point_on_surface, closest_surface_points, render_view
 from synthetic import find_mediapipe_dir, grid_face, grid_triangles
 
 
@@ -41,7 +41,7 @@ def test_embedding_of_the_default_model_reprojects_onto_detections(tmp_path):
     from fv_export.tflite_to_onnx import convert_tflite
     from fv_runtime import FaceModel
     from fv_runtime.detect import find_faces
-    from fv_training.landmark_embedding import build_landmark_embedding
+    from fv_training.models.landmark_embedding import build_landmark_embedding
 
     src = find_mediapipe_dir()
     sessions = []

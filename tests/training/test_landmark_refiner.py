@@ -20,8 +20,8 @@ from fv_runtime.contract import Names
 from fv_runtime.detect import crop_to_image_points, image_to_crop_points, warp_crop
 from fv_runtime.image_io import read_image
 from fv_runtime.refine import refine_landmarks
-from fv_training.landmark_refiner import RefinerTrainConfig, landmark_error, predict, train_refiner
-from fv_training.refiner_data import RefinerDataConfig, build_refiner_data, load_refiner_data
+from fv_training.refiner.landmark_refiner import RefinerTrainConfig, landmark_error, predict, train_refiner
+from fv_training.refiner.refiner_data import RefinerDataConfig, build_refiner_data, load_refiner_data
 from synthetic import find_ict_prior_dir
 
 ICT = find_ict_prior_dir()

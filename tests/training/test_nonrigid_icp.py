@@ -1,10 +1,10 @@
-"""Tests of fv_training.nonrigid_icp on a curved grid template and a resampled deformed target."""
+"""Tests of fv_training.registration.nonrigid_icp on a curved grid template and a resampled deformed target."""
 
 import numpy as np
 import pytest
 import scipy.sparse as sp
 
-from fv_training.nonrigid_icp import (
+from fv_training.registration.nonrigid_icp import (
     REJECT_DISTANCE,
     REJECT_TARGET_BOUNDARY,
     REJECT_TEMPLATE_BOUNDARY,

@@ -5,9 +5,9 @@ import numpy as np
 import pytest
 
 from fv_export.base_model_file import BaseModelArrays
-from fv_training.base_model import BuildConfigError
-from fv_training.hybrid_dataset import DatasetWriter, Registration
-from fv_training.paper_base_model import (
+from fv_training.models.base_model import BuildConfigError
+from fv_training.synth.hybrid_dataset import DatasetWriter, Registration
+from fv_training.models.paper_base_model import (
     PaperBaseConfig, PaperBaseError, Template, build_paper_base_model, canonicalize, robust_rigid_align,
 )
 from synthetic import grid_face, grid_triangles
@@ -293,7 +293,7 @@ def test_unobserved_coarse_vertices_are_predicted_from_the_detailed_identities(w
 
 
 def test_observed_masks_round_trip_older_files_count_as_observed_and_bad_masks_are_refused(world, tmp_path):
-    from fv_training.hybrid_dataset import load_sample, sample_to_bytes
+    from fv_training.synth.hybrid_dataset import load_sample, sample_to_bytes
 
     r = world.coarse[0]
     mask = np.arange(len(r.vertices)) % 3 > 0

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from fv_training.pca import fit_pca
+from fv_training.models.pca import fit_pca
 
 
 def low_rank_data(rng, n=300, d=50, rank=5):

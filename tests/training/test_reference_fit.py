@@ -11,8 +11,8 @@ from fv_runtime.bundle import load_bundle
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter, OnnxBackend
 from fv_runtime.image_io import as_rgb_image
-from fv_training.landmark_embedding import render_view
-from fv_training.reference_fit import TorchBackend, reference_fitter
+from fv_training.models.landmark_embedding import render_view
+from fv_training.evaluation.reference_fit import TorchBackend, reference_fitter
 
 
 @pytest.fixture(scope="module")

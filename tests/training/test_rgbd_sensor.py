@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 from fv_runtime.sh import ambient_light
-from fv_training.rgbd_sensor import (
+from fv_training.synth.rgbd_sensor import (
     SensorConfig,
     capture_frame,
     depth_noise_sigma,

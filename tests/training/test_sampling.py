@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from fv_training.ict_prior import load_face_prior
-from fv_training.sampling import (
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.models.sampling import (
     deformation_jacobians, expression_weights, sample_expression_offsets, sample_identities,
 )
 from synthetic import write_synthetic_prior

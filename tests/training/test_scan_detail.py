@@ -4,9 +4,9 @@ from dataclasses import replace
 
 import numpy as np
 import pytest
-from fv_training.albedo import layout_from_landmarks
-from fv_training.expressions import EXPRESSION_NAMES, expression_index, expression_weight_dict
-from fv_training.scan_detail import (
+from fv_training.synth.albedo import layout_from_landmarks
+from fv_training.synth.expressions import EXPRESSION_NAMES, expression_index, expression_weight_dict
+from fv_training.synth.scan_detail import (
     WRINKLE_TYPES,
     PersonDetail,
     darken_pores,

@@ -5,10 +5,10 @@ import numpy as np
 import pytest
 import torch
 
-from fv_training.face_metric import TriangleGrid
-from fv_training.hybrid_dataset import DatasetWriter, DetailedScan, open_dataset
-from fv_training.scan_eval import evaluate_scan, face_region_mask, select_scans, summarise
-from fv_training.scan_fitting import (
+from fv_training.evaluation.face_metric import TriangleGrid
+from fv_training.synth.hybrid_dataset import DatasetWriter, DetailedScan, open_dataset
+from fv_training.evaluation.scan_eval import evaluate_scan, face_region_mask, select_scans, summarise
+from fv_training.evaluation.scan_fitting import (
     LinearFaceModel, ScanFitConfig, ScanFitError, SurfaceQuery, _Pose, correspondence_loss, fit_scan, make_pairs,
     plane_jacobian, plane_residuals, rodrigues, sample_surface,
 )
@@ -155,7 +155,7 @@ def test_plane_jacobian_matches_autograd_of_the_correspondence_loss(model, with_
 
 
 def test_plane_jacobian_matches_finite_differences(model):
-    from fv_training.scan_fitting import _update
+    from fv_training.evaluation.scan_fitting import _update
 
     rng = np.random.default_rng(3)
     coef, _, pose, pairs = _random_state(model, rng, 50)
@@ -276,7 +276,7 @@ def test_select_scans_by_split_identity_and_expression(model, tmp_path):
 
 
 def test_linear_models_from_a_base_model_file_and_from_the_prior(tmp_path):
-    from fv_training.ict_prior import load_face_prior
+    from fv_training.models.ict_prior import load_face_prior
     from synthetic import tiny_model, write_synthetic_prior
 
     arrays = tiny_model()

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 from fv_runtime.camera import model_to_screen
-from fv_training.ict_prior import load_face_prior
-from fv_training.synthetic_faces import (
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.synth.synthetic_faces import (
     MAX_IRRADIANCE,
     MIN_IRRADIANCE,
     irradiance_range,
@@ -81,7 +81,7 @@ def test_background_is_not_flat():
 
 
 def test_render_photo_like_matches_the_given_pose(prior):
-    from fv_training.synthetic_faces import render_photo_like
+    from fv_training.synth.synthetic_faces import render_photo_like
 
     face = make_test_face(prior, np.random.default_rng(5), size=128)
     image, screen = render_photo_like(face.vertices, face.albedo, face.triangles, prior.landmarks, face.pose,

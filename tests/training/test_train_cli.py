@@ -42,12 +42,12 @@ def test_synth_then_resume_reports_the_skipped_samples(tmp_path, caplog):
 def test_every_dataclass_option_has_its_docstring_as_help():
     import dataclasses
 
-    from fv_training.base_model import BaseBuildConfig
+    from fv_training.models.base_model import BaseBuildConfig
     from fv_training.cli import attribute_docs
-    from fv_training.coarse_capture import CoarseConfig
-    from fv_training.detailed_scan import DetailedConfig
-    from fv_training.paper_base_model import PaperBaseConfig
-    from fv_training.registration import RegisterConfig
+    from fv_training.synth.coarse_capture import CoarseConfig
+    from fv_training.synth.detailed_scan import DetailedConfig
+    from fv_training.models.paper_base_model import PaperBaseConfig
+    from fv_training.registration.pipeline import RegisterConfig
 
     for cls in (BaseBuildConfig, PaperBaseConfig, CoarseConfig, DetailedConfig, RegisterConfig):
         docs = attribute_docs(cls)

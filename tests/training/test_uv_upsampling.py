@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from fv_runtime.render import vertex_normals
-from fv_training.nonrigid_icp import mesh_edges
-from fv_training.registration import Template, surface_distance_mm
-from fv_training.uv_upsampling import DetailConfig, UVGridError, build_uv_grid, refine_detail
+from fv_training.registration.nonrigid_icp import mesh_edges
+from fv_training.registration.pipeline import Template, surface_distance_mm
+from fv_training.registration.uv_upsampling import DetailConfig, UVGridError, build_uv_grid, refine_detail
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def test_detail_config_errors():
 
 
 def test_registrations_store_the_displacement_map_and_older_files_load(tmp_path):
-    from fv_training.hybrid_dataset import Registration, load_sample, sample_to_bytes
+    from fv_training.synth.hybrid_dataset import Registration, load_sample, sample_to_bytes
 
     disp = np.full((8, 8), np.nan, np.float16)
     disp[2:5, 3:6] = 0.25

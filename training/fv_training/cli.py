@@ -22,16 +22,16 @@ import numpy as np
 from fv_export.base_model_file import ModelFileError
 from fv_runtime.logs import setup_logging
 
-from .base_model import BaseBuildConfig, BuildConfigError, build_base_model
-from .coarse_capture import CoarseConfig, CoarseConfigError
-from .detailed_scan import DetailedConfig, DetailedConfigError
-from .hybrid_dataset import DatasetError
-from .ict_prior import PriorError, load_face_prior
-from .landmark_embedding import EmbeddingError
-from .landmark_refiner import RefinerTrainConfig
-from .paper_base_model import PaperBaseConfig, PaperBaseError
-from .refiner_data import RefinerDataConfig
-from .registration import RegisterConfig, RegistrationError
+from .models.base_model import BaseBuildConfig, BuildConfigError, build_base_model
+from .synth.coarse_capture import CoarseConfig, CoarseConfigError
+from .synth.detailed_scan import DetailedConfig, DetailedConfigError
+from .synth.hybrid_dataset import DatasetError
+from .models.ict_prior import PriorError, load_face_prior
+from .models.landmark_embedding import EmbeddingError
+from .refiner.landmark_refiner import RefinerTrainConfig
+from .models.paper_base_model import PaperBaseConfig, PaperBaseError
+from .refiner.refiner_data import RefinerDataConfig
+from .registration.pipeline import RegisterConfig, RegistrationError
 
 log = logging.getLogger("fv_training")
 
@@ -169,7 +169,7 @@ def _save(model, out: Path) -> None:
 def _cmd_embed(args: argparse.Namespace) -> int:
     from fv_export.base_model_file import BaseModelArrays
 
-    from .landmark_embedding import embed_model
+    from .models.landmark_embedding import embed_model
 
     t0 = time.perf_counter()
     model = embed_model(BaseModelArrays.load(args.model), args.mediapipe)
@@ -189,8 +189,8 @@ def _cmd_base(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     prior = load_face_prior(args.prior)
     if args.from_registered:
-        from .hybrid_dataset import open_dataset
-        from .paper_base_model import build_paper_base_model
+        from .synth.hybrid_dataset import open_dataset
+        from .models.paper_base_model import build_paper_base_model
 
         config = PaperBaseConfig.from_options(**_options(args, PaperBaseConfig))
         coarse, detailed = (open_dataset(d, "registered") for d in args.from_registered)
@@ -206,11 +206,11 @@ def _cmd_base(args: argparse.Namespace) -> int:
 
 def _cmd_synth(args: argparse.Namespace) -> int:
     if args.dataset == "coarse":
-        from .coarse_capture import synth_coarse as synth
+        from .synth.coarse_capture import synth_coarse as synth
 
         config = CoarseConfig.from_options(**_options(args, CoarseConfig))
     else:
-        from .detailed_scan import synth_detailed as synth
+        from .synth.detailed_scan import synth_detailed as synth
 
         config = DetailedConfig.from_options(**_options(args, DetailedConfig))
     stats = synth(args.out, load_face_prior(args.prior), config)
@@ -220,7 +220,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from .registration import register_dataset, register_scan_files
+    from .registration.pipeline import register_dataset, register_scan_files
 
     if not args.verbose:  # one detector line per frame and view would drown the progress lines
         logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)
@@ -250,8 +250,8 @@ def _cmd_refiner(args: argparse.Namespace) -> int:
     from fv_runtime.bundle import load_bundle
     from fv_runtime.contract import Names
 
-    from .landmark_refiner import train_refiner
-    from .refiner_data import build_refiner_data, load_refiner_data
+    from .refiner.landmark_refiner import train_refiner
+    from .refiner.refiner_data import build_refiner_data, load_refiner_data
 
     logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)
     given = lambda cls: {k: v for k, v in _options(args, cls).items() if v is not None}  # noqa: E731

@@ -88,7 +88,7 @@ class DetailedScan:
     Attributes:
         name: sample name (the file stem), e.g. ``id0007_exp03``.
         identity: identity name shared by the 21 scans of one person.
-        expression: index into :data:`fv_training.expressions.EXPRESSION_NAMES` (0 = neutral).
+        expression: index into :data:`fv_training.synth.expressions.EXPRESSION_NAMES` (0 = neutral).
         split: ``"train"`` or ``"test"``.
         vertices: ``[m, 3] float32`` scan vertices, cm.
         triangles: ``[f, 3] int32`` scan triangles, counter-clockwise seen from outside.
@@ -135,7 +135,7 @@ class Registration:
         meta: JSON-friendly record (stage residuals, timings, settings).
         displacement: ``[R, R] float16`` the sample's fine detail in the template's UV layout:
             mm along the normal of the up-sampled registration, NaN where the UV grid has no
-            vertex (:mod:`fv_training.uv_upsampling`); ``[0, 0]`` when not computed.
+            vertex (:mod:`fv_training.registration.uv_upsampling`); ``[0, 0]`` when not computed.
         observed: ``[n] bool`` the registered vertices the sample's points cover (within
             ``RegisterConfig.observed_mm``); elsewhere the vertices are the registration's
             extrapolation, which the paper model's shape PCA treats as missing. ``[0]`` when

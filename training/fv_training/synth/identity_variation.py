@@ -19,7 +19,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from .ict_prior import FacePrior
+from ..models.ict_prior import FacePrior
 from fv_runtime.render import vertex_normals
 
 NARROW_FACE_VERTICES = 6706

@@ -4,7 +4,7 @@ MediaPipe's mesh points are not where the bundle's landmark embedding puts them 
 they carry the pose well but little of the identity (on our renders they are 3.6 % of the
 inter-ocular distance from the embedding's points on the true surface, more than the mean face
 projected with the true pose). The refiner learns the correction from synthetic photos with
-known geometry (:mod:`fv_training.refiner_data`).
+known geometry (:mod:`fv_training.refiner.refiner_data`).
 
 The network is :class:`fv_export.refiner_graph.LandmarkRefiner` (the exporter owns the graph).
 :func:`train_refiner` fits it with a weighted smooth-L1 loss on the truth, in % of the
@@ -131,7 +131,7 @@ def predict(model: LandmarkRefiner, patch: np.ndarray, detected: np.ndarray, bat
 
 def train_refiner(data: dict[str, np.ndarray], weight: np.ndarray, config: RefinerTrainConfig | None = None,
                   log_every: int = 50) -> tuple[LandmarkRefiner, dict]:
-    """Train a :class:`LandmarkRefiner` on :func:`fv_training.refiner_data.load_refiner_data`'s
+    """Train a :class:`LandmarkRefiner` on :func:`fv_training.refiner.refiner_data.load_refiner_data`'s
     arrays; ``weight [468]`` the loss weight per landmark (the bundle's ``lm_weight``).
 
     Returns (the model in eval mode, a report: validation errors before and after, in % IOD,

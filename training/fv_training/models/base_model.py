@@ -16,7 +16,7 @@ import numpy as np
 
 from fv_export.base_model_file import BaseModelArrays
 
-from .albedo import generate_vertex_albedo
+from ..synth.albedo import generate_vertex_albedo
 from .ict_prior import FacePrior
 from .pca import PCABasis, fit_pca
 from .sampling import sample_expression_offsets, sample_identities
@@ -110,7 +110,7 @@ def build_base_model(prior: FacePrior, config: BaseBuildConfig) -> BaseModelArra
         "units": "cm",
         "build_config": asdict(config),
         "data_source": ICT_SOURCE,
-        "albedo": "procedural UV-space generator (fv_training.albedo), baked to vertices",
+        "albedo": "procedural UV-space generator (fv_training.synth.albedo), baked to vertices",
         "bases": {"shape": _basis_record(shape_pca), "exp": _basis_record(exp_pca), "tex": _basis_record(tex_pca)},
         "explained_variance": {
             "shape": shape_pca.explained_table(),

@@ -31,7 +31,7 @@ import cv2
 import numpy as np
 
 from .albedo import UVLayout, polyline_distance
-from .ict_prior import FacePrior
+from ..models.ict_prior import FacePrior
 
 WRINKLE_TYPES = ("forehead", "glabella", "crow", "nasolabial")
 """The expression wrinkle families, in the order of :func:`wrinkle_activations`."""
@@ -182,7 +182,7 @@ class PersonDetail:
 
     Attributes:
         params: the :class:`DetailParams`.
-        layout: the template's :class:`~fv_training.albedo.UVLayout` (landmarks in UV).
+        layout: the template's :class:`~fv_training.synth.albedo.UVLayout` (landmarks in UV).
         cm_per_uv: the UV map's scale (:func:`uv_scale`).
         pores: ``[R, R] float32`` pore displacement in cm (<= 0), row 0 at v = 1 (:func:`pore_map`).
     """

@@ -1,9 +1,9 @@
 """Detailed scan synthesis (paper §3.2): dense textured scans of many people in 21 expressions.
 
-Each person (identity ``i``) is a face beyond the ICT span (:mod:`fv_training.identity_variation`)
-with a procedural albedo (:mod:`fv_training.albedo`) and fine detail (:mod:`fv_training.scan_detail`),
+Each person (identity ``i``) is a face beyond the ICT span (:mod:`fv_training.synth.identity_variation`)
+with a procedural albedo (:mod:`fv_training.synth.albedo`) and fine detail (:mod:`fv_training.synth.scan_detail`),
 all drawn from ``SeedSequence([seed, i, 0])``, so the 21 scans of a person share them. Each of
-the 21 expressions of :mod:`fv_training.expressions` (per-person varied weights, deformation
+the 21 expressions of :mod:`fv_training.synth.expressions` (per-person varied weights, deformation
 transfer) gives the smooth surface ``S`` in the template topology, which is then *scanned*:
 
 1. cylindrical grid: ``S`` is rasterized in ``(theta, height)`` around the head's vertical axis
@@ -45,7 +45,7 @@ from fv_runtime.raster import IMPLS, barycentrics, rasterize
 from .albedo import layout_from_landmarks, render_albedo_uv, sample_albedo_params
 from .expressions import EXPRESSION_NAMES, expression_weight_dict, offsets_from_weights, transfer_jacobians
 from .hybrid_dataset import DatasetWriter, DetailedScan, build_samples
-from .ict_prior import FacePrior
+from ..models.ict_prior import FacePrior
 from .identity_variation import sample_extended_identity
 from fv_runtime.render import vertex_normals
 from .scan_detail import PersonDetail, darken_pores, pore_map, sample_detail_params, uv_scale, wrinkle_activations
@@ -422,7 +422,7 @@ def make_detailed_scan(prior: FacePrior, index: int, config: DetailedConfig) -> 
 
 def synth_detailed(out_dir: Path | str, prior: FacePrior, config: DetailedConfig) -> dict:
     """Build (or resume) the detailed dataset in ``out_dir``; returns the stats of
-    :func:`~fv_training.hybrid_dataset.build_samples` plus ``"identities"`` and ``"expressions"``."""
+    :func:`~fv_training.synth.hybrid_dataset.build_samples` plus ``"identities"`` and ``"expressions"``."""
     writer = DatasetWriter(out_dir, "detailed", config.to_dict())
     names = config.names()
     log.info("detailed scans: %d identities (%d train, %d test) x %d expressions -> %s",

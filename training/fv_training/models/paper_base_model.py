@@ -1,6 +1,6 @@
 """The paper's base model (§4.1) from registered hybrid data: ``fv-train base --from-registered``.
 
-Inputs are :class:`~fv_training.hybrid_dataset.Registration` samples in the template topology,
+Inputs are :class:`~fv_training.synth.hybrid_dataset.Registration` samples in the template topology,
 each in its own sample's frame (not canonicalized), from a coarse set (neutral RGB-D-like
 captures, many identities) and a detailed set (identities x 21 expressions, split train/test).
 
@@ -58,10 +58,10 @@ import numpy as np
 from fv_export.base_model_file import BaseModelArrays
 
 from .base_model import ICT_LICENCE_FILE, ICT_SOURCE, BuildConfigError
-from .face_metric import umeyama
-from .hybrid_dataset import DatasetInfo, Registration, open_dataset
+from ..evaluation.face_metric import umeyama
+from ..synth.hybrid_dataset import DatasetInfo, Registration, open_dataset
 from .ict_prior import FacePrior
-from .identity_variation import NARROW_FACE_VERTICES
+from ..synth.identity_variation import NARROW_FACE_VERTICES
 from .pca import PCABasis, fit_pca
 
 log = logging.getLogger(__name__)
@@ -383,7 +383,7 @@ def build_paper_base_model(coarse_registered, detailed_registered, template: Fac
 
     Args:
         coarse_registered: the coarse registrations: a "registered" dataset folder (path), an
-            open :class:`~fv_training.hybrid_dataset.DatasetInfo`, or an iterable of
+            open :class:`~fv_training.synth.hybrid_dataset.DatasetInfo`, or an iterable of
             :class:`Registration`; only ``source_kind == "coarse"`` samples are used (all of
             them are neutral). Not read (may be ``None``) with ``ablation``.
         detailed_registered: the detailed registrations, likewise (``source_kind ==

@@ -34,7 +34,7 @@ Closest points (:class:`SurfaceQuery`): ``impl="knn"`` (fast path) searches the 
 around the ``knn`` nearest model vertices of each point (scipy k-d tree, exact point-triangle
 distances; with ``knn=1`` about 99% of the pairs are the exact nearest on ICT's face mesh, the
 others a fraction of a millimetre farther); ``impl="grid"`` (reference path) the exact
-:class:`~fv_training.face_metric.TriangleGrid`. Units: the model's and the scan's
+:class:`~fv_training.evaluation.face_metric.TriangleGrid`. Units: the model's and the scan's
 (centimetres); the loss is in mm^2 for centimetre data.
 """
 
@@ -51,8 +51,8 @@ import torch
 from fv_export.base_model_file import BaseModelArrays
 
 from .face_metric import TriangleGrid, _Border, closest_on_triangles, rotvec_to_matrix
-from .ict_prior import FacePrior
-from .identity_variation import NARROW_FACE_VERTICES
+from ..models.ict_prior import FacePrior
+from ..synth.identity_variation import NARROW_FACE_VERTICES
 
 log = logging.getLogger(__name__)
 
@@ -333,7 +333,7 @@ class SurfaceQuery:
 
     def on_border(self, tri: np.ndarray, bary: np.ndarray) -> np.ndarray:
         """``[k] bool``: is the surface point (``tri [k]``, ``bary [k, 3]``) on the mesh border
-        (:func:`fv_training.face_metric.border_mask`)?"""
+        (:func:`fv_training.evaluation.face_metric.border_mask`)?"""
         if self._border is None:
             self._border = _Border(self.triangles)
         return self._border(np.asarray(tri, np.int64), np.asarray(bary))

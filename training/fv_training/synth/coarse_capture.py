@@ -2,14 +2,14 @@
 
 Each person (sample ``c00000``, ``c00001``, ...) is
 
-- a neutral identity beyond the ICT span (:func:`fv_training.identity_variation.sample_extended_identity`)
-  with a procedural albedo (:mod:`fv_training.albedo`, baked to the vertices);
-- seated 60 to 80 cm in front of a structured-light RGB-D sensor (:mod:`fv_training.rgbd_sensor`)
+- a neutral identity beyond the ICT span (:func:`fv_training.synth.identity_variation.sample_extended_identity`)
+  with a procedural albedo (:mod:`fv_training.synth.albedo`, baked to the vertices);
+- seated 60 to 80 cm in front of a structured-light RGB-D sensor (:mod:`fv_training.synth.rgbd_sensor`)
   in one room (one background, one SH light in the camera frame); the person turns the head
   between the ``frames`` frames: frame 0 near frontal, then alternately to either side (yaw up
   to ``yaw_deg``), nodding up to ``pitch_deg``, with a little roll and a drift of the head;
   the head turns about a point near the top of the neck (:data:`HEAD_PIVOT`, ICT frame);
-- fused by ICP into one textured point cloud in the frame of camera 0 (:mod:`fv_training.cloud_fusion`).
+- fused by ICP into one textured point cloud in the frame of camera 0 (:mod:`fv_training.synth.cloud_fusion`).
 
 The ground truth kept with each sample: the true face surface in the cloud's frame
 (``gt_vertices``, template topology), its albedo, the true frame poses (``meta``), and how far
@@ -34,7 +34,7 @@ from fv_runtime.render import vertex_normals
 from .albedo import bake_to_vertices, layout_from_landmarks, render_albedo_uv, sample_albedo_params
 from .cloud_fusion import FusionConfig, fuse_frames, pose_error, surface_distance, transform_points
 from .hybrid_dataset import CoarseCapture, DatasetWriter, build_samples
-from .ict_prior import FacePrior
+from ..models.ict_prior import FacePrior
 from .identity_variation import NARROW_FACE_VERTICES, sample_extended_identity
 from .rgbd_sensor import SensorConfig, capture_frame, sample_room_background
 from .synthetic_faces import sample_light
@@ -144,7 +144,7 @@ class CoarseConfig:
         return asdict(self)
 
     def sensor(self) -> SensorConfig:
-        """The :class:`~fv_training.rgbd_sensor.SensorConfig` of these options."""
+        """The :class:`~fv_training.synth.rgbd_sensor.SensorConfig` of these options."""
         return SensorConfig(depth_width=self.depth_width, depth_height=self.depth_height,
                             depth_focal=float(self.depth_focal), rgb_width=self.rgb_width,
                             rgb_height=self.rgb_height, rgb_focal=float(self.rgb_focal),
@@ -154,7 +154,7 @@ class CoarseConfig:
                             grazing_end_deg=float(self.grazing_deg), rgb_noise=float(self.rgb_noise))
 
     def fusion(self) -> FusionConfig:
-        """The :class:`~fv_training.cloud_fusion.FusionConfig` of these options; the head turns
+        """The :class:`~fv_training.synth.cloud_fusion.FusionConfig` of these options; the head turns
         tried as ICP starts span the protocol's range (1.2 ``yaw_deg`` to either side, at least
         15 degrees), which a real capture knows too."""
         reach = max(1.2 * float(self.yaw_deg), 15.0)
@@ -292,7 +292,7 @@ def make_coarse_capture(prior: FacePrior, index: int, config: CoarseConfig, name
 def synth_coarse(out_dir: Path | str, prior: FacePrior, config: CoarseConfig) -> dict:
     """Build (or resume) the coarse dataset of ``config`` in ``out_dir``.
 
-    Returns the :func:`~fv_training.hybrid_dataset.build_samples` stats plus, over the samples
+    Returns the :func:`~fv_training.synth.hybrid_dataset.build_samples` stats plus, over the samples
     written by this call, the mean number of cloud points, the worst ICP rotation error (deg)
     and the median of the per-sample median cloud-to-truth distances (mm).
     """

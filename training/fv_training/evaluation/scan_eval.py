@@ -1,12 +1,12 @@
 """The scan-fitting evaluation of the paper's base-model table (§5.2): fit linear models to the
-detailed test scans (:func:`fv_training.scan_fitting.fit_scan`) and score them by docs/design.md §7.
+detailed test scans (:func:`fv_training.evaluation.scan_fitting.fit_scan`) and score them by docs/design.md §7.
 
 Ground truth and fitting target are the same: a scan restricted to the face region, i.e. the
 scan vertices whose ground-truth correspondence (``gt_triangle``, a template triangle) has its
 three corners in ICT's narrow face (template vertices 0..6705), and the scan triangles among
 them. The ground truth's correspondences serve only to crop the scan, as a real benchmark crops
 its scans to the face; the fit itself sees nothing but the cropped surface in its random pose.
-Error: :func:`fv_training.face_metric.face_error_mm` (region scaled to 200 mm, the fitted mesh
+Error: :func:`fv_training.evaluation.face_metric.face_error_mm` (region scaled to 200 mm, the fitted mesh
 aligned by rigid ICP, no scale: the models are metric; distances from the region's scan vertices
 to the fitted surface). A table row pools the distances of all the scans' region vertices:
 ``MAE`` is their mean and ``Var`` their variance (the paper's columns), both in mm / mm^2.
@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from .face_metric import face_error_mm
-from .hybrid_dataset import DatasetInfo, DetailedScan
-from .identity_variation import NARROW_FACE_VERTICES
+from ..synth.hybrid_dataset import DatasetInfo, DetailedScan
+from ..synth.identity_variation import NARROW_FACE_VERTICES
 from .scan_fitting import LinearFaceModel, ScanFitConfig, ScanFitError, SurfaceQuery, fit_scan
 
 log = logging.getLogger(__name__)
@@ -55,7 +55,7 @@ def select_scans(dataset: DatasetInfo, split: str = "test", n_ids: int | None = 
 
 def _header(dataset: DatasetInfo, name: str) -> tuple[str, int, str]:
     """``(identity, expression, split)`` of a detailed sample, read without decoding the rest
-    (every field is a key of the sample's ``.npz``, see :mod:`fv_training.hybrid_dataset`)."""
+    (every field is a key of the sample's ``.npz``, see :mod:`fv_training.synth.hybrid_dataset`)."""
     try:
         with np.load(dataset.sample_path(name), allow_pickle=False) as npz:
             return str(npz["identity"]), int(npz["expression"]), str(npz["split"])

@@ -18,13 +18,13 @@ Every sample goes through the same steps:
    where it measured worse): shape and expression coefficients of the bundle's PCA model by ridge regression
    on the landmarks, then a few rounds on closest-point correspondences of the whole surface,
    alternating with the similarity.
-4. **Non-rigid ICP** (:mod:`fv_training.nonrigid_icp`) of the (fitted) template to the sample's
+4. **Non-rigid ICP** (:mod:`fv_training.registration.nonrigid_icp`) of the (fitted) template to the sample's
    points, with the landmark term.
-5. **Up-sampling in UV** (detailed and user scans, :mod:`fv_training.uv_upsampling`): the
+5. **Up-sampling in UV** (detailed and user scans, :mod:`fv_training.registration.uv_upsampling`): the
    registration resampled on the UV texel grid (``uv_size``) and moved along its normals onto
    the scan, which gives the scan's fine detail as a displacement map in the template's UV.
 
-The result is a :class:`~fv_training.hybrid_dataset.Registration` in the template topology, in
+The result is a :class:`~fv_training.synth.hybrid_dataset.Registration` in the template topology, in
 the sample's frame, with colours sampled from the sample and the error against the ground
 truth that synthesis kept (per-vertex distance to the true surface in the template topology, over
 the narrow face, in mm).
@@ -46,10 +46,10 @@ from fv_runtime.detect import NoFaceError, find_faces
 from fv_runtime.raster import rasterize
 from fv_runtime.refine import refine_landmarks
 
-from .hybrid_dataset import CoarseCapture, DetailedScan, Registration
-from .identity_variation import NARROW_FACE_VERTICES
-from .landmark_embedding import BACKGROUND_GREY, _bary_on_surface, render_view
-from .face_metric import umeyama
+from ..synth.hybrid_dataset import CoarseCapture, DetailedScan, Registration
+from ..synth.identity_variation import NARROW_FACE_VERTICES
+from ..models.landmark_embedding import BACKGROUND_GREY, _bary_on_surface, render_view
+from ..evaluation.face_metric import umeyama
 from fv_runtime.render import vertex_normals
 
 from .nonrigid_icp import NICPConfig, SimilarityTransform, nonrigid_icp, prepare_template
@@ -352,7 +352,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colours: np.ndar
     (``[468, 3]``, ``[468] bool`` valid)."""
     from fv_runtime.detect import EYE_CONTOURS, INNER_LIPS
 
-    from .synthetic_faces import paint_eyes_and_mouth
+    from ..synth.synthetic_faces import paint_eyes_and_mouth
 
     v = np.asarray(vertices, np.float64)
     extent = float(np.linalg.norm(v.max(0) - v.min(0)))
@@ -390,7 +390,7 @@ def mesh_landmarks(vertices: np.ndarray, triangles: np.ndarray, colours: np.ndar
 def robust_similarity(src: np.ndarray, dst: np.ndarray, weights: np.ndarray, rounds: int = 2):
     """Similarity taking ``src [k, 3]`` onto ``dst [k, 3]`` (weighted by ``weights [k]``), re-solved
     ``rounds`` times without the points whose residual exceeds three times the median.
-    Returns (:class:`~fv_training.nonrigid_icp.SimilarityTransform`, ``[k] bool`` inliers)."""
+    Returns (:class:`~fv_training.registration.nonrigid_icp.SimilarityTransform`, ``[k] bool`` inliers)."""
     keep = weights > 0
     for _ in range(rounds + 1):
         scale, rotation, translation = umeyama(src[keep], dst[keep], weights=weights[keep])
@@ -793,7 +793,7 @@ def register_scan_files(paths, out_dir, config: RegisterConfig, bundle=None, lan
     from fv_runtime.atomic import write_text_atomic
     from fv_runtime.meshio import obj_text
 
-    from .hybrid_dataset import DatasetWriter
+    from ..synth.hybrid_dataset import DatasetWriter
 
     paths = [Path(p) for p in paths]
     for p in paths:
@@ -849,7 +849,7 @@ def _worker_init(bundle_root, config) -> None:
 
 def _register_one(args) -> tuple[str, Registration | None, str | None]:
     kind, path = args
-    from .hybrid_dataset import load_sample
+    from ..synth.hybrid_dataset import load_sample
 
     sample = load_sample(path, kind)
     try:
@@ -875,7 +875,7 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
 
     from fv_runtime.atomic import write_text_atomic
 
-    from .hybrid_dataset import DatasetWriter, _duration, open_dataset
+    from ..synth.hybrid_dataset import DatasetWriter, _duration, open_dataset
 
     src = open_dataset(in_dir)
     if src.kind not in ("coarse", "detailed"):
@@ -924,7 +924,7 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
 
 def summarize_registrations(reg_dir) -> dict:
     """Error statistics of a registered dataset (see :func:`register_dataset`)."""
-    from .hybrid_dataset import open_dataset
+    from ..synth.hybrid_dataset import open_dataset
 
     reg = open_dataset(reg_dir, "registered")
     groups: dict[str, list] = {}

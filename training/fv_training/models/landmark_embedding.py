@@ -3,7 +3,7 @@
 Method: render the mean face and a set of random faces of the model from several views (by
 default with Lambert shading on grey; ``fv-train embed`` renders them photo-like, with random
 SH light, a procedural background and eyes and mouth painted behind the mesh's holes, as
-:mod:`fv_training.synthetic_faces` does); run the ONNX face detector and landmark model on each
+:mod:`fv_training.synth.synthetic_faces` does); run the ONNX face detector and landmark model on each
 render; back-project every landmark through the triangle-id buffer to its triangle and
 perspective-correct barycentrics at the landmark's sub-pixel position, which name the same
 surface point on every face of the topology; map those onto the mean face, take the
@@ -34,7 +34,7 @@ from fv_runtime.detect import LEFT_EYE_OUTER, RIGHT_EYE_OUTER, NoFaceError, find
 from fv_runtime.raster import point_barycentrics, rasterize
 from fv_runtime.render import render_colours, vertex_normals
 
-from .synthetic_faces import render_photo_like
+from ..synth.synthetic_faces import render_photo_like
 
 log = logging.getLogger(__name__)
 
@@ -273,7 +273,7 @@ def embed_model(model, mediapipe_dir, n_faces: int = EMBED_FACES, seed: int = 0)
     seen = emb.spread_cm[emb.spread_cm >= 0]
     meta["landmark_embedding"] = {
         "method": "median back-projection of MediaPipe landmarks over photo-like renders of the mean face and "
-                  "random faces; weights from the reprojection residuals (fv_training.landmark_embedding)",
+                  "random faces; weights from the reprojection residuals (fv_training.models.landmark_embedding)",
         "views": [list(v) for v in DEFAULT_VIEWS],
         "faces": 1 + n_faces,
         "seed": seed,

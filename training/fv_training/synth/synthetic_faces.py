@@ -2,8 +2,8 @@
 
 Each :class:`TestFace` is one random face: identity ``neutral + sum_i c_i id_deltas[i]`` with
 ``c ~ N(0, 1)``; a sparse, moderate expression (the blendshape combinations of
-:mod:`fv_training.sampling`, scaled down, moved onto the identity by the same deformation
-transfer); a procedural albedo (:mod:`fv_training.albedo`); a random pose (yaw within +-40 deg,
+:mod:`fv_training.models.sampling`, scaled down, moved onto the identity by the same deformation
+transfer); a procedural albedo (:mod:`fv_training.synth.albedo`); a random pose (yaw within +-40 deg,
 pitch +-20 deg, roll +-10 deg); random second-order SH light whose irradiance stays positive
 over the hemisphere that faces the camera; a procedural background (a smooth gradient with
 blurred colour blobs); a pinhole camera of focal ``focal_factor * size`` at a distance where the
@@ -30,8 +30,8 @@ from fv_runtime.render import render_colours, vertex_normals
 from fv_runtime.sh import sh_basis, shade
 
 from .albedo import generate_vertex_albedo
-from .ict_prior import FacePrior
-from .sampling import deformation_jacobians, expression_weights
+from ..models.ict_prior import FacePrior
+from ..models.sampling import deformation_jacobians, expression_weights
 
 NARROW_FACE_VERTICES = 6706  # ICT's narrow face (forehead to chin, no ears or neck)
 YAW_DEG, PITCH_DEG, ROLL_DEG = 40.0, 20.0, 10.0
@@ -220,7 +220,7 @@ def make_test_face(prior: FacePrior, rng: np.random.Generator, size: int = 512, 
     """Draw and render one held-out test face (see the module docstring).
 
     Args:
-        prior: the face prior (:func:`fv_training.ict_prior.load_face_prior`).
+        prior: the face prior (:func:`fv_training.models.ict_prior.load_face_prior`).
         rng: the only source of randomness (a seed range distinct from training's).
         size: image side in pixels.
         focal_factor: focal length in units of ``size``.

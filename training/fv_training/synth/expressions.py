@@ -12,7 +12,7 @@ expression of the list produces.
 
 Each expression is a dict of ICT blendshape weights in [0, 1] (:data:`EXPRESSION_WEIGHTS`),
 turned into identity-aware vertex offsets by the first-order deformation transfer of
-:mod:`fv_training.sampling`, regularised (:func:`transfer_jacobians`), with the blinks rescaled to
+:mod:`fv_training.models.sampling`, regularised (:func:`transfer_jacobians`), with the blinks rescaled to
 close each person's own eyes (:func:`blink_scale`). Left/right (``_L``/``_R``) are the subject's
 own sides (``_L`` moves the +x half of the ICT face). Names missing from a prior (e.g. a small
 test prior) are ignored.
@@ -22,8 +22,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from .ict_prior import FacePrior
-from .sampling import deformation_jacobians
+from ..models.ict_prior import FacePrior
+from ..models.sampling import deformation_jacobians
 
 EXPRESSION_NAMES: tuple[str, ...] = (
     "neutral", "mouth_stretch", "smile", "brow_lower", "brow_raiser", "anger", "jaw_left",
@@ -138,7 +138,7 @@ def transfer_jacobians(prior: FacePrior, identity: np.ndarray, stretch: tuple[fl
     """Regularised deformation-transfer maps from the prior's neutral to ``identity``:
     ``[n, 3, 3] float32``.
 
-    :func:`fv_training.sampling.deformation_jacobians` is unstable at thin triangles (eye
+    :func:`fv_training.models.sampling.deformation_jacobians` is unstable at thin triangles (eye
     corners, eyelid rims, nostrils: singular values from 0.01 to 20 on ICT identities), which
     makes eyelids overshoot or stop short. Here each map's singular values are clipped to
     ``stretch`` (its rotation kept, reflections removed), the maps are averaged over the one-ring

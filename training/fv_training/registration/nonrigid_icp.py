@@ -59,7 +59,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .deformation_graph import BlockPattern, GraphSystem, build_graph_system, factor_spd, nested_dissection, values_on
-from .face_metric import umeyama
+from ..evaluation.face_metric import umeyama
 
 log = logging.getLogger(__name__)
 
@@ -284,7 +284,7 @@ class NICPTemplate:
         laplacian: ``[n, n]`` csr graph Laplacian ``M^T M`` of the template's edges.
         boundary: ``[n] bool`` template boundary vertices.
         face_incidence: ``[n, t]`` csr 0/1, vertex-in-triangle (vertex normals as one product).
-        graph: the :class:`~fv_training.deformation_graph.GraphSystem` (nodes, blend weights, the
+        graph: the :class:`~fv_training.registration.deformation_graph.GraphSystem` (nodes, blend weights, the
             ``4s x 4s`` system's pattern; one node per vertex for ``"exact"``).
         vertex_pattern: the ``n x n`` pattern of the per-vertex stages (``None`` when unused).
         vertex_laplacian: ``[nb_v]`` values of ``L`` on it.
@@ -439,7 +439,7 @@ def nonrigid_icp(
             boundary vertices are rejected. None for a point cloud.
         template_landmark_bary: instead of ``template_landmarks``: ``(triangles [k] int,
             bary [k, 3])`` (triangle indices into ``template_triangles``) or ``(corners [k, 3]
-            int, bary [k, 3])`` (vertex indices, as :class:`~fv_training.landmark_embedding.
+            int, bary [k, 3])`` (vertex indices, as :class:`~fv_training.models.landmark_embedding.
             LandmarkEmbedding` stores them).
         landmark_point_weights: ``[k] >= 0`` weight of each landmark's squared distance (times
             the stage's ``beta^2``); all 1 when None.

@@ -1,6 +1,6 @@
 """Training data of the landmark refiner: synthetic photos, MediaPipe's landmarks, the truth.
 
-The refiner (:mod:`fv_training.landmark_refiner`) corrects MediaPipe's 468 landmarks towards
+The refiner (:mod:`fv_training.refiner.landmark_refiner`) corrects MediaPipe's 468 landmarks towards
 the bundle's landmark embedding on the true surface, which is what the fit needs (the embedding
 is where the fit looks for each landmark). One sample is:
 
@@ -13,7 +13,7 @@ is where the fit looks for each landmark). One sample is:
   embedding's per-landmark depth offset (the same ground truth as ``fit_accuracy.py
   --landmarks oracle``).
 
-The photos follow :func:`fv_training.synthetic_faces.make_test_face`'s distribution (identity,
+The photos follow :func:`fv_training.synth.synthetic_faces.make_test_face`'s distribution (identity,
 expression, albedo, pose, light, background), several views per identity to save time: one
 identity, expression and albedo, then per view a new pose, light, and the identity's background
 flipped, shifted and with its channels permuted. Randomness comes from
@@ -41,9 +41,9 @@ from fv_runtime.contract import Names
 from fv_runtime.detect import (LEFT_EYE_OUTER, RIGHT_EYE_OUTER, NoFaceError, find_faces, image_to_crop_points,
                                warp_crop)
 
-from .albedo import generate_vertex_albedo
-from .ict_prior import load_face_prior
-from .synthetic_faces import render_photo_like, sample_background, sample_geometry, sample_pose
+from ..synth.albedo import generate_vertex_albedo
+from ..models.ict_prior import load_face_prior
+from ..synth.synthetic_faces import render_photo_like, sample_background, sample_geometry, sample_pose
 
 LOG = logging.getLogger(__name__)
 SEED_TAG = 20261216  # first entropy word of every refiner sample's generator

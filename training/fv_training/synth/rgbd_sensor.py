@@ -29,7 +29,7 @@ the paper prefers below 1 m):
   segmented away, as a depth threshold does), 0 where there is no depth.
 
 Colour: the mesh's per-vertex albedo lit by second-order spherical harmonics at the
-camera-space normals (:func:`fv_runtime.sh.shade`, as :mod:`fv_training.synthetic_faces`),
+camera-space normals (:func:`fv_runtime.sh.shade`, as :mod:`fv_training.synth.synthetic_faces`),
 rendered over a background with eyes and mouth interior painted behind the mesh's holes,
 plus Gaussian sensor noise of ``rgb_noise`` 8-bit levels.
 """
@@ -292,7 +292,7 @@ def _projector_shadow(points: np.ndarray, valid: np.ndarray, sensor: SensorConfi
 
 def sample_room_background(rng: np.random.Generator, sensor: SensorConfig) -> np.ndarray:
     """``[H, W, 3] uint8`` background of the colour camera: the procedural background of
-    :func:`fv_training.synthetic_faces.sample_background`, drawn at 128 pixels and resized (it
+    :func:`fv_training.synth.synthetic_faces.sample_background`, drawn at 128 pixels and resized (it
     is smooth, and one room serves every frame of a capture)."""
     from .synthetic_faces import sample_background
 
