@@ -36,6 +36,7 @@ import scipy
 from scipy.spatial import cKDTree
 
 import fv_training.registration.nonrigid_icp as nicp
+from fv_training.registration.mesh_tools import mesh_edges, rigid_align
 from fv_runtime.render import vertex_normals
 from fv_training.models.ict_prior import load_face_prior
 from fv_training.models.sampling import expression_weights, sample_identities
@@ -92,7 +93,7 @@ def run(prior, scene, lm_tri, lm_bary, config, prepared):
     tri = prior.triangles.astype(np.int64)
     tmpl = prior.neutral.astype(np.float64)
     tmpl_lm = np.einsum("kj,kjd->kd", lm_bary, tmpl[tri[lm_tri]])
-    start = nicp.rigid_align(tmpl_lm, scene["landmarks"]).apply(tmpl)
+    start = rigid_align(tmpl_lm, scene["landmarks"]).apply(tmpl)
     calls = []
     factor = nicp.factor_spd
 
@@ -122,7 +123,7 @@ def time_mmd(prior) -> float:
     import scipy.sparse.linalg as spla
 
     v, tri = prior.neutral.astype(np.float64), prior.triangles.astype(np.int64)
-    edges, _ = nicp.mesh_edges(tri)
+    edges, _ = mesh_edges(tri)
     n, e = len(v), len(edges)
     vh = np.c_[(v - v.mean(0)) / np.linalg.norm(v[edges[:, 0]] - v[edges[:, 1]], axis=1).mean(), np.ones(n)]
     inc = sp.csr_matrix((np.r_[-np.ones(e), np.ones(e)], (np.r_[np.arange(e), np.arange(e)], np.r_[edges[:, 0], edges[:, 1]])),
@@ -167,7 +168,7 @@ def main() -> None:
         for name, cfg in solvers.items():
             stats[name].append(run(prior, scene, lm_tri, lm_bary, cfg, prepared[name]))
     mmd = time_mmd(prior) if args.mmd else None
-    before = np.median([np.linalg.norm(nicp.rigid_align(np.einsum("kj,kjd->kd", lm_bary, tmpl[tri[lm_tri]]),
+    before = np.median([np.linalg.norm(rigid_align(np.einsum("kj,kjd->kd", lm_bary, tmpl[tri[lm_tri]]),
                                                         s["landmarks"]).apply(tmpl) - s["gt"], axis=1).mean() * 10
                         for s in scenes])
     print(f"machine   {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "

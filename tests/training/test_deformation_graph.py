@@ -13,7 +13,7 @@ from fv_training.registration.deformation_graph import (
     nested_dissection,
     node_blend_weights,
 )
-from fv_training.registration.nonrigid_icp import mesh_edges
+from fv_training.registration.mesh_tools import mesh_edges
 
 
 def _grid(n):

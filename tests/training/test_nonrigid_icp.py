@@ -10,12 +10,10 @@ from fv_training.registration.nonrigid_icp import (
     REJECT_TEMPLATE_BOUNDARY,
     NICPConfig,
     NICPConfigError,
-    barycentric_matrix,
-    boundary_vertices,
     nonrigid_icp,
     prepare_template,
-    rigid_align,
 )
+from fv_training.registration.mesh_tools import barycentric_matrix, boundary_vertices, rigid_align
 from fv_runtime.render import vertex_normals
 
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from fv_training.synth.hybrid_dataset import open_dataset
-from fv_training.registration.pipeline import (
+from fv_training.registration import (
     RegisterConfig, RegistrationError, Template, lift_with_depth, read_landmark_file, read_scan,
     register_dataset, register_scan, register_scan_files, robust_similarity,
 )
@@ -99,7 +99,7 @@ def _aligned_mean_error(template, gt):
     """Error (mm, narrow face) of the mean face aligned to the truth by the best similarity: what
     a registration must beat."""
     from fv_training.evaluation.face_metric import umeyama
-    from fv_training.registration.pipeline import ground_truth_error
+    from fv_training.registration import ground_truth_error
 
     s, r, t = umeyama(template.vertices[:6706], gt[:6706].astype(np.float64))
     return ground_truth_error(s * template.vertices @ r.T + t, gt)[0]
@@ -158,7 +158,7 @@ def _check_detail_files(folder, reg, template):
     import cv2
 
     from fv_runtime.meshio import read_obj
-    from fv_training.registration.pipeline import DISPLACEMENT_STEP_MM, DISPLACEMENT_ZERO
+    from fv_training.registration import DISPLACEMENT_STEP_MM, DISPLACEMENT_ZERO
 
     grid = template.uv_grid(reg.displacement.shape[0])
     dense = read_obj(folder / f"{reg.name}_detail.obj")
@@ -175,7 +175,7 @@ def test_register_user_scans(prior, template, tmp_path):
     import trimesh
 
     from fv_training.synth.detailed_scan import DetailedConfig, make_detailed_scan
-    from fv_training.registration.pipeline import texture_colours
+    from fv_training.registration import texture_colours
 
     scan = make_detailed_scan(prior, 0, DetailedConfig(n_train=1, n_test=0, grid_width=128, grid_height=160,
                                                        texture_size=256, pore_resolution=512))
@@ -190,7 +190,7 @@ def test_register_user_scans(prior, template, tmp_path):
     reg = open_dataset(tmp_path / "out", "registered").load("mesh")
     _check_detail_files(tmp_path / "out/meshes", reg, template)
     assert reg.source_kind == "user" and np.isnan(reg.error_mean)
-    from fv_training.registration.pipeline import ground_truth_error
+    from fv_training.registration import ground_truth_error
 
     assert ground_truth_error(reg.vertices, scan.gt_vertices, template.triangles)[0] < 1.5
     summary = register_scan_files([tmp_path / "cloud.ply"], tmp_path / "out2", RegisterConfig(),
@@ -208,7 +208,7 @@ def test_template_sha256_follows_only_what_registration_reads(tmp_path):
 
     from fv_runtime.bundle import default_bundle_path, load_bundle, sha256_file
     from fv_runtime.contract import Names
-    from fv_training.registration.pipeline import template_sha256
+    from fv_training.registration import template_sha256
 
     original = load_bundle(None)
     copy = tmp_path / "bundle"

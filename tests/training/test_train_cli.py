@@ -47,7 +47,7 @@ def test_every_dataclass_option_has_its_docstring_as_help():
     from fv_training.synth.coarse_capture import CoarseConfig
     from fv_training.synth.detailed_scan import DetailedConfig
     from fv_training.models.paper_base_model import PaperBaseConfig
-    from fv_training.registration.pipeline import RegisterConfig
+    from fv_training.registration import RegisterConfig
 
     for cls in (BaseBuildConfig, PaperBaseConfig, CoarseConfig, DetailedConfig, RegisterConfig):
         docs = attribute_docs(cls)

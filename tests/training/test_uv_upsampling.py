@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from fv_runtime.render import vertex_normals
-from fv_training.registration.nonrigid_icp import mesh_edges
-from fv_training.registration.pipeline import Template, surface_distance_mm
+from fv_training.registration.mesh_tools import mesh_edges
+from fv_training.registration import Template, surface_distance_mm
 from fv_training.registration.uv_upsampling import DetailConfig, UVGridError, build_uv_grid, refine_detail
 
 

@@ -31,7 +31,7 @@ from .models.landmark_embedding import EmbeddingError
 from .refiner.landmark_refiner import RefinerTrainConfig
 from .models.paper_base_model import PaperBaseConfig, PaperBaseError
 from .refiner.refiner_data import RefinerDataConfig
-from .registration.pipeline import RegisterConfig, RegistrationError
+from .registration import RegisterConfig, RegistrationError
 
 log = logging.getLogger("fv_training")
 
@@ -220,7 +220,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_register(args: argparse.Namespace) -> int:
-    from .registration.pipeline import register_dataset, register_scan_files
+    from .registration import register_dataset, register_scan_files
 
     if not args.verbose:  # one detector line per frame and view would drown the progress lines
         logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)

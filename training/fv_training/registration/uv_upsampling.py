@@ -27,7 +27,7 @@ import numpy as np
 
 from fv_runtime.render import vertex_normals
 
-from .nonrigid_icp import mesh_edges
+from .mesh_tools import mesh_edges
 
 #: a dense edge longer than this many grid spacings (in 3-D) crosses a seam or a hole.
 MAX_EDGE_FACTOR = 3.0
