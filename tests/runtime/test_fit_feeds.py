@@ -131,3 +131,17 @@ def test_the_first_steps_move_the_pose_only_and_adams_first_step_is_the_learning
     step = np.abs(calls[1]["pose"].astype(np.float64) - calls[0]["pose"])
     lr = [CONFIG.lr_angle] * 3 + [CONFIG.lr_translation] * 3
     np.testing.assert_allclose(step, lr, rtol=1e-3)  # Adam's first step: lr * sign(gradient)
+
+
+def test_a_photometric_stage_without_face_pixels_says_so(bundle):
+    """Face-outline landmarks collapsed onto one point leave no pixel to compare: the stage stops
+    at its first step saying why, and the fit keeps the landmark stage's result."""
+    fitter = Fitter(bundle, CONFIG)
+    scene = exact_scene(fitter, 22)
+    points = scene["face"].landmarks.copy()
+    points[list(FACE_OVAL), :2] = points[1, :2]  # the whole outline at the nose tip
+    result = fitter.fit_face(scene["image"], dataclasses.replace(scene["face"], landmarks=points))
+    photo = result.stages[-1]
+    assert photo.name == "fit_photo" and photo.iterations == 0 and photo.best_step == -1
+    assert "inside the face outline" in photo.stopped and "step 0" in photo.stopped
+    assert all(np.isfinite(v).all() for v in result.params.values())
