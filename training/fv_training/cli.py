@@ -156,7 +156,72 @@ def build_parser() -> argparse.ArgumentParser:
                    help="bundle whose detector and landmark embedding it learns (default: the embedded one)")
     add_dataclass_options(p, RefinerDataConfig)
     add_dataclass_options(p, RefinerTrainConfig, skip=("seed",))
+    _add_detail_parsers(sub)
     return parser
+
+
+def _add_detail_parsers(sub) -> None:
+    """``detail-data``, ``detail`` and ``exp``: the detail model's data and its two generators."""
+    from .detail.config import PRESETS, TrainConfig
+    from .detail.data import DetailDataConfig
+
+    p = sub.add_parser("detail-data", help="UV maps of base fits and detailed faces for the detail model (resumable)")
+    p.add_argument("-o", "--out", type=Path, required=True, help="data folder")
+    p.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
+                   help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
+    p.add_argument("--bundle", type=Path, default=None, help="bundle whose model and UVs the maps use (default: embedded)")
+    add_dataclass_options(p, DetailDataConfig)
+    for name, what in (("detail", "train G_detail (base maps -> detailed geometry and texture)"),
+                       ("exp", "train G_exp (detailed neutral + base expression -> refined expression geometry)")):
+        q = sub.add_parser(name, help=what + "; resumable")
+        q.add_argument("data", type=Path, help="data folder (fv-train detail-data)")
+        q.add_argument("-o", "--out", type=Path, required=True, help="run folder (checkpoint, log, sample grids)")
+        q.add_argument("--config", dest="preset", choices=sorted(PRESETS), default=None,
+                       help="network size: tiny (tests), cpu (default; about two hours on 2 cores), full (GPUs)")
+        q.add_argument("--device", default="cpu", help="torch device (default cpu; cuda with torchrun: one per process)")
+        add_dataclass_options(q, TrainConfig, skip=("kind", "preset", "resolution"))
+
+
+def _cmd_detail_data(args: argparse.Namespace) -> int:
+    from fv_runtime.bundle import load_bundle
+
+    from .detail.data import DetailDataConfig, build_detail_data
+
+    config = DetailDataConfig(**{k: v for k, v in _options(args, DetailDataConfig).items() if v is not None})
+    t0 = time.perf_counter()
+
+    def progress(what, done, total):
+        log.info("detail data: %d / %d %s (%.0f s)", done, total, what, time.perf_counter() - t0)
+
+    out = build_detail_data(args.out, load_face_prior(args.prior), load_bundle(args.bundle), config, progress)
+    log.info("wrote %s in %.1f s", out, time.perf_counter() - t0)
+    return 0
+
+
+def _cmd_train_generator(args: argparse.Namespace) -> int:
+    import json
+
+    from .detail.config import TrainConfig
+    from .detail.data import MANIFEST, DetailDataError
+    from .detail.train import train
+
+    manifest = args.data / MANIFEST
+    if not manifest.is_file():
+        raise DetailDataError(f"{args.data} is not a detail data folder (no {MANIFEST}); build it with fv-train detail-data")
+    resolution = json.loads(manifest.read_text(encoding="utf-8"))["config"]["resolution"]
+    options = {**_options(args, TrainConfig), "kind": args.command, "preset": args.preset, "resolution": resolution}
+    config = TrainConfig.from_options(**options)
+    t0 = time.perf_counter()
+    last = [0.0]
+
+    def progress(step, total, rate):
+        if time.perf_counter() - last[0] > 30 or step == total:
+            last[0] = time.perf_counter()
+            log.info("%s: step %d / %d, %.2f steps/s", args.command, step, total, rate)
+
+    trainer = train(config, args.data, args.out, args.device, progress)
+    log.info("trained %s to step %d in %s (%.1f s)", args.command, trainer.step, args.out, time.perf_counter() - t0)
+    return 0
 
 
 def _save(model, out: Path) -> None:
@@ -275,7 +340,8 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose)
     commands = {"base": _cmd_base, "embed": _cmd_embed, "synth": _cmd_synth, "register": _cmd_register,
-                "refiner": _cmd_refiner}
+                "refiner": _cmd_refiner, "detail-data": _cmd_detail_data, "detail": _cmd_train_generator,
+                "exp": _cmd_train_generator}
     try:
         return commands[args.command](args)
     except (BuildConfigError, PriorError, ModelFileError, OSError, EmbeddingError, CoarseConfigError,

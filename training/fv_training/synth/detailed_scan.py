@@ -169,11 +169,22 @@ def sample_name(identity: int, expression: int) -> str:
 
 
 @dataclass(frozen=True)
-class _Person:
-    identity: np.ndarray  # [n, 3] float32 neutral face
-    jacobians: np.ndarray  # [n, 3, 3] float32
-    neutral_area: np.ndarray  # [n] float64 one-ring areas of the neutral face
-    albedo: np.ndarray  # [T, T, 3] float32 sRGB in template UV, pores darkened
+class Person:
+    """One synthetic person of the detailed set (what their 21 scans share).
+
+    Attributes:
+        identity: ``[n, 3] float32`` the neutral face in the template topology (cm).
+        jacobians: ``[n, 3, 3] float32`` the deformation-transfer Jacobians of the expressions.
+        neutral_area: ``[n] float64`` one-ring areas of the neutral face.
+        albedo: ``[T, T, 3] float32`` sRGB albedo in the template's UV (row 0 at v = 1), pores darkened.
+        detail: the fine detail (:class:`~fv_training.synth.scan_detail.PersonDetail`).
+        record: JSON-friendly record of the draws.
+    """
+
+    identity: np.ndarray
+    jacobians: np.ndarray
+    neutral_area: np.ndarray
+    albedo: np.ndarray
     detail: PersonDetail
     record: dict
 
@@ -188,7 +199,7 @@ def _ring_areas(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return np.bincount(triangles.ravel(), np.repeat(a, 3), minlength=len(vertices))
 
 
-def _person(prior: FacePrior, identity: int, config: DetailedConfig) -> _Person:
+def synth_person(prior: FacePrior, identity: int, config: DetailedConfig) -> Person:
     """The identity-level synthesis of ``identity`` (cached: the last person only)."""
     key = (identity, config.seed, config.texture_size, config.pore_resolution, config.pore_depth_mm,
            config.wrinkle_depth_mm)
@@ -206,7 +217,7 @@ def _person(prior: FacePrior, identity: int, config: DetailedConfig) -> _Person:
     pores = pore_map(d_params, layout, cm_per_uv, config.pore_resolution)
     albedo = darken_pores(render_albedo_uv(a_params, layout, config.texture_size), pores, d_params.pore_depth)
     a_record = {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in asdict(a_params).items()}
-    person = _Person(
+    person = Person(
         identity=shape,
         jacobians=transfer_jacobians(prior, shape),
         neutral_area=_ring_areas(shape, prior.triangles),
@@ -308,17 +319,30 @@ def _texture(albedo: np.ndarray, cell_uv: np.ndarray, covered: np.ndarray, size:
     return np.round(np.clip(img, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+def expression_surface(prior: FacePrior, person: Person, identity: int, expression: int,
+                       config: DetailedConfig) -> tuple[np.ndarray, dict, np.ndarray]:
+    """The smooth surface of ``person`` (identity number ``identity``) in ``expression``:
+    (``[n, 3]`` vertices in the template topology and frame, cm; the expression's blendshape
+    weights; ``[n] float64`` the wrinkle gate per vertex, 1 + the local compression against the
+    neutral face over 0.1, clipped to [0.5, 1.5]). Deterministic like the scans."""
+    r_weights = np.random.default_rng(np.random.SeedSequence([config.seed, identity, expression + 1]).spawn(4)[0])
+    weights = expression_weight_dict(expression, r_weights, config.expression_jitter)
+    surface = person.identity + offsets_from_weights(prior, person.identity, weights, person.jacobians)
+    area = _ring_areas(surface, prior.triangles)
+    compression = 1.0 - np.sqrt(area / np.maximum(person.neutral_area, 1e-12))  # > 0: compressed
+    return surface, weights, 1.0 + np.clip(compression / 0.1, -0.5, 0.5)
+
+
 def make_detailed_scan(prior: FacePrior, index: int, config: DetailedConfig) -> DetailedScan:
     """Synthesize sample ``index`` of ``config.names()`` (identity ``index // 21``, expression
     ``index % 21``); deterministic for given (seed, identity, expression) and settings."""
     if not 0 <= index < config.n_identities * N_EXPRESSIONS:
         raise DetailedConfigError(f"sample index {index} outside 0..{config.n_identities * N_EXPRESSIONS - 1}")
     ident, expr = divmod(int(index), N_EXPRESSIONS)
-    person = _person(prior, ident, config)
-    r_weights, r_pose, r_noise, r_holes = (np.random.default_rng(s) for s in
-                                           np.random.SeedSequence([config.seed, ident, expr + 1]).spawn(4))
-    weights = expression_weight_dict(expr, r_weights, config.expression_jitter)
-    surface = person.identity + offsets_from_weights(prior, person.identity, weights, person.jacobians)
+    person = synth_person(prior, ident, config)
+    _, r_pose, r_noise, r_holes = (np.random.default_rng(s) for s in
+                                   np.random.SeedSequence([config.seed, ident, expr + 1]).spawn(4))
+    surface, weights, gate_v = expression_surface(prior, person, ident, expr, config)
     tris = prior.triangles
 
     # 1. cylindrical grid
@@ -360,9 +384,6 @@ def make_detailed_scan(prior: FacePrior, index: int, config: DetailedConfig) -> 
         holes.append({"centre": [round(float(c), 4) for c in centre], "radius_cm": round(rad, 4)})
 
     # 3. detail and noise along the normal
-    area = _ring_areas(surface, tris)
-    compression = 1.0 - np.sqrt(area / np.maximum(person.neutral_area, 1e-12))  # > 0: compressed
-    gate_v = 1.0 + np.clip(compression / 0.1, -0.5, 0.5)
     gate = np.einsum("mk,mk->m", bary, gate_v[corners])
     detail = person.detail.displacement(tuv, wrinkle_activations(weights), gate).astype(np.float64)
     noise = r_noise.normal(0.0, config.noise_mm / 10.0, len(point))
