@@ -14,6 +14,7 @@ from fv_runtime.logs import setup_logging
 
 from .base_model_file import BaseModelArrays, ModelFileError
 from .bundle_writer import write_base_bundle
+from .detail_networks import NetConfigError
 from .onnx_graphs import ExportError
 
 log = logging.getLogger("fv_export")
@@ -60,7 +61,25 @@ def build_parser() -> argparse.ArgumentParser:
                                            "(in place; for bundles written by an older fv)")
     p.add_argument("--bundle", type=Path, required=True, help="bundle directory (in place)")
     p.add_argument("--seed", type=int, default=0, help="seed of the autograd parity check (default 0)")
+    p = sub.add_parser("detail", help="add trained detail generators (fv-train detail / exp) to a bundle")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add them to (in place)")
+    p.add_argument("--detail", type=Path, default=None, metavar="GENERATOR",
+                   help="G_detail: generator.pt of an fv-train detail run")
+    p.add_argument("--exp", type=Path, default=None, metavar="GENERATOR", help="G_exp: generator.pt of an fv-train exp run")
+    p.add_argument("--seed", type=int, default=0, help="seed of the parity checks against torch (default 0)")
     return parser
+
+
+def _cmd_detail(args: argparse.Namespace) -> int:
+    from .detail_bundle import add_detail_model
+
+    files = {k: v for k, v in (("detail", args.detail), ("exp", args.exp)) if v is not None}
+    if not files:
+        raise ExportError("give --detail GENERATOR, --exp GENERATOR or both")
+    errors = add_detail_model(args.bundle, files, seed=args.seed)
+    log.info("added %s to %s (largest relative error against torch %.1e)", ", ".join(files), args.bundle,
+             max(errors.values()))
+    return 0
 
 
 def _cmd_grad_graphs(args: argparse.Namespace) -> int:
@@ -115,8 +134,8 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     try:
         return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner,
-                "grad-graphs": _cmd_grad_graphs}[args.command](args)
-    except (ModelFileError, ExportError, BundleError, OSError) as exc:
+                "grad-graphs": _cmd_grad_graphs, "detail": _cmd_detail}[args.command](args)
+    except (ModelFileError, ExportError, BundleError, OSError, NetConfigError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1
 

@@ -11,7 +11,9 @@ of ``Manifest.dims`` (for example ``["n_vertices", 3]``) or one of :data:`DYNAMI
 that each call chooses (the number of pixels a photometric gradient graph is fed).
 
 Contract history: 1.0 base model; 1.1 adds the fitting graphs (detector, landmarks, gradient
-graphs with dynamic dims) and the landmark embedding arrays.
+graphs with dynamic dims) and the landmark embedding arrays; 1.2 adds the detail model (graphs of
+role ``vjp``, the generators' weights, the UV mask and mean geometry map, ``model["detail"]``;
+:class:`DetailNames`). A runtime of 1.2 reads 1.0 and 1.1 bundles: they have no detail model.
 
 The manifest declares the arrays a bundle has; none is required by name. ``landmarks_68`` in
 particular is absent from a bundle whose source model has no 68 Multi-PIE points (a FaceVerse
@@ -26,9 +28,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
-CONTRACT_VERSION = "1.1"
+CONTRACT_VERSION = "1.2"
 MANIFEST_NAME = "manifest.json"
-GRAPH_ROLES = ("forward", "grad")
+#: ``forward``: maps inputs to outputs; ``grad``: returns a loss and its gradients; ``vjp``: returns
+#: outputs and the vector-Jacobian product with a given output gradient (``grad_<output>`` in)
+GRAPH_ROLES = ("forward", "grad", "vjp")
 DTYPES = ("float16", "float32", "int32", "int64", "uint8")
 # ONNX metadata_props keys that every graph of a bundle carries.
 META_GRAPH_NAME = "fv.graph_name"
@@ -292,3 +296,30 @@ class Names:
         "exp": ("exp_basis", "exp_std", "n_exp"),
         "tex": ("tex_basis", "tex_std", "n_tex"),
     }
+
+
+class DetailNames:
+    """Names of the detail model part of a bundle (contract 1.2), for a generator ``kind``
+    (``"detail"``: ``G_detail``; ``"exp"``: ``G_exp``). ``model["detail"]`` describes it:
+    ``resolution``, ``map_units`` (``geometry_scale``: network units per cm of a geometry offset
+    from the mean face; texture ``2t-1``) and ``generators`` (kind -> ``z_dim``, ``in_channels``,
+    ``out_channels``, ``noise_shapes``, ``feature_shapes``, the network settings, provenance)."""
+
+    KINDS = ("detail", "exp")
+    UV_SIZE = "uv_size"  # dims symbol: the side R of the detail model's UV maps
+    MASK = "detail_mask"  # [uv_size, uv_size] uint8: 1 inside the UV mask
+    MEAN_GEOMETRY = "detail_mean_geometry"  # [3, uv_size, uv_size] float32: the mean face's geometry map, cm
+
+    @staticmethod
+    def graph(kind: str, what: str) -> str:
+        """``g_<kind>_<what>``; ``what`` is ``encoder``, ``forward`` or ``vjp``."""
+        return f"g_{kind}_{what}"
+
+    @staticmethod
+    def weights(kind: str) -> str:
+        """The flat ``float32`` weight array of a generator, which its graphs reference."""
+        return f"g_{kind}_weights"
+
+    @staticmethod
+    def z(kind: str) -> str:
+        return f"z_{kind}"

@@ -7,15 +7,13 @@ import json
 import numpy as np
 import pytest
 import torch
-
 from fv_export.bundle_writer import write_base_bundle
+from fv_export.detail_networks import ConditionalGenerator, Discriminator, NetConfig, NetConfigError
 from fv_runtime.bundle import load_bundle
 from fv_training.detail.config import TrainConfig, TrainConfigError
 from fv_training.detail.data import DetailDataConfig, DetailDataError, build_detail_data
 from fv_training.detail.dataset import DetailDataset, from_net_geometry
-from fv_training.detail.losses import (PathLength, discriminator_gan_loss, generator_gan_loss, masked_mse,
-                                       r1_penalty)
-from fv_training.detail.networks import ConditionalGenerator, Discriminator, NetConfig, NetConfigError
+from fv_training.detail.losses import PathLength, discriminator_gan_loss, generator_gan_loss, masked_mse, r1_penalty
 from fv_training.detail.train import DetailTrainer, train
 from fv_training.models.base_model import BaseBuildConfig, build_base_model
 from fv_training.models.ict_prior import load_face_prior

@@ -15,7 +15,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
-from .networks import NetConfig
+from fv_export.detail_networks import NetConfig
 
 #: preset -> NetConfig fields (resolution and channels come from the data and the generator kind)
 PRESETS: dict[str, dict[str, Any]] = {
@@ -93,7 +93,7 @@ class TrainConfig:
 
     @property
     def net(self) -> NetConfig:
-        """The generator's :class:`~fv_training.detail.networks.NetConfig`."""
+        """The generator's :class:`~fv_export.detail_networks.NetConfig`."""
         cin, cout = CHANNELS[self.kind]
         return NetConfig(resolution=self.resolution, in_channels=cin, out_channels=cout, **PRESETS[self.preset])
 

@@ -26,6 +26,9 @@ import torch
 from .data import MANIFEST, DetailDataError
 
 GEOMETRY_SCALE = 0.5  # network units per cm of a geometry offset
+#: the units above as the generator files and the bundle record them
+MAP_UNITS = {"geometry_scale": GEOMETRY_SCALE, "geometry": "offset from the mean face's geometry map, cm x scale",
+             "texture": "2t-1"}
 COARSE_FRACTION = 0.5
 KINDS = ("detail", "exp")
 

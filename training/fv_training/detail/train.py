@@ -4,7 +4,9 @@ regularisation with the learning-rate and beta correction, an EMA of the generat
 losses of :mod:`.losses`.
 
 A run folder holds ``checkpoint.pt`` (everything needed to go on: networks, EMA, optimisers,
-random states, the step and the settings; written atomically), ``log.jsonl`` (the losses every
+random states, the step and the settings; written atomically), ``generator.pt`` (the EMA
+generator with its settings and map units, what ``fv-export detail`` reads; written with every
+checkpoint), ``log.jsonl`` (the losses every
 ``log_interval`` steps), ``samples/step_NNNNNN.png`` (a grid of fixed conditions, the EMA
 generator's outputs and the targets) and ``config.json``. Starting again in the same folder goes
 on where the checkpoint stopped, and refuses other settings.
@@ -29,17 +31,17 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fv_export.detail_networks import ConditionalGenerator, Discriminator, save_generator
 from fv_export.uv_ops import normal_map
 from fv_runtime.atomic import write_bytes_atomic, write_text_atomic
 
 from .config import TrainConfig
-from .dataset import Batch, DetailDataset, from_net_texture
+from .dataset import MAP_UNITS, Batch, DetailDataset, from_net_texture
 from .losses import PathLength, discriminator_gan_loss, generator_gan_loss, masked_mse, r1_penalty
-from .networks import ConditionalGenerator, Discriminator
 
 log = logging.getLogger(__name__)
 
-CHECKPOINT, LOG, CONFIG = "checkpoint.pt", "log.jsonl", "config.json"
+CHECKPOINT, LOG, CONFIG, GENERATOR = "checkpoint.pt", "log.jsonl", "config.json", "generator.pt"
 BETAS = (0.0, 0.99)
 
 
@@ -252,9 +254,13 @@ class DetailTrainer:
         self.step = int(state["step"])
 
     def save(self, folder: Path) -> None:
+        """Write the checkpoint and the EMA generator's file (:func:`save_generator`)."""
         buf = io.BytesIO()
         torch.save(self.state(), buf)
         write_bytes_atomic(folder / CHECKPOINT, buf.getvalue())
+        meta = {"training": self.config.to_dict(), "step": self.step, "processes": world()[1],
+                "data": self.data.manifest}
+        save_generator(folder / GENERATOR, self.G_ema, self.config.kind, MAP_UNITS, meta)
 
     # ------------------------------------------------------------------ samples
     @torch.no_grad()

@@ -28,8 +28,7 @@ from dataclasses import asdict, dataclass
 import torch
 from torch import nn
 
-from .layers import EqualConv2d, EqualLinear, ResDown, StyledLayer, ToMaps, Upsample, lrelu
-
+from .detail_layers import EqualConv2d, EqualLinear, ResDown, StyledLayer, ToMaps, Upsample, lrelu
 
 #: initial scale of the output layers of a residual generator (its untrained output is close to
 #: its condition)
@@ -197,6 +196,16 @@ class ConditionalGenerator(nn.Module):
             out = out + condition[:, :self.cfg.out_channels]
         return out if mask is None else out * mask
 
+    def encode(self, condition: torch.Tensor) -> list[torch.Tensor]:
+        """The encoder's features of ``condition`` (4 first)."""
+        return self.encoder(condition)
+
+    def synthesize_z(self, z: torch.Tensor, features: list[torch.Tensor], noise: list[torch.Tensor],
+                     condition: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+        """:meth:`synthesize` of the style of ``z [B, z_dim]`` (no truncation): what the fitting
+        graphs differentiate."""
+        return self.synthesize(self.mapping(z), features, noise, condition, mask)
+
     def forward(self, condition: torch.Tensor, z: torch.Tensor, noise: list[torch.Tensor] | None = None,
                 mask: torch.Tensor | None = None, truncation: float = 1.0, return_w: bool = False):
         if condition.shape[1:] != (self.cfg.in_channels, self.cfg.resolution, self.cfg.resolution):
@@ -245,5 +254,47 @@ class Discriminator(nn.Module):
         return self.out(self.fc(x.flatten(1))).squeeze(1)
 
 
-__all__ = ["ConditionEncoder", "ConditionalGenerator", "Discriminator", "MappingNetwork", "NetConfig",
-           "NetConfigError", "lrelu"]
+GENERATOR_FORMAT = "fv-detail-generator/1"
+KINDS = ("detail", "exp")
+
+
+def save_generator(path, generator: ConditionalGenerator, kind: str, maps: dict, meta: dict) -> None:
+    """Write a trained generator (``torch.save`` through a temporary file): its ``kind``
+    (``"detail"``: ``G_detail``, ``"exp"``: ``G_exp``), network settings and weights, the map
+    normalisation it was trained with (``maps``: ``geometry_scale`` network units per cm of a
+    geometry offset from the mean face, ``texture`` ``"2t-1"``) and ``meta`` (training settings,
+    data provenance)."""
+    from pathlib import Path
+
+    if kind not in KINDS:
+        raise NetConfigError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    torch.save({"format": GENERATOR_FORMAT, "kind": kind, "net": generator.cfg.to_dict(),
+                "state": {k: v.detach().cpu() for k, v in generator.state_dict().items()}, "maps": dict(maps),
+                "meta": dict(meta)}, tmp)
+    tmp.replace(path)
+
+
+def load_generator(path) -> tuple[ConditionalGenerator, dict]:
+    """``(generator in eval mode, the rest of the file: kind, net, maps, meta)`` of
+    :func:`save_generator`'s file; raises :class:`NetConfigError` for anything else."""
+    import pickle
+    from pathlib import Path
+
+    try:
+        blob = torch.load(Path(path), map_location="cpu", weights_only=True)
+        if blob.get("format") != GENERATOR_FORMAT:
+            raise KeyError("format")
+        g = ConditionalGenerator(NetConfig(**blob["net"]))
+        g.load_state_dict(blob["state"])
+    except FileNotFoundError:
+        raise NetConfigError(f"{path} does not exist") from None
+    except (OSError, RuntimeError, KeyError, TypeError, ValueError, AttributeError, pickle.UnpicklingError) as exc:
+        raise NetConfigError(f"{path} is not a detail generator file (fv-train detail / exp): {exc}") from None
+    info = {k: blob[k] for k in ("kind", "net", "maps", "meta")}
+    return g.eval().requires_grad_(False), info
+
+
+__all__ = ["ConditionEncoder", "ConditionalGenerator", "Discriminator", "GENERATOR_FORMAT", "MappingNetwork",
+           "NetConfig", "NetConfigError", "load_generator", "lrelu", "save_generator"]

@@ -1,0 +1,61 @@
+"""Decompositions of the backward ATen ops that ``torch._decomp.core_aten_decompositions`` leaves
+alone, so that a traced gradient (``make_fx`` of ``torch.func.vjp`` or ``grad``) exports to ONNX
+as ordinary forward ops (docs/design.md §4).
+
+- ``aten.convolution_backward``: the gradient with respect to the input is a transposed
+  convolution with the same weight (of a convolution), or a convolution (of a transposed
+  convolution); with respect to the weight, a convolution over the batch axis (groups 1, no
+  transposition); with respect to the bias, a sum.
+
+:func:`gradient_decompositions` is the table to trace with.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch._decomp import core_aten_decompositions
+
+aten = torch.ops.aten
+
+
+def _conv_input_grad(grad_output, input, weight, stride, padding, dilation, transposed, groups):
+    """``d loss / d input`` of ``conv2d`` (``transposed`` False) or ``conv_transpose2d``."""
+    if transposed:
+        return F.conv2d(grad_output, weight, None, stride, padding, dilation, groups)
+    k = weight.shape[2:]
+    out = grad_output.shape[2:]
+    output_padding = [int(input.shape[2 + i]) - ((int(out[i]) - 1) * stride[i] - 2 * padding[i] + dilation[i] * (k[i] - 1)
+                                                   + 1) for i in range(2)]
+    return F.conv_transpose2d(grad_output, weight, None, stride, padding, output_padding, groups, dilation)
+
+
+def _conv_weight_grad(grad_output, input, weight, stride, padding, dilation, transposed, groups):
+    """``d loss / d weight`` of a plain ``conv2d`` (groups 1): the input and the output gradient
+    correlated over the batch axis."""
+    if transposed or groups != 1:
+        raise NotImplementedError("weight gradients of grouped or transposed convolutions are not decomposed")
+    g = F.conv2d(input.transpose(0, 1), grad_output.transpose(0, 1), None, dilation, padding, stride)
+    return g.transpose(0, 1)[:, :, : weight.shape[2], : weight.shape[3]]
+
+
+def convolution_backward(grad_output, input, weight, bias_sizes, stride, padding, dilation, transposed, output_padding,
+                         groups, output_mask):
+    """The decomposition of ``aten.convolution_backward`` (2-D convolutions)."""
+    if len(weight.shape) != 4:
+        raise NotImplementedError("only 2-D convolutions are decomposed")
+    grad_input = grad_weight = grad_bias = None
+    if output_mask[0]:
+        grad_input = _conv_input_grad(grad_output, input, weight, stride, padding, dilation, transposed, groups)
+    if output_mask[1]:
+        grad_weight = _conv_weight_grad(grad_output, input, weight, stride, padding, dilation, transposed, groups)
+    if output_mask[2]:
+        grad_bias = grad_output.sum(dim=(0, 2, 3))
+    return grad_input, grad_weight, grad_bias
+
+
+def gradient_decompositions() -> dict:
+    """``core_aten_decompositions()`` plus :func:`convolution_backward`."""
+    table = dict(core_aten_decompositions())
+    table[aten.convolution_backward.default] = convolution_backward
+    return table
