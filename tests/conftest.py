@@ -14,7 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from synthetic import tiny_model  # noqa: E402
+from synthetic import tiny_generator, tiny_model  # noqa: E402
 
 SEED_VARIABLE = "FV_TEST_SEED"
 
@@ -53,3 +53,20 @@ def bundle_copy(tiny_bundle_dir, tmp_path) -> Path:
     dst = tmp_path / "bundle"
     shutil.copytree(tiny_bundle_dir, dst)
     return dst
+
+
+@pytest.fixture(scope="session")
+def detail_bundle_dir(tmp_path_factory) -> Path:
+    """The tiny bundle with tiny G_detail and G_exp generators (read-only use)."""
+    from fv_export.bundle_writer import write_base_bundle
+    from fv_export.detail_bundle import add_detail_model
+    from fv_export.detail_networks import save_generator
+
+    root = tmp_path_factory.mktemp("detail")
+    bundle = write_base_bundle(tiny_model(), root / "bundle")
+    files = {}
+    for kind in ("detail", "exp"):
+        files[kind] = root / f"{kind}.pt"
+        save_generator(files[kind], tiny_generator(kind), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
+    add_detail_model(bundle, files)
+    return bundle

@@ -180,3 +180,26 @@ def find_ict_prior_dir() -> Path | None:
         if c and (Path(c) / "ict_face_model.npz").is_file():
             return Path(c)
     return None
+
+
+DETAIL_R = 16  # the tiny detail generators' UV-map side
+
+
+def tiny_generator(kind: str, seed: int = 0):
+    """A tiny generator whose noise strengths are not zero (as after training), so that the
+    noise gradients are tested too."""
+    import torch
+
+    from fv_export.detail_networks import ConditionalGenerator, NetConfig
+
+    torch.manual_seed(seed)
+    out = 6 if kind == "detail" else 3
+    g = ConditionalGenerator(NetConfig(resolution=DETAIL_R, in_channels=6, out_channels=out, z_dim=16, w_dim=16,
+                                       mapping_layers=2, channel_base=128, channel_max=16))
+    with torch.no_grad():
+        for name, p in g.named_parameters():
+            if name.endswith("noise_strength"):
+                p.fill_(0.3)
+            if "to_maps" in name and name.endswith("weight"):
+                p.mul_(50.0)  # outputs that depend visibly on z and the noise
+    return g.eval()

@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
     p.add_argument("--scale", type=float, default=None, help="coefficient standard deviation (default 1)")
     p.add_argument("--neutral", action="store_true", default=None, help="neutral expression")
+    p.add_argument("--details", type=int, default=None, metavar="K",
+                   help="also K random detail codes over each face (needs a bundle with a detail model)")
     return parser
 
 
@@ -91,7 +93,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
 def _cmd_sample(args: argparse.Namespace) -> int:
     from .sample import write_samples
 
-    config = SampleConfig.from_options(seed=args.seed, count=args.count, scale=args.scale, neutral=args.neutral)
+    config = SampleConfig.from_options(seed=args.seed, count=args.count, scale=args.scale, neutral=args.neutral,
+                                       details=args.details)
     model = FaceModel.load(args.bundle)
     paths = write_samples(model, config, args.out)
     log.info("wrote %d face(s) to %s", len(paths), args.out)

@@ -30,6 +30,7 @@ from .meshio import obj_text
 from .model import FaceModel
 from .raster import rasterize
 from .render import render_colours, render_texture, vertex_normals
+from .uv_maps import dilate_into
 from .sh import shade
 
 MESH_OBJ, MESH_MTL, TEXTURE_PNG, MATERIAL = "mesh.obj", "mesh.mtl", "texture.png", "face"
@@ -56,25 +57,6 @@ def _camera_normals(result: FitResult, triangles: np.ndarray) -> np.ndarray:
     """``[n, 3] float32`` unit vertex normals of the fitted mesh in camera space."""
     r = euler_to_matrix(result.params["pose"][:3])
     return (vertex_normals(result.vertices, triangles) @ r.T).astype(np.float32)
-
-
-def _dilate(colour: np.ndarray, covered: np.ndarray, pixels: int) -> np.ndarray:
-    """Fill uncovered texels of ``colour [S, S, 3] float32`` from covered neighbours, one ring
-    per step for ``pixels`` steps; what is still empty gets the mean covered colour."""
-    filled = covered.copy()
-    out = np.where(covered[..., None], colour, 0.0).astype(np.float32)
-    for _ in range(pixels):
-        num = cv2.boxFilter(out, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
-        den = cv2.boxFilter(filled.astype(np.float32), -1, (3, 3), normalize=False,
-                            borderType=cv2.BORDER_CONSTANT)
-        new = ~filled & (den > 0.5)
-        if not new.any():
-            break
-        out[new] = num[new] / den[new][:, None]
-        filled |= new
-    if covered.any():
-        out[~filled] = colour[covered].mean(axis=0)
-    return out
 
 
 def _affine_barycentrics(corners: np.ndarray, t: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -222,7 +204,7 @@ def unwrap_texture(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarr
     map_y = np.where(inside, sy - 0.5, -1.0).astype(np.float32)
     photo = cv2.remap(image_rgb, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     colour = albedo + weight[..., None] * (photo.astype(np.float32) * np.float32(1 / 255) - albedo)
-    colour = _dilate(colour, covered, DILATE_PIXELS)
+    colour = dilate_into(colour, covered, DILATE_PIXELS)
     texture = np.round(np.clip(colour, 0.0, 1.0) * 255.0).astype(np.uint8)
     return texture, weight
 

@@ -1,4 +1,6 @@
-"""``fv-runtime sample``: random faces from the base model, written as OBJ files."""
+"""``fv-runtime sample``: random faces from the base model, written as OBJ files, and with
+``details`` random detail codes of the bundle's detail model over each (paper §4.2: the detail
+is parameter-changeable; ``z`` and the noise maps from N(0, 1))."""
 
 from __future__ import annotations
 
@@ -11,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .config import SampleConfig
+from .detail_outputs import write_detail_mesh
 from .meshio import write_obj
 from .model import FaceModel
 
@@ -32,9 +35,28 @@ def sample_faces(model: FaceModel, config: SampleConfig) -> list[dict[str, np.nd
     return out
 
 
+def detailed_faces(details, face, exp_offset: np.ndarray, count: int, seed: int, index: int):
+    """``count`` random detailed versions of a base ``face`` (its neutral geometry ``vertices -
+    exp_offset`` and albedo): ``G_detail`` with fresh latents, then ``G_exp`` with
+    ``exp_offset [n, 3]`` where the bundle has it. Yields ``(texel positions [m, 3], texture [R, R,
+    3] uint8, {kind: latent})``; version ``k`` depends only on ``(seed, index, k)``."""
+    condition = details.detail_condition(face.vertices - exp_offset, face.colours)
+    for k in range(count):
+        rng = np.random.default_rng([seed, index, k, 1])
+        latents = {"detail": details.random_latent("detail", rng)}
+        maps = details.generate("detail", condition, latents["detail"])
+        geometry = maps
+        if details.has("exp"):
+            latents["exp"] = details.random_latent("exp", rng)
+            geometry = details.generate("exp", details.exp_condition(maps, exp_offset), latents["exp"])
+        yield details.texel_positions(geometry), details.texture_image(maps), latents
+
+
 def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list[Path]:
     """Write ``face_NNN.obj`` (UVs, per-vertex colours) and ``face_NNN.json`` (coefficients)
-    for each sample, plus ``sample.json`` (resolved config, bundle sha256) into ``out_dir``.
+    for each sample, plus ``sample.json`` (resolved config, bundle sha256) into ``out_dir``; with
+    ``config.details``, also ``face_NNN_detail_KK.obj`` (+ ``.mtl``, ``_texture.png``: the
+    UV-grid mesh of the detail model's maps) and ``face_NNN_detail_KK.json`` (its latents).
 
     All files are first written to a staging folder inside ``out_dir`` and moved into place
     only once every one is complete. Returns the OBJ paths.
@@ -43,6 +65,11 @@ def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list
     out_dir.mkdir(parents=True, exist_ok=True)
     samples = sample_faces(model, config)
     units = model.bundle.manifest.model.get("units", "?")
+    details = None
+    if config.details:
+        from .detail_model import DetailModel
+
+        details = DetailModel(model.bundle)
     stage = Path(tempfile.mkdtemp(prefix=".fv-sample.", dir=out_dir))
     try:
         for i, coeffs in enumerate(samples):
@@ -59,6 +86,16 @@ def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list
             )
             coeff_lists = {k: v.tolist() for k, v in coeffs.items()}
             (stage / f"{name}.json").write_text(json.dumps(coeff_lists) + "\n", encoding="utf-8")
+            if details is not None:
+                exp_offset = face.vertices - model.evaluate(coeffs["shape"], None, coeffs["tex"]).vertices
+                for k, (verts, texture, latents) in enumerate(
+                        detailed_faces(details, face, exp_offset, config.details, config.seed, i)):
+                    stem = f"{name}_detail_{k:02d}"
+                    write_detail_mesh(stage, stem, verts, details.layout, texture,
+                                      header=f"fv sample {i}, detail {k} (seed {config.seed}), units {units}\n"
+                                             f"bundle sha256 {model.bundle.sha256}")
+                    (stage / f"{stem}.json").write_text(json.dumps({kind: lat.to_dict() for kind, lat in latents.items()})
+                                                        + "\n", encoding="utf-8")
             log.info("face %d/%d", i + 1, config.count)
         summary = {"config": config.to_dict(), "bundle": str(model.bundle.root), "bundle_sha256": model.bundle.sha256}
         (stage / "sample.json").write_text(json.dumps(summary, indent=2) + "\n", encoding="utf-8")

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 #: a UV-grid edge longer than this many grid spacings (in 3-D) crosses a seam or a hole.
@@ -204,6 +205,25 @@ def build_uv_layout(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
     faces[flip] = faces[flip][:, [0, 2, 1]]
     return UVLayout(size=size, texel=cell.astype(np.int32), triangle=t_of.astype(np.int64), bary=bary,
                     corners=tri[t_of], triangles=faces)
+
+
+def dilate_into(colour: np.ndarray, covered: np.ndarray, pixels: int) -> np.ndarray:
+    """Fill uncovered texels of ``colour [S, S, 3] float32`` from covered neighbours, one ring
+    per step for ``pixels`` steps; what is still empty gets the mean covered colour."""
+    filled = covered.copy()
+    out = np.where(covered[..., None], colour, 0.0).astype(np.float32)
+    for _ in range(pixels):
+        num = cv2.boxFilter(out, -1, (3, 3), normalize=False, borderType=cv2.BORDER_CONSTANT)
+        den = cv2.boxFilter(filled.astype(np.float32), -1, (3, 3), normalize=False,
+                            borderType=cv2.BORDER_CONSTANT)
+        new = ~filled & (den > 0.5)
+        if not new.any():
+            break
+        out[new] = num[new] / den[new][:, None]
+        filled |= new
+    if covered.any():
+        out[~filled] = colour[covered].mean(axis=0)
+    return out
 
 
 def normal_map(geometry: np.ndarray, mask: np.ndarray) -> np.ndarray:

@@ -11,27 +11,13 @@ import torch
 from fv_export.cli import main
 from fv_export.detail_bundle import check_generator_graphs
 from fv_export.detail_graphs import trace_generator_graphs, weight_table, weights_to_external
-from fv_export.detail_networks import ConditionalGenerator, NetConfig, load_generator, save_generator
+from fv_export.detail_networks import load_generator, save_generator
 from fv_export.onnx_graphs import finish_graph
 from fv_runtime.bundle import load_bundle
 from fv_runtime.contract import CONTRACT_VERSION, DetailNames
+from synthetic import DETAIL_R as R
+from synthetic import tiny_generator
 
-R = 16
-
-def tiny_generator(kind: str, seed: int = 0) -> ConditionalGenerator:
-    """A tiny generator whose noise strengths are not zero (as after training), so that the
-    noise gradients are tested too."""
-    torch.manual_seed(seed)
-    out = 6 if kind == "detail" else 3
-    g = ConditionalGenerator(NetConfig(resolution=R, in_channels=6, out_channels=out, z_dim=16, w_dim=16,
-                                       mapping_layers=2, channel_base=128, channel_max=16))
-    with torch.no_grad():
-        for name, p in g.named_parameters():
-            if name.endswith("noise_strength"):
-                p.fill_(0.3)
-            if "to_maps" in name and name.endswith("weight"):
-                p.mul_(50.0)  # outputs that depend visibly on z and the noise
-    return g.eval()
 
 def _mask():
     m = np.ones((R, R), bool)
