@@ -70,3 +70,22 @@ def detail_bundle_dir(tmp_path_factory) -> Path:
         save_generator(files[kind], tiny_generator(kind), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
     add_detail_model(bundle, files)
     return bundle
+
+
+@pytest.fixture(scope="session")
+def default_detail_bundle_dir(tmp_path_factory) -> Path:
+    """A copy of the embedded default bundle with tiny G_detail and G_exp generators (16 x 16 UV
+    maps; untrained but for output gains that make them visible) and the fit_detail graph."""
+    from fv_export.detail_bundle import add_detail_model
+    from fv_export.detail_networks import save_generator
+    from fv_runtime import default_bundle_path
+
+    root = tmp_path_factory.mktemp("default_detail")
+    bundle = root / "bundle"
+    shutil.copytree(default_bundle_path(), bundle)
+    files = {}
+    for kind in ("detail", "exp"):
+        files[kind] = root / f"{kind}.pt"
+        save_generator(files[kind], tiny_generator(kind, gain=3.0), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
+    add_detail_model(bundle, files)
+    return bundle

@@ -185,9 +185,10 @@ def find_ict_prior_dir() -> Path | None:
 DETAIL_R = 16  # the tiny detail generators' UV-map side
 
 
-def tiny_generator(kind: str, seed: int = 0):
+def tiny_generator(kind: str, seed: int = 0, gain: float = 50.0):
     """A tiny generator whose noise strengths are not zero (as after training), so that the
-    noise gradients are tested too."""
+    noise gradients are tested too; ``gain`` scales its output layers (50: outputs that depend
+    visibly on z and the noise; a few: detail of a few millimetres over the condition)."""
     import torch
 
     from fv_export.detail_networks import ConditionalGenerator, NetConfig
@@ -201,5 +202,5 @@ def tiny_generator(kind: str, seed: int = 0):
             if name.endswith("noise_strength"):
                 p.fill_(0.3)
             if "to_maps" in name and name.endswith("weight"):
-                p.mul_(50.0)  # outputs that depend visibly on z and the noise
+                p.mul_(gain)
     return g.eval()

@@ -6,7 +6,9 @@ Per generator: its flat weight array, and its ``encoder``, ``forward`` and ``vjp
 manifest names it (forward outputs to :data:`~fv_export.detail_graphs.FORWARD_TOLERANCE`, the
 vector-Jacobian products against autograd to :data:`~fv_export.detail_graphs.VJP_TOLERANCE`,
 relative). Shared by both: the UV mask and the mean face's geometry map at the generators'
-resolution, computed from the bundle's own topology (:mod:`fv_runtime.uv_maps`). The bundle stays
+resolution, computed from the bundle's own topology (:mod:`fv_runtime.uv_maps`), and, for a
+bundle with a landmark embedding, the ``fit_detail`` gradient graph of fitting phases 2 and 3
+(:mod:`fv_export.detail_fit_graph`), checked against torch autograd. The bundle stays
 valid at every step: new files first, the manifest last, atomically.
 """
 
@@ -21,13 +23,31 @@ import onnxruntime as ort
 import torch
 from fv_runtime.atomic import write_text_atomic
 from fv_runtime.bundle import load_bundle, sha256_file
-from fv_runtime.contract import (CONTRACT_VERSION, MANIFEST_NAME, ArraySpec, DetailNames, GraphSpec, Manifest, Names,
-                                 TensorSpec)
+from fv_runtime.contract import (
+    CONTRACT_VERSION,
+    MANIFEST_NAME,
+    ArraySpec,
+    DetailNames,
+    GraphSpec,
+    Manifest,
+    Names,
+    TensorSpec,
+)
 from fv_runtime.uv_maps import build_uv_layout
 
-from .detail_graphs import (FORWARD_TOLERANCE, VJP_TOLERANCE, graph_names, torch_vjp, trace_generator_graphs,
-                            weight_table, weights_to_external)
+from . import detail_fit_graph
+from .detail_graphs import (
+    FORWARD_TOLERANCE,
+    VJP_TOLERANCE,
+    graph_names,
+    torch_vjp,
+    trace_generator_graphs,
+    weight_table,
+    weights_to_external,
+)
 from .detail_networks import ConditionalGenerator, load_generator
+from .fit_bundle import GRAD_TOLERANCE, autograd_reference, grad_graph_spec
+from .grad_graphs import trace_stage
 from .onnx_graphs import ExportError, export_versions, finish_graph
 
 log = logging.getLogger(__name__)
@@ -97,6 +117,31 @@ def check_generator_graphs(g: ConditionalGenerator, kind: str, mask: torch.Tenso
     return worst
 
 
+def _add_fit_detail(root: Path, bundle, layout, rng: np.random.Generator) -> tuple[GraphSpec, float]:
+    """Trace :data:`fv_export.detail_fit_graph.STAGE` for ``layout`` into ``root`` and check it
+    against torch autograd on fresh inputs; returns its spec and the largest relative error."""
+    stage = detail_fit_graph.STAGE
+    a = bundle.array
+    arrays = (a(Names.MEAN_SHAPE), a(Names.LM_VERTICES), a(Names.LM_BARY))
+    example = {k: torch.from_numpy(v) for k, v in detail_fit_graph.realistic_inputs(layout, *arrays, rng, 64).items()}
+    proto = trace_stage(stage, example)
+    tmp = root / f".{stage.name}.onnx.tmp"
+    finish_graph(proto, stage.name, tmp)
+    sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for _ in range(2):
+        feeds = detail_fit_graph.realistic_inputs(layout, *arrays, rng, int(rng.integers(200, 2000)))
+        got = sess.run(None, feeds)
+        for name, g, w in zip(stage.outputs, got, autograd_reference(stage, feeds, {})):
+            err = float(np.abs(g - w).max()) / max(float(np.abs(w).max()), 1e-12)
+            worst = max(worst, err)
+            if not err <= GRAD_TOLERANCE:
+                tmp.unlink()
+                raise ExportError(f"graph {stage.name}: {name} differs from torch autograd (relative error {err:.2e})")
+    os.replace(tmp, root / f"{stage.name}.onnx")
+    return grad_graph_spec(stage, f"{stage.name}.onnx"), worst
+
+
 def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | str], seed: int = 0) -> dict:
     """Put the generators of ``generator_files`` (kind -> ``generator.pt``) into the bundle at
     ``bundle_dir`` (replacing a kind it has). Returns the parity errors per graph.
@@ -163,9 +208,14 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
                             "feature_shapes": [[cfg.channels(r), r, r] for r in cfg.resolutions],
                             "net": cfg.to_dict(), "meta": info["meta"]}
         detail["map_units"] = info["maps"]
+    dims = {**m.dims, DetailNames.UV_SIZE: R, "n_texels": layout.n_texels, "n_grid_triangles": len(layout.triangles)}
+    if Names.LM_VERTICES in m.arrays:  # phases 2 and 3 fit to landmarks: only with an embedding
+        spec, errors[detail_fit_graph.NAME] = _add_fit_detail(root, bundle, layout, rng)
+        graphs[detail_fit_graph.NAME] = spec
+        files[spec.file] = sha256_file(root / spec.file)
     detail.update(resolution=R, generators=generators)
     model = {**m.model, "detail": detail}
-    manifest = Manifest(CONTRACT_VERSION, model, {**m.dims, DetailNames.UV_SIZE: R}, {**m.arrays, **arrays},
+    manifest = Manifest(CONTRACT_VERSION, model, dims, {**m.arrays, **arrays},
                         {**m.graphs, **graphs}, {**m.files, **files}, m.licences,
                         {**m.provenance, "detail_model": {"errors": errors, "versions": export_versions()}})
     write_text_atomic(root / MANIFEST_NAME, manifest.to_json())

@@ -53,6 +53,10 @@ _TENSORS = {
     "lm_depth": (F32, ("n_landmarks",)),
     "camera": (F32, (3,)), "loss": (F32, ()), "rendered": (F32, ("n_pixels", 3)),
     "landmarks_2d": (F32, ("n_landmarks", 2)),
+    # fit_detail (fv_export.detail_fit_graph): the UV-grid mesh of the detail model
+    "texel_positions": (F32, ("n_texels", 3)), "texel_albedo": (F32, ("n_texels", 3)),
+    "grid_triangles": (I32, ("n_grid_triangles", 3)), "lm_grid_vertices": (I32, ("n_landmarks", 3)),
+    "lm_grid_bary": (F32, ("n_landmarks", 3)),
 }
 
 

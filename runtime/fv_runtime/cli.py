@@ -12,7 +12,7 @@ from .bundle import load_bundle
 from .config import ConfigError, SampleConfig
 from .contract import BundleError
 from .detect import NoFaceError
-from .fit_config import IMPLS, FitConfig
+from .fit_config import IMPLS, STAGES, FitConfig
 from .image_io import ImageError
 from .logs import setup_logging
 from .model import FaceModel, ParameterError
@@ -31,6 +31,8 @@ FIT_OPTIONS = {
     "w_depth": (float, "W", "weight of the landmarks' depth (MediaPipe z) relative to their 2-D position; 0 ignores it"),
     "seed": (int, "N", "seed of the pixel sampling"),
     "texture_size": (int, "PX", "side of the written UV texture"),
+    "detail_iterations": (int, "N", "Adam steps of phase 2 (G_detail's z and noise; 0 skips it)"),
+    "exp_iterations": (int, "N", "Adam steps of phase 3 (G_exp's z and noise; 0 skips it)"),
 }
 
 
@@ -56,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary per face (or {image, error} per failed photo) to stdout")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
+    p.add_argument("--stages", choices=STAGES, default=None,
+                   help="how far to fit: base (phase 1), detail (+ G_detail) or exp (+ G_exp; default: all the bundle has)")
     p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
                    help="fit to MediaPipe's landmarks as they are, without the bundle's landmark refiner")
     defaults = FitConfig()
@@ -122,7 +126,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .image_io import expand_inputs, read_image, unique_stems
     from .progress import FitProgress
 
-    config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks,
+    config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks, stages=args.stages,
                                     **{k: getattr(args, k) for k in FIT_OPTIONS})
     paths = expand_inputs(args.images)
     fitter = Fitter(args.bundle, config)

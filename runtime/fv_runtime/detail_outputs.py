@@ -58,3 +58,84 @@ def normal_png(geometry: np.ndarray, mask: np.ndarray) -> bytes:
     """The normal map of a geometry map (model frame; ``(n + 1) / 2``) as 16-bit PNG."""
     n = normal_map(geometry, mask)
     return png_bytes(np.round(np.clip((n + 1.0) * 0.5, 0, 1) * 65535).astype(np.uint16))
+
+
+MESH_DETAIL = "mesh_detail"
+GEOMETRY_DETAIL_PNG, NORMAL_DETAIL_PNG = "geometry_detail.png", "normal_detail.png"
+
+
+def write_detail_fit(directory: Path, fit, details, header: str = "") -> dict:
+    """Write what phases 2 and 3 found into ``directory``: ``mesh_detail.obj`` (+ ``.mtl`` and
+    ``mesh_detail_texture.png``: the final UV-grid mesh with ``G_detail``'s texture),
+    ``geometry_detail.png`` and ``normal_detail.png`` (16-bit maps of the final geometry).
+    Returns the ``detail`` section of ``params.json`` (latents, resolution, the geometry PNG's range)."""
+    layout = details.layout
+    write_detail_mesh(directory, MESH_DETAIL, fit.positions, layout, details.texture_image(fit.detail_maps), header)
+    geometry = layout.to_map(fit.positions)
+    png, span = geometry_png(geometry, layout.mask)
+    write_bytes_atomic(Path(directory) / GEOMETRY_DETAIL_PNG, png)
+    write_bytes_atomic(Path(directory) / NORMAL_DETAIL_PNG, normal_png(geometry, layout.mask))
+    return {"resolution": details.resolution, "phases": [s.name for s in fit.stages],
+            "latents": {k: lat.to_dict() for k, lat in fit.latents.items()},
+            "geometry_png": {"file": GEOMETRY_DETAIL_PNG, "units": "cm, model frame", **span},
+            "mesh": f"{MESH_DETAIL}.obj", "texture": f"{MESH_DETAIL}_texture.png", "normal_map": NORMAL_DETAIL_PNG}
+
+
+def detail_preview_row(result, details, crop_rgb: np.ndarray, camera: np.ndarray, base_screen: np.ndarray,
+                       base_triangles: np.ndarray, base_normals: np.ndarray,
+                       impl: str = "egl") -> tuple[np.ndarray, list[str]]:
+    """``([P, 4 P, 3] uint8, labels)``: the base mesh (``base_screen``, ``base_triangles``, camera-space
+    ``base_normals``), phase 2's detailed mesh and (after phase 3) the refined one, shaded grey
+    over the preview crop ``crop_rgb [P, P, 3]`` (whose pinhole is ``camera``), and a close-up
+    of the final mesh under a grazing light."""
+    from .camera import euler_to_matrix, model_to_screen
+    from .render import render_colours, vertex_normals
+
+    panel = crop_rgb.shape[0]
+    pose = result.params["pose"]
+    r = euler_to_matrix(pose[:3])
+    tris = details.layout.triangles
+
+    def shaded(screen, triangles, normals):
+        grey = render_colours(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+        out = crop_rgb.copy()
+        on = grey[..., 3] > 0
+        out[on] = grey[on, :3]
+        return out
+
+    def grid_panel(positions):
+        normals = (vertex_normals(positions, tris) @ r.T).astype(np.float32)
+        return shaded(model_to_screen(positions, pose, camera), tris, normals)
+
+    fit = result.detail
+    panels = [shaded(base_screen, base_triangles, base_normals), grid_panel(fit.detailed_positions)]
+    labels = ["base (phase 1)", "detailed (phase 2)"]
+    if "fit_exp" in [s.name for s in fit.stages]:
+        panels.append(grid_panel(fit.positions))
+        labels.append("refined (phase 3)")
+    else:
+        panels.append(np.full_like(crop_rgb, 128))
+        labels.append("no phase 3")
+    panels.append(_close_up(fit.positions, tris, pose, camera, panel, impl))
+    labels.append("close-up, grazing light")
+    return np.concatenate(panels, axis=1), labels
+
+
+def _close_up(positions: np.ndarray, triangles: np.ndarray, pose: np.ndarray, camera: np.ndarray, panel: int,
+              impl: str) -> np.ndarray:
+    """The central third of the face, twice as large, shaded with a grazing light (shows pores
+    and wrinkles)."""
+    from .camera import euler_to_matrix, model_to_screen
+    from .render import render_colours, vertex_normals
+
+    f, cx, cy = (float(c) for c in camera)
+    screen = model_to_screen(positions, pose, camera)
+    centre = np.median(screen[:, :2], axis=0)
+    zoom = np.array([2.0 * f, 2.0 * (cx - centre[0]) + panel / 2, 2.0 * (cy - centre[1]) + panel / 2])
+    normals = (vertex_normals(positions, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
+    img = render_colours(model_to_screen(positions, pose, zoom), triangles, panel, panel, normals=normals,
+                         light_dir=(0.8, 0.5, 0.6), impl=impl)
+    out = np.full((panel, panel, 3), 128, np.uint8)
+    on = img[..., 3] > 0
+    out[on] = img[on, :3]
+    return out

@@ -15,6 +15,7 @@ from typing import Any
 from .config import ConfigError
 
 IMPLS = ("egl", "numpy")
+STAGES = ("base", "detail", "exp")  # how far a fit goes: phase 1, + phase 2, + phase 3
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,11 @@ class FitConfig:
         texture_size: side of the written UV texture.
         refine_landmarks: run the bundle's landmark refiner (:mod:`fv_runtime.refine`) on
             MediaPipe's points before fitting, when the bundle has one.
+        stages: how far to fit: ``"base"`` (phase 1), ``"detail"`` (+ phase 2, ``G_detail``) or
+            ``"exp"`` (+ phase 3, ``G_exp``); the phases a bundle has no generators for are skipped.
+        detail_iterations, exp_iterations: Adam steps of phases 2 and 3.
+        lr_z, lr_noise: Adam step sizes of the latent codes and of the noise maps.
+        w_noise: weight of the noise maps' L2 regulariser (``sum of mean(noise^2)``).
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
     """
 
@@ -69,12 +75,18 @@ class FitConfig:
     divergence_factor: float = 100.0
     texture_size: int = 512
     refine_landmarks: bool = True
+    stages: str = "exp"
+    detail_iterations: int = 30
+    exp_iterations: int = 20
+    lr_z: float = 0.05
+    lr_noise: float = 0.05
+    w_noise: float = 1e-4
     impl: str = "egl"
 
     def __post_init__(self) -> None:
         ints = {"seed": (0, 2**32 - 1), "landmark_iterations": (1, 100000), "rigid_iterations": (0, 100000),
                 "photo_iterations": (0, 100000), "render_size": (32, 2048), "max_pixels": (100, 10**7),
-                "texture_size": (16, 8192)}
+                "texture_size": (16, 8192), "detail_iterations": (0, 100000), "exp_iterations": (0, 100000)}
         for name, (lo, hi) in ints.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
@@ -95,6 +107,8 @@ class FitConfig:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):
             raise ConfigError(f"refine-landmarks must be true or false, got {self.refine_landmarks!r}")
+        if self.stages not in STAGES:
+            raise ConfigError(f"stages must be one of {', '.join(STAGES)}, got {self.stages!r}")
         if self.impl not in IMPLS:
             raise ConfigError(f"impl must be one of {', '.join(IMPLS)}, got {self.impl!r}")
 

@@ -345,7 +345,7 @@ def _dots(img: np.ndarray, points: np.ndarray, colour, radius: int) -> None:
 
 def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
                  tri_uv: np.ndarray, texture: np.ndarray, panel: int = 384, impl: str = "egl",
-                 visibility: np.ndarray | None = None) -> np.ndarray:
+                 visibility: np.ndarray | None = None, details=None) -> np.ndarray:
     """Four ``panel``-pixel views of one square crop around the landmarks the fit matched
     (:func:`preview_box`): (a) the photo, (b) those landmarks (green) and the fitted ones
     (red), (c) the fitted mesh shaded grey at 60 % over the photo, (d) the textured mesh
@@ -358,9 +358,12 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
         panel: side of each panel in pixels.
         impl: ``"egl"`` or ``"numpy"``.
         visibility: ``[S, S] float`` the photo's weight in the texture, or ``None``.
+        details: the bundle's :class:`~fv_runtime.detail_model.DetailModel` when the fit ran
+            phases 2 and 3 (``result.detail``): a second row shows base, detailed and refined meshes
+            (:func:`~fv_runtime.detail_outputs.detail_preview_row`).
 
     Returns:
-        ``[panel, 4 * panel, 3] uint8`` RGB.
+        ``[panel, 4 * panel, 3] uint8`` RGB (``[2 * panel, 4 * panel, 3]`` with the detail row).
     """
     width, height = (int(s) for s in result.image_size)
     x0, y0, side = preview_box(np.asarray(result.landmarks_target, np.float64), width, height)
@@ -405,24 +408,43 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     panels = [crop, marks, overlay, textured]
     for img, text in zip(panels, ("input", "landmarks: detected / fitted", "fitted mesh", "texture x SH light")):
         _label(img, text)
-    return np.concatenate(panels, axis=1)
+    rows = [np.concatenate(panels, axis=1)]
+    if details is not None and getattr(result, "detail", None) is not None:
+        from .detail_outputs import detail_preview_row
+
+        row, labels = detail_preview_row(result, details, crop, camera, screen, triangles, normals, impl)
+        for k, text in enumerate(labels):
+            _label(row[:, k * panel:(k + 1) * panel], text)
+        rows.append(row)
+    return np.concatenate(rows, axis=0)
 
 
 def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, model: FaceModel,
                       impl: str = "egl", texture_size: int = 512) -> Path:
     """Write ``mesh.obj``, ``mesh.mtl``, ``texture.png``, ``params.json``, ``landmarks.json`` and
     ``preview.png`` of one fit into ``out_dir`` (all or nothing; an existing folder is replaced
-    only once the new one is complete). Returns ``out_dir``."""
+    only once the new one is complete), and after phases 2 and 3 the detailed mesh and maps
+    (:func:`~fv_runtime.detail_outputs.write_detail_fit`; ``params.json`` gains ``detail``).
+    Returns ``out_dir``."""
     out_dir = Path(out_dir)
     triangles, uv, tri_uv = model.triangles, model.uv, model.tri_uv
     units = str(model.bundle.manifest.model.get("units", "?"))
+    details = None
     with staged_directory(out_dir) as tmp:
         texture, visibility = unwrap_texture(result, image_rgb, triangles, uv, tri_uv, size=texture_size,
                                              impl=impl)
         write_mesh(tmp, result, triangles, uv, tri_uv, texture)
-        write_text_atomic(tmp / PARAMS_JSON, _json(params_dict(result, units=units), indent=2))
+        params = params_dict(result, units=units)
+        if getattr(result, "detail", None) is not None:
+            from .detail_model import DetailModel
+            from .detail_outputs import write_detail_fit
+
+            details = DetailModel(model.bundle)
+            params["detail"] = write_detail_fit(tmp, result.detail, details,
+                                                header=f"fv detailed fit of {result.image_name}\nmodel frame, {units}")
+        write_text_atomic(tmp / PARAMS_JSON, _json(params, indent=2))
         write_text_atomic(tmp / LANDMARKS_JSON, _json(landmarks_dict(result)))
         preview = make_preview(result, image_rgb, triangles, uv, tri_uv, texture, impl=impl,
-                               visibility=visibility)
+                               visibility=visibility, details=details)
         write_bytes_atomic(tmp / PREVIEW_PNG, _png(preview))
     return out_dir

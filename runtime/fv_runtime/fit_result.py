@@ -62,6 +62,8 @@ class FitResult:
         timings: seconds by step (``detect``, ``fit_landmarks``, ``fit_photo``, ...).
         config: the resolved fit configuration as a dict.
         bundle_sha256: sha256 of the bundle's manifest (identifies the model).
+        detail: what phases 2 and 3 found (:class:`~fv_runtime.detail_fit.DetailFit`), or
+            ``None`` (a bundle without a detail model, or ``stages="base"``).
     """
 
     image_name: str
@@ -80,6 +82,7 @@ class FitResult:
     timings: dict[str, float] = field(default_factory=dict)
     config: dict = field(default_factory=dict)
     bundle_sha256: str = ""
+    detail: object | None = None
 
     def screen(self) -> np.ndarray:
         """``[n_vertices, 3] float32`` vertices in image pixels (x, y) and positive depth."""

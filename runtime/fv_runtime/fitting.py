@@ -272,6 +272,14 @@ class Fitter:
             report, _ = self._photo_stage(params, crop, target, depth, cam, progress)
             stages.append(report)
             timings[report.name] = report.seconds
+        detail = None
+        if self._detail_fitter() is not None:
+            context = {"camera": cam, "rgb": crop.rgb, "face_mask": self._photo_mask(crop, target), "target": target,
+                       "depth": depth}
+            detail = self._detail.fit(params, context, cfg.stages, progress)
+            for report in detail.stages:
+                stages.append(report)
+                timings[report.name] = report.seconds
         fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
         lm2d = model_to_screen(self._landmark_points(fitted.vertices), params["pose"], cam_img)[:, :2]
         return FitResult(
@@ -285,7 +293,25 @@ class Fitter:
             detection_score=float(face.detection.score), presence=float(face.presence),
             stages=tuple(stages), timings=timings,
             config={**cfg.to_dict(), "refine_landmarks": self.refines_landmarks}, bundle_sha256=self.bundle.sha256,
+            detail=detail,
         )
+
+    def _detail_fitter(self):
+        """The phases-2-3 fitter (made once), or ``None`` when the config stops at the base fit or
+        the bundle has no detail model (which is logged once)."""
+        if self.config.stages == "base" or not self.config.detail_iterations:
+            return None
+        if not hasattr(self, "_detail"):
+            from .detail_model import DetailModel
+
+            if DetailModel.available(self.bundle) and "fit_detail" in self.bundle.manifest.graphs:
+                from .detail_fit import DetailFitter
+
+                self._detail = DetailFitter(self)
+            else:
+                log.info("bundle %s has no detail model: the fit ends after the base model (phase 1)", self.bundle.root)
+                self._detail = None
+        return self._detail
 
     # ------------------------------------------------------------------ stages
     def _landmark_points(self, vertices: np.ndarray) -> np.ndarray:

@@ -1,0 +1,233 @@
+"""Fitting phases 2 and 3 (paper §4.3): the detail code and noise of ``G_detail``, then of
+``G_exp``, optimised by Adam in numpy against the photo, with the pose, the light and the base
+expression of phase 1 fixed.
+
+Phase 2 (``fit_detail`` stage): ``G_detail``'s condition is phase 1's neutral face (shape and
+albedo, unwrapped); each step generates ``[S_detail, T_detail]`` (``g_detail_forward``), puts
+``S_detail + E_base`` (phase 1's expression offset) on the UV-grid mesh, rasterizes it in the
+fit's crop, and the ``fit_detail`` graph returns the photometric + landmark loss and its
+gradients with respect to the mesh's positions and albedo; those are the gradients of the maps
+(linear in them), which ``g_detail_vjp`` takes back to ``z_detail`` and the noise. The L2
+regulariser of the noise, ``w_noise * sum over maps of mean(noise^2)``, is added in numpy.
+Phase 3 (``fit_exp``): ``G_exp``'s condition is ``[S_detail + E_base, E_base]`` of phase 2's
+result; the mesh is its output ``S_refine``, with phase 2's albedo.
+
+Both start from random latents (seeded by the fit's seed) and, like phase 1, return the best
+step they evaluated (:func:`~fv_runtime.fitting.run_stage`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from .camera import model_to_screen
+from .detail_model import DetailModel, Latent
+from .fit_result import StageReport
+from .raster import rasterize
+
+MIN_PIXELS = 50
+GRID_LANDMARK_EPS = 1e-9
+
+
+@dataclass(frozen=True)
+class DetailFit:
+    """What phases 2 and 3 found.
+
+    Attributes:
+        latents: ``{"detail": Latent, "exp": Latent}`` (``exp`` only after phase 3).
+        detail_maps: ``[1, 6, R, R] float32`` ``G_detail``'s output (``S_detail``, ``T_detail``),
+            network units (:mod:`fv_runtime.detail_model`).
+        geometry_map: ``[1, 3, R, R] float32`` the final geometry in network units: ``S_refine``
+            after phase 3, else ``S_detail + E_base``.
+        positions: ``[m, 3] float32`` the UV-grid mesh of ``geometry_map`` (model frame, cm).
+        detailed_positions: ``[m, 3] float32`` phase 2's mesh, ``S_detail + E_base``.
+        stages: the reports of the phases run.
+    """
+
+    latents: dict[str, Latent]
+    detail_maps: np.ndarray
+    geometry_map: np.ndarray
+    positions: np.ndarray
+    detailed_positions: np.ndarray
+    stages: tuple[StageReport, ...]
+
+
+def grid_landmarks(details: DetailModel, triangles: np.ndarray, tri_uv: np.ndarray, uv: np.ndarray,
+                   lm_vertices: np.ndarray, lm_bary: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The landmarks of the embedding (``lm_vertices [L, 3]`` corners, ``lm_bary [L, 3]``) on the
+    UV-grid mesh: ``(corners [L, 3] int32, bary [L, 3] float32, found [L] bool)``, found through
+    their texture coordinates; a landmark whose UV falls in no grid triangle (a seam, outside the
+    mask) is not found (its rows are zeros)."""
+    layout = details.layout
+    key = {tuple(sorted(t)): i for i, t in enumerate(np.asarray(triangles).tolist())}
+    tri = np.array([key.get(tuple(sorted(c)), -1) for c in np.asarray(lm_vertices).tolist()])
+    corner_uv = np.zeros((len(tri), 3, 2))
+    for k in range(len(tri)):
+        if tri[k] < 0:
+            continue
+        order = [list(triangles[tri[k]]).index(v) for v in lm_vertices[k]]
+        corner_uv[k] = uv[tri_uv[tri[k]][order]]
+    lm_uv = np.einsum("lk,lkc->lc", lm_bary, corner_uv)
+    grid_uv = layout.uv()[layout.triangles]  # [f, 3, 2]
+    a, b, c = grid_uv[:, 0], grid_uv[:, 1], grid_uv[:, 2]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    corners = np.zeros((len(tri), 3), np.int32)
+    bary = np.zeros((len(tri), 3), np.float32)
+    found = np.zeros(len(tri), bool)
+    for k, p in enumerate(lm_uv):
+        if tri[k] < 0:
+            continue
+        l1 = ((p[0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (p[1] - a[:, 1]) * (c[:, 0] - a[:, 0])) / area
+        l2 = ((b[:, 0] - a[:, 0]) * (p[1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (p[0] - a[:, 0])) / area
+        l0 = 1.0 - l1 - l2
+        inside = np.flatnonzero((l0 >= -GRID_LANDMARK_EPS) & (l1 >= -GRID_LANDMARK_EPS) & (l2 >= -GRID_LANDMARK_EPS))
+        if len(inside):
+            f = inside[0]
+            corners[k], bary[k], found[k] = layout.triangles[f], (l0[f], l1[f], l2[f]), True
+    return corners, bary, found
+
+
+class DetailFitter:
+    """Phases 2 and 3 for one bundle: the :class:`~fv_runtime.detail_model.DetailModel`, the
+    landmarks on its UV-grid mesh, and the phase-1 fitter's backend, model and config."""
+
+    def __init__(self, fitter):
+        self.fitter = fitter
+        self.details = DetailModel(fitter.bundle)
+        m = fitter.model
+        self.lm_corners, self.lm_bary, found = grid_landmarks(self.details, m.triangles, m.tri_uv, m.uv,
+                                                              fitter.lm_vertices, fitter.lm_bary)
+        self.lm_weight = np.where(found, fitter.lm_weight, 0.0).astype(np.float32)
+        layout = self.details.layout
+        self.rows, self.cols = layout.texel[:, 0], layout.texel[:, 1]
+        self.grid_triangles = layout.triangles.astype(np.int32)
+
+    # ------------------------------------------------------------------ pieces
+    def _albedo(self, maps: np.ndarray) -> np.ndarray:
+        """``[m, 3] float32`` sRGB albedo at the texels of a map's texture channels."""
+        return np.clip((maps[0, 3:6, self.rows, self.cols] + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)  # [m, 3]
+
+    def _render_step(self, positions, albedo, context, rng) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(loss, grad_positions [m, 3], grad_albedo [m, 3])`` of the ``fit_detail`` graph for
+        the UV-grid mesh at ``positions`` with ``albedo``; raises StageStop when too few face
+        pixels are covered."""
+        from .fitting import StageStop
+
+        cfg = self.fitter.config
+        size = cfg.render_size
+        tri_id = rasterize(model_to_screen(positions, context["pose"], context["camera"]), self.grid_triangles,
+                           size, size, impl=cfg.impl).tri_id
+        ii, jj = np.nonzero((tri_id >= 0) & context["face_mask"])
+        if len(ii) < MIN_PIXELS:
+            raise StageStop(f"the detailed mesh covers only {len(ii)} pixels inside the face outline "
+                            f"(fewer than {MIN_PIXELS})")
+        if len(ii) > cfg.max_pixels:
+            pick = np.sort(rng.choice(len(ii), cfg.max_pixels, replace=False))
+            ii, jj = ii[pick], jj[pick]
+        feeds = {"texel_positions": positions.astype(np.float32), "texel_albedo": albedo.astype(np.float32),
+                 "pose": context["pose"], "light": context["light"], "camera": context["camera"],
+                 "grid_triangles": self.grid_triangles,
+                 "pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                 "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": context["rgb"][ii, jj],
+                 "pixel_weight": np.ones(len(ii), np.float32), "lm_target": context["target"],
+                 "lm_weight": self.lm_weight, "lm_depth": context["depth"],
+                 "lm_grid_vertices": self.lm_corners, "lm_grid_bary": self.lm_bary,
+                 "w_photo": np.array(cfg.w_photo, np.float32), "w_lms": np.array(cfg.w_lms_photo, np.float32),
+                 "w_depth": np.array(cfg.w_depth * cfg.w_lms_photo, np.float32)}
+        out = self.fitter.backend("fit_detail", feeds)
+        return float(out[0]), out[1], out[2]
+
+    def _noise_term(self, latent: Latent) -> tuple[float, list[np.ndarray]]:
+        """``w_noise * sum_k mean(noise_k^2)`` and its gradients."""
+        w = self.fitter.config.w_noise
+        return (float(sum(w * float((n.astype(np.float64) ** 2).mean()) for n in latent.noise)),
+                [(w * 2.0 / n.size * n).astype(np.float32) for n in latent.noise])
+
+    @staticmethod
+    def _params(latent: Latent) -> dict[str, np.ndarray]:
+        return {"z": latent.z.copy(), **{f"noise_{i}": n.copy() for i, n in enumerate(latent.noise)}}
+
+    @staticmethod
+    def _latent(p: dict[str, np.ndarray]) -> Latent:
+        n = len(p) - 1
+        return Latent(p["z"], tuple(p[f"noise_{i}"] for i in range(n)))
+
+    def _lr(self, params) -> dict[str, float]:
+        c = self.fitter.config
+        return {k: (c.lr_z if k == "z" else c.lr_noise) for k in params}
+
+    # ------------------------------------------------------------------ phases
+    def fit(self, params: dict[str, np.ndarray], context: dict, stages: str = "exp",
+            progress: Callable | None = None) -> DetailFit:
+        """Phase 2 and (``stages == "exp"``, when the bundle has ``G_exp``) phase 3.
+
+        Args:
+            params: phase 1's parameters (``shape``, ``exp``, ``tex``, ``pose``, ``light``).
+            context: the crop of phase 1: ``camera`` (crop pinhole), ``rgb [R, R, 3]`` photo,
+                ``face_mask [R, R] bool``, ``target [L, 2]``, ``depth [L]``, plus ``pose`` and ``light``.
+            stages: ``"detail"`` (phase 2 only) or ``"exp"`` (both).
+        """
+        from .fitting import run_stage
+
+        cfg, d, model = self.fitter.config, self.details, self.fitter.model
+        context = {**context, "pose": np.asarray(params["pose"], np.float32),
+                   "light": np.asarray(params["light"], np.float32)}
+        neutral = model.evaluate(params["shape"], None, params["tex"])
+        expressive = model.evaluate(params["shape"], params["exp"])
+        exp_offset = expressive.vertices - neutral.vertices
+        e_map = d.offset_map(exp_offset)
+        rng = np.random.default_rng([cfg.seed, 2])
+        reports = []
+
+        cond = d.detail_condition(neutral.vertices, neutral.colours)
+        feats = d.encode("detail", cond)
+        p2 = self._params(d.random_latent("detail", rng))
+
+        def step_detail(p, it):
+            latent = self._latent(p)
+            maps = d.generate("detail", cond, latent)
+            loss, g_pos, g_alb = self._render_step(d.texel_positions(maps[:, :3] + e_map), self._albedo(maps),
+                                                   context, rng)
+            grad_maps = np.zeros_like(maps)
+            grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale  # (advanced indices first: [m, 3])
+            grad_maps[0, 3:6, self.rows, self.cols] = g_alb * 0.5
+            _, gz, gn = d.vjp("detail", cond, feats, latent, grad_maps)
+            reg, g_reg = self._noise_term(latent)
+            grads = {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}
+            return loss + reg, grads, ()
+
+        report, _ = run_stage("fit_detail", step_detail, p2, self._lr(p2), cfg.detail_iterations,
+                              cfg.divergence_factor, progress=progress)
+        reports.append(report)
+        latents = {"detail": self._latent(p2)}
+        detail_maps = d.generate("detail", cond, latents["detail"])
+        geometry = (detail_maps[:, :3] + e_map).astype(np.float32)
+
+        if stages == "exp" and d.has("exp") and cfg.exp_iterations:
+            cond_e = d.exp_condition(detail_maps[:, :3], exp_offset)
+            feats_e = d.encode("exp", cond_e)
+            albedo = self._albedo(detail_maps)
+            p3 = self._params(d.random_latent("exp", rng))
+
+            def step_exp(p, it):
+                latent = self._latent(p)
+                maps = d.generate("exp", cond_e, latent)
+                loss, g_pos, _ = self._render_step(d.texel_positions(maps), albedo, context, rng)
+                grad_maps = np.zeros_like(maps)
+                grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale
+                _, gz, gn = d.vjp("exp", cond_e, feats_e, latent, grad_maps)
+                reg, g_reg = self._noise_term(latent)
+                grads = {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}
+                return loss + reg, grads, ()
+
+            report, _ = run_stage("fit_exp", step_exp, p3, self._lr(p3), cfg.exp_iterations, cfg.divergence_factor,
+                                  progress=progress)
+            reports.append(report)
+            latents["exp"] = self._latent(p3)
+            geometry = d.generate("exp", cond_e, latents["exp"]).astype(np.float32)
+        return DetailFit(latents=latents, detail_maps=detail_maps.astype(np.float32), geometry_map=geometry,
+                         positions=d.texel_positions(geometry),
+                         detailed_positions=d.texel_positions(detail_maps[:, :3] + e_map), stages=tuple(reports))

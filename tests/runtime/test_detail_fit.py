@@ -1,0 +1,125 @@
+"""Fitting phases 2 and 3 on the default bundle with tiny generators: the landmarks on the
+UV-grid mesh, the phases' bookkeeping and what they write, ``--stages``, and bundles without a
+detail model."""
+
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from fv_runtime.bundle import load_bundle
+from fv_runtime.cli import main
+from fv_runtime.detail_fit import DetailFitter, grid_landmarks
+from fv_runtime.detail_model import DetailModel
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fitting import Fitter
+from fv_runtime.meshio import read_obj
+from scenes import exact_scene
+
+FAST = dict(refine_landmarks=False, landmark_iterations=40, rigid_iterations=10, photo_iterations=5,
+            detail_iterations=6, exp_iterations=4)
+
+
+@pytest.fixture(scope="module")
+def fitter(default_detail_bundle_dir):
+    return Fitter(default_detail_bundle_dir, FitConfig(**FAST))
+
+
+def test_landmarks_on_the_uv_grid_mesh_are_the_embeddings(fitter):
+    details = DetailModel(fitter.bundle)
+    m = fitter.model
+    corners, bary, found = grid_landmarks(details, m.triangles, m.tri_uv, m.uv, fitter.lm_vertices, fitter.lm_bary)
+    assert found.mean() > 0.8  # at 16 x 16 texels some fall between the grid's triangles
+    mean = m.evaluate().vertices
+    grid = details.layout.sample(mean)
+    on_grid = (grid[corners] * bary[..., None]).sum(1)
+    on_base = (mean[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
+    spacing = np.median(np.linalg.norm(grid[details.layout.triangles[:, 0]] - grid[details.layout.triangles[:, 1]], axis=1))
+    err = np.linalg.norm(on_grid - on_base, axis=1)[found]
+    assert np.median(err) < spacing, (np.median(err), spacing)
+
+
+def test_phases_two_and_three_run_after_the_base_fit(fitter):
+    scene = exact_scene(fitter, 31)
+    result = fitter.fit_face(scene["image"], scene["face"])
+    assert [s.name for s in result.stages] == ["fit_landmarks", "fit_photo", "fit_detail", "fit_exp"]
+    for s in result.stages[2:]:
+        assert s.iterations == (6 if s.name == "fit_detail" else 4) and not s.stopped
+        assert np.isfinite(s.loss_end) and s.loss_end <= s.loss_start and 0 <= s.best_step < s.iterations
+    d = result.detail
+    details = DetailModel(fitter.bundle)
+    assert set(d.latents) == {"detail", "exp"} and d.positions.shape == (details.layout.n_texels, 3)
+    assert d.detail_maps.shape == (1, 6, 16, 16) and d.geometry_map.shape == (1, 3, 16, 16)
+    # the detailed mesh is where the base face is (within a few cm: tiny, untrained generators)
+    base = details.layout.sample(result.vertices)
+    assert np.median(np.linalg.norm(d.detailed_positions - base, axis=1)) < 3.0
+    assert "fit_detail" in result.timings and "fit_exp" in result.timings
+
+
+def test_stages_and_iterations_choose_how_far(default_detail_bundle_dir):
+    scene = None
+    for stages, want in (("base", ["fit_landmarks", "fit_photo"]), ("detail", ["fit_landmarks", "fit_photo", "fit_detail"])):
+        f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "stages": stages}))
+        scene = scene or exact_scene(f, 32)
+        result = f.fit_face(scene["image"], scene["face"])
+        assert [s.name for s in result.stages] == want
+        assert (result.detail is None) == (stages == "base")
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_iterations": 0}))
+    assert f.fit_face(scene["image"], scene["face"]).detail is None
+    assert "exp" not in Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "stages": "detail"})).fit_face(
+        scene["image"], scene["face"]).detail.latents
+
+
+def test_a_bundle_without_generators_fits_as_before_and_says_so(caplog):
+    import logging
+
+    caplog.set_level(logging.INFO, logger="fv_runtime")  # a -q command earlier may have raised it
+    f = Fitter(None, FitConfig(**FAST))
+    scene = exact_scene(f, 33)
+    result = f.fit_face(scene["image"], scene["face"])
+    assert result.detail is None and [s.name for s in result.stages] == ["fit_landmarks", "fit_photo"]
+    assert "has no detail model" in caplog.text
+
+
+def test_fit_writes_the_detailed_outputs(default_detail_bundle_dir, tmp_path):
+    scene = exact_scene(Fitter(default_detail_bundle_dir, FitConfig(**FAST)), 34)
+    photo = tmp_path / "photo.png"
+    cv2.imwrite(str(photo), scene["image"].rgb[..., ::-1])
+    out = tmp_path / "out"
+    options = ["--landmark-iterations", "40", "--photo-iterations", "5", "--detail-iterations", "4",
+               "--exp-iterations", "3"]
+    assert main(["-q", "fit", str(photo), "-o", str(out), "--bundle", str(default_detail_bundle_dir), *options]) == 0
+    folder = out / "photo"
+    for name in ("mesh_detail.obj", "mesh_detail.mtl", "mesh_detail_texture.png", "geometry_detail.png",
+                 "normal_detail.png", "mesh.obj", "preview.png"):
+        assert (folder / name).is_file(), name
+    params = json.loads((folder / "params.json").read_text())
+    detail = params["detail"]
+    assert detail["phases"] == ["fit_detail", "fit_exp"] and detail["resolution"] == 16
+    details = DetailModel(load_bundle(default_detail_bundle_dir))
+    assert len(detail["latents"]["detail"]["z"]) == details.generators["detail"]["z_dim"]
+    assert [np.shape(n) for n in detail["latents"]["exp"]["noise"]] == [tuple(s[1:]) for s in
+                                                                        details.generators["exp"]["noise_shapes"]]
+    mesh = read_obj(folder / "mesh_detail.obj")
+    assert mesh["vertices"].shape == (details.layout.n_texels, 3)
+    geometry = cv2.imread(str(folder / "geometry_detail.png"), cv2.IMREAD_UNCHANGED)
+    assert geometry.dtype == np.uint16 and geometry.shape == (16, 16, 3)
+    # the 16-bit map decodes back to the mesh (to the PNG's precision)
+    lo, hi = np.array(detail["geometry_png"]["min"]), np.array(detail["geometry_png"]["max"])
+    decoded = lo + geometry[..., ::-1].astype(np.float64) / 65535 * (hi - lo)
+    np.testing.assert_allclose(details.layout.from_map(decoded), mesh["vertices"], atol=1e-3 * np.abs(hi - lo).max())
+    preview = cv2.imread(str(folder / "preview.png"))
+    assert preview.shape[0] * 2 == preview.shape[1]  # two rows of four panels
+    base_only = tmp_path / "base"
+    assert main(["-q", "fit", str(photo), "-o", str(base_only), "--bundle", str(default_detail_bundle_dir),
+                 "--stages", "base", *options]) == 0
+    assert not (base_only / "photo" / "mesh_detail.obj").exists()
+    assert "detail" not in json.loads((base_only / "photo" / "params.json").read_text())
+
+
+def test_detail_fitter_needs_a_detail_model():
+    from fv_runtime.contract import BundleError
+
+    with pytest.raises(BundleError, match="has no detail model"):
+        DetailFitter(Fitter(None, FitConfig(**FAST)))
