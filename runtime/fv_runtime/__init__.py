@@ -9,6 +9,8 @@ Public API:
     FitConfig                              validated fit options
     load_bundle(path=None) -> Bundle       validated bundle (embedded default when None)
     FaceModel.load(path=None)              base model: evaluate(shape, exp, tex) -> Face
+    DetailModel(bundle)                    the detail model's generators (bundles that have one)
+    detailed_face(model, details, shape, exp, tex, latents) -> DetailedFace   any base with any details
     BundleError, ConfigError, ImageError, NoFaceError, NoLandmarks68Error, ParameterError
 
 ``image`` is a file path, an ``[H, W, C]`` array (RGB order) or a :class:`LoadedImage`.
@@ -19,6 +21,8 @@ __version__ = "0.1.0"
 from .bundle import Bundle, default_bundle_path, load_bundle  # noqa: E402
 from .config import ConfigError, SampleConfig  # noqa: E402
 from .contract import CONTRACT_VERSION, BundleError, NoLandmarks68Error  # noqa: E402
+from .detail_control import DetailedFace, detailed_face  # noqa: E402
+from .detail_model import DetailModel, Latent  # noqa: E402
 from .detect import FaceLandmarks, NoFaceError  # noqa: E402
 from .fit_config import FitConfig  # noqa: E402
 from .fit_result import FitResult, StageReport  # noqa: E402
@@ -32,6 +36,8 @@ __all__ = [
     "Bundle",
     "BundleError",
     "ConfigError",
+    "DetailModel",
+    "DetailedFace",
     "Face",
     "FaceLandmarks",
     "FaceModel",
@@ -39,6 +45,7 @@ __all__ = [
     "FitResult",
     "Fitter",
     "ImageError",
+    "Latent",
     "LoadedImage",
     "NoFaceError",
     "NoLandmarks68Error",
@@ -47,6 +54,7 @@ __all__ = [
     "StageReport",
     "__version__",
     "default_bundle_path",
+    "detailed_face",
     "fit",
     "load_bundle",
     "read_image",

@@ -1,4 +1,4 @@
-"""The ``fv-runtime`` command line: ``fit``, ``info`` and ``sample``."""
+"""The ``fv-runtime`` command line: ``fit``, ``info``, ``sample`` and ``transfer``."""
 
 from __future__ import annotations
 
@@ -81,7 +81,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--neutral", action="store_true", default=None, help="neutral expression")
     p.add_argument("--details", type=int, default=None, metavar="K",
                    help="also K random detail codes over each face (needs a bundle with a detail model)")
+    p = sub.add_parser("transfer", help="the details of one fit on the base face of another (needs a detail model)")
+    p.add_argument("base_fit", metavar="BASE_FIT", help="fit folder (or its params.json) giving shape, expression, albedo")
+    p.add_argument("detail_fit", metavar="DETAIL_FIT", help="fit folder (or its params.json) giving the detail codes")
+    p.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder (mesh_detail.obj, texture)")
+    _add_bundle(p)
     return parser
+
+
+def _cmd_transfer(args: argparse.Namespace) -> int:
+    from .detail_control import transfer
+
+    path = transfer(args.base_fit, args.detail_fit, args.out, args.bundle)
+    log.info("wrote %s: the base of %s with the details of %s", path, args.base_fit, args.detail_fit)
+    return 0
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -175,7 +188,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
-COMMANDS = {"fit": _cmd_fit, "info": _cmd_info, "sample": _cmd_sample}
+COMMANDS = {"fit": _cmd_fit, "info": _cmd_info, "sample": _cmd_sample, "transfer": _cmd_transfer}
 
 
 def main(argv: list[str] | None = None) -> int:

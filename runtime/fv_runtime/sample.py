@@ -35,21 +35,16 @@ def sample_faces(model: FaceModel, config: SampleConfig) -> list[dict[str, np.nd
     return out
 
 
-def detailed_faces(details, face, exp_offset: np.ndarray, count: int, seed: int, index: int):
-    """``count`` random detailed versions of a base ``face`` (its neutral geometry ``vertices -
-    exp_offset`` and albedo): ``G_detail`` with fresh latents, then ``G_exp`` with
-    ``exp_offset [n, 3]`` where the bundle has it. Yields ``(texel positions [m, 3], texture [R, R,
-    3] uint8, {kind: latent})``; version ``k`` depends only on ``(seed, index, k)``."""
-    condition = details.detail_condition(face.vertices - exp_offset, face.colours)
+def detailed_faces(model: FaceModel, details, coeffs: dict[str, np.ndarray], count: int, seed: int, index: int):
+    """``count`` random detailed versions of the base face of ``coeffs``
+    (:func:`~fv_runtime.detail_control.detailed_face` with fresh latents): yields ``(detailed face,
+    {kind: latent})``; version ``k`` depends only on ``(seed, index, k)``."""
+    from .detail_control import detailed_face
+
     for k in range(count):
         rng = np.random.default_rng([seed, index, k, 1])
-        latents = {"detail": details.random_latent("detail", rng)}
-        maps = details.generate("detail", condition, latents["detail"])
-        geometry = maps
-        if details.has("exp"):
-            latents["exp"] = details.random_latent("exp", rng)
-            geometry = details.generate("exp", details.exp_condition(maps, exp_offset), latents["exp"])
-        yield details.texel_positions(geometry), details.texture_image(maps), latents
+        latents = {kind: details.random_latent(kind, rng) for kind in details.kinds}
+        yield detailed_face(model, details, coeffs["shape"], coeffs["exp"], coeffs["tex"], latents), latents
 
 
 def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list[Path]:
@@ -87,11 +82,10 @@ def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list
             coeff_lists = {k: v.tolist() for k, v in coeffs.items()}
             (stage / f"{name}.json").write_text(json.dumps(coeff_lists) + "\n", encoding="utf-8")
             if details is not None:
-                exp_offset = face.vertices - model.evaluate(coeffs["shape"], None, coeffs["tex"]).vertices
-                for k, (verts, texture, latents) in enumerate(
-                        detailed_faces(details, face, exp_offset, config.details, config.seed, i)):
+                for k, (detailed, latents) in enumerate(detailed_faces(model, details, coeffs, config.details,
+                                                                       config.seed, i)):
                     stem = f"{name}_detail_{k:02d}"
-                    write_detail_mesh(stage, stem, verts, details.layout, texture,
+                    write_detail_mesh(stage, stem, detailed.positions, details.layout, detailed.texture,
                                       header=f"fv sample {i}, detail {k} (seed {config.seed}), units {units}\n"
                                              f"bundle sha256 {model.bundle.sha256}")
                     (stage / f"{stem}.json").write_text(json.dumps({kind: lat.to_dict() for kind, lat in latents.items()})
