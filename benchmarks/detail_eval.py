@@ -1,0 +1,177 @@
+"""What the detail model's fitting phases add, on held-out detailed faces rendered as photos.
+
+    python benchmarks/detail_eval.py --data build/detail_data [--bundle DIR] [--ablation DIR]
+                                     [--n 6] [--expressions 0,4,9] [--size 512] [--seed 3000]
+                                     [--ict DIR] [--out results.json]
+
+The faces are the test identities of a detail data folder (``fv-train detail-data``: the
+detailed set's people beyond the training ones), in the chosen expressions, with their ground
+truth: the true detailed surface (smooth expression surface plus pores and wrinkles) and albedo
+on the UV grid of the data's resolution. Each is rendered as the fitting benchmarks' photos are
+(:func:`fv_training.synth.synthetic_faces.render_photo_like`: random pose, SH light, background,
+painted eyes and mouth), fitted with the runtime (default :class:`~fv_runtime.FitConfig`, all the
+phases the bundle has) and scored after each phase:
+
+- 3-D error (docs/design.md §7, :func:`fv_training.evaluation.face_metric.face_error_mm`) against
+  the true detailed surface over the narrow face (ICT vertices 0..6705), 200 mm scale, ICP with
+  one global scale; the base row scores the base mesh, the others the UV-grid meshes;
+- normal-map error: the mean angle (degrees) between the UV normal map of the fitted geometry and
+  of the true detailed geometry, over the narrow face's texels, after rotating the fit onto the
+  truth (Umeyama on the texels' positions).
+
+``--ablation DIR``: a bundle whose detail model was trained without the normal discriminator
+(``fv-train detail --normal-discriminator no``); its phase-3 rows are added. Not a test.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+import fv_runtime
+from fv_runtime import FitConfig, Fitter
+from fv_runtime.bundle import load_bundle
+from fv_runtime.detail_model import DetailModel
+from fv_runtime.image_io import as_rgb_image
+from fv_runtime.uv_maps import build_uv_layout, normal_map
+from fv_training.detail.data import MANIFEST, DetailDataConfig
+from fv_training.evaluation.face_metric import face_error_mm, umeyama
+from fv_training.models.ict_prior import load_face_prior
+from fv_training.synth.detailed_scan import expression_surface, synth_person
+from fv_training.synth.synthetic_faces import NARROW_FACE_VERTICES, render_photo_like, sample_pose
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"
+
+
+def ground_truth(data: Path, name: str, expression: int, mean_geometry: np.ndarray, layout):
+    """(texel positions [m, 3] cm, texel albedo [m, 3]) of one test face."""
+    with np.load(data / "identities" / f"{name}.npz") as z:
+        g = z["geometry"][expression].astype(np.float64) + mean_geometry
+        t = z["texture"].astype(np.float64)
+    return layout.from_map(np.moveaxis(g, 0, -1)), np.clip(layout.from_map(np.moveaxis(t, 0, -1)), 0, 1)
+
+
+def normal_error_deg(pred: np.ndarray, truth: np.ndarray, layout, region: np.ndarray) -> float:
+    """Mean angle between the normal maps of two texel-position sets ``[m, 3]`` over ``region``
+    texels, after the rigid rotation that takes ``pred`` onto ``truth``."""
+    _, rot, _ = umeyama(pred[region], truth[region], with_scale=True)
+    n_pred = layout.from_map(normal_map(layout.to_map(pred @ rot.T), layout.mask)).astype(np.float64)
+    n_true = layout.from_map(normal_map(layout.to_map(truth), layout.mask)).astype(np.float64)
+    cos = np.clip((n_pred * n_true).sum(1), -1.0, 1.0)
+    ok = region & (np.linalg.norm(n_pred, axis=1) > 0.5) & (np.linalg.norm(n_true, axis=1) > 0.5)
+    return float(np.degrees(np.arccos(cos[ok])).mean())
+
+
+def rows_of(result, layout, base_triangles) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """The meshes to score per phase: name -> (vertices, triangles)."""
+    out = {"base fit": (result.vertices, base_triangles)}
+    if result.detail is not None:
+        out["+ phase 2 (G_detail)"] = (result.detail.detailed_positions, layout.triangles)
+        if "fit_exp" in [s.name for s in result.detail.stages]:
+            out["+ phase 3 (G_exp)"] = (result.detail.positions, layout.triangles)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="detail data folder (fv-train detail-data)")
+    parser.add_argument("--bundle", type=Path, default=None, help="bundle with a detail model (default: embedded)")
+    parser.add_argument("--ablation", type=Path, default=None,
+                        help="bundle whose detail model was trained without the normal discriminator")
+    parser.add_argument("--n", type=int, default=6, help="test identities (default 6)")
+    parser.add_argument("--expressions", default="0,4,9", help="expression indices (default 0,4,9)")
+    parser.add_argument("--size", type=int, default=512, help="photo side (default 512)")
+    parser.add_argument("--seed", type=int, default=3000, help="seed of the poses, lights, backgrounds")
+    parser.add_argument("--ict", type=Path, default=DEFAULT_ICT, help="ICT FaceKit Light folder")
+    parser.add_argument("--out", type=Path, default=None, help="write every record as JSON")
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
+
+    manifest = json.loads((args.data / MANIFEST).read_text())
+    cfg = DetailDataConfig(**manifest["config"])
+    prior = load_face_prior(args.ict)
+    bundles = {"": load_bundle(args.bundle)}
+    if args.ablation:
+        bundles["w/o normal D: "] = load_bundle(args.ablation)
+    for b in bundles.values():
+        if not DetailModel.available(b):
+            raise SystemExit(f"{b.root} has no detail model")
+    fitters = {k: Fitter(b, FitConfig()) for k, b in bundles.items()}
+    base = fitters[""]
+    for b in bundles.values():
+        if DetailModel(b).resolution != cfg.resolution:
+            raise SystemExit(f"{b.root}'s detail model works at R = {DetailModel(b).resolution}, the data at "
+                             f"R = {cfg.resolution}: build the data at the model's resolution")
+    a = base.bundle.array
+    layout = build_uv_layout(a("mean_shape"), a("triangles"), a("uv"), a("tri_uv"), cfg.resolution)
+    region = (layout.corners < NARROW_FACE_VERTICES).all(1)
+    mean_geometry = np.load(args.data / "mean_geometry.npy").astype(np.float64)
+    tests = [(n, i) for i, (n, split) in enumerate(cfg.identity_names()) if split == "test"][: args.n]
+    expressions = [int(e) for e in args.expressions.split(",")]
+    records, t_start = [], time.perf_counter()
+    for name, index in tests:
+        person = synth_person(prior, index, cfg.detailed)
+        for e in expressions:
+            rng = np.random.default_rng([args.seed, index, e])
+            smooth, _, _ = expression_surface(prior, person, index, e, cfg.detailed)
+            gt_v, gt_albedo = ground_truth(args.data, name, e, mean_geometry, layout)
+            pose, camera = sample_pose(smooth, rng, args.size)
+            lm68 = np.array([int(np.argmin(np.linalg.norm(gt_v - smooth[k], axis=1))) for k in prior.landmarks])
+            image, _ = render_photo_like(gt_v.astype(np.float32), gt_albedo.astype(np.float32), layout.triangles,
+                                         lm68, pose, camera, args.size, rng)
+            record = {"identity": name, "expression": e, "rows": {}}
+            for prefix, fitter in fitters.items():
+                try:
+                    result = fitter.fit_image(as_rgb_image(image, f"{name}_exp{e}"))[0]
+                except Exception as exc:  # noqa: BLE001 - report each failure and go on
+                    record["rows"][prefix + "failure"] = f"{type(exc).__name__}: {exc}"
+                    continue
+                for row, (verts, tris) in rows_of(result, layout, fitter.model.triangles).items():
+                    if prefix and row == "base fit":
+                        continue
+                    err = face_error_mm(gt_v, layout.triangles, verts, tris, region=region)
+                    if row == "base fit":
+                        grid_pred = layout.sample(result.vertices)
+                    else:
+                        grid_pred = verts
+                    record["rows"][prefix + row] = {
+                        "mean_mm": err["mean_mm"], "median_mm": err["median_mm"],
+                        "normal_deg": normal_error_deg(np.asarray(grid_pred, np.float64), gt_v, layout, region),
+                        "fit_s": round(sum(result.timings.values()), 2)}
+            records.append(record)
+            print(f"{name} exp {e}: " + ", ".join(f"{k} {v['mean_mm']:.3f} mm {v['normal_deg']:.2f} deg"
+                                                 for k, v in record["rows"].items() if isinstance(v, dict)), flush=True)
+    print()
+    print(f"machine: {platform.platform()} ({platform.machine()}), {os.cpu_count()} CPUs; python "
+          f"{platform.python_version()}, numpy {np.__version__}, onnxruntime {ort.__version__}, fv {fv_runtime.__version__}")
+    print(f"faces: {len(records)} ({len(tests)} test identities x expressions {expressions}), R = {cfg.resolution}, "
+          f"bundle {base.bundle.root}, {time.perf_counter() - t_start:.0f} s")
+    print()
+    print("| method | 3-D error mean mm | median mm | normal-map error deg | fit s |")
+    print("|---|---:|---:|---:|---:|")
+    order = ["base fit", "+ phase 2 (G_detail)", "+ phase 3 (G_exp)"]
+    names = sorted({k for r in records for k, v in r["rows"].items() if isinstance(v, dict)},
+                   key=lambda k: (k.startswith("w/o"), order.index(k.split(": ")[-1])))
+    for k in names:
+        vals = [r["rows"][k] for r in records if isinstance(r["rows"].get(k), dict)]
+        print(f"| {k} | {np.mean([v['mean_mm'] for v in vals]):.3f} | {np.mean([v['median_mm'] for v in vals]):.3f} | "
+              f"{np.mean([v['normal_deg'] for v in vals]):.2f} | {np.median([v['fit_s'] for v in vals]):.1f} |")
+    failures = [(r["identity"], r["expression"], v) for r in records for k, v in r["rows"].items() if k.endswith("failure")]
+    print(f"\nfailures: {len(failures)}" + "".join(f"\n  {a} exp {b}: {c}" for a, b, c in failures))
+    if args.out:
+        args.out.write_text(json.dumps(records, indent=2) + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
