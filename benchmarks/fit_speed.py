@@ -1,7 +1,11 @@
-"""Speed of a whole base fit: the runtime (onnxruntime gradient graphs) against the torch
-reference fitter (autograd over the same losses), the same image and iterations, interleaved.
+"""Speed of a whole fit: the runtime (onnxruntime gradient graphs) against the torch reference
+fitter (autograd over the same losses, and with a detail model its generators rebuilt in torch),
+the same image and iterations, interleaved.
 
     python benchmarks/fit_speed.py [IMAGE] [--repeats 5] [--bundle DIR]
+
+With a bundle that has a detail model (``fv-export detail``) the fit runs phases 2 and 3 too, and
+a second table gives each stage's seconds for both fitters.
 
 Per fitter: wall time of the fit (landmark + photometric stages, after detection), Adam
 iterations per second, and the peak resident memory during the fit (Linux: VmHWM after resetting
@@ -61,7 +65,7 @@ def main() -> None:
     image = read_image(args.image)
     fitters = {"fv runtime (onnxruntime)": Fitter(bundle), "torch reference (autograd)": reference_fitter(bundle)}
     face = fitters["fv runtime (onnxruntime)"].find_faces(image)[0]
-    stats = {k: {"fit": [], "iters": [], "rss": []} for k in fitters}
+    stats = {k: {"fit": [], "iters": [], "rss": [], "stages": []} for k in fitters}
     whole = []
     can_reset = reset_peak()
     with tempfile.TemporaryDirectory() as tmp:
@@ -75,6 +79,7 @@ def main() -> None:
                 result = f.fit_face(image, face)
                 stats[name]["fit"].append(time.perf_counter() - t0)
                 stats[name]["iters"].append(sum(s.iterations for s in result.stages))
+                stats[name]["stages"].append({s.name: s.seconds for s in result.stages})
                 stats[name]["rss"].append((rss_mb(), rss_mb() - before))
             runtime = fitters["fv runtime (onnxruntime)"]
             t0 = time.perf_counter()
@@ -101,7 +106,13 @@ def main() -> None:
         growth = f"{max(r[1] for r in s['rss']):.0f}" if can_reset else "n/a"
         print(f"| {name} | {med:.3f} | {np.median(s['iters']) / med:.0f} | {peak} | {growth} | {base / med:.2f}x |")
     print(f"\nwhole fv-runtime fit path (read, detect, fit, write outputs): median {np.median(whole):.3f} s, "
-          f"min {np.min(whole):.3f} s (goal < 1.5 s)")
+          f"min {np.min(whole):.3f} s (goal < 1.5 s for the base fit, < 15 s with phases 2 and 3)")
+    names = list(stats["fv runtime (onnxruntime)"]["stages"][0])
+    print("\n| stage | " + " | ".join(f"{k} s (median)" for k in stats) + " | speed-up |")
+    print("|---|" + "---|" * (len(stats) + 1))
+    for stage in names:
+        med = [float(np.median([r[stage] for r in s["stages"]])) for s in stats.values()]
+        print(f"| {stage} | " + " | ".join(f"{m:.3f}" for m in med) + f" | {med[-1] / med[0]:.2f}x |")
 
 
 if __name__ == "__main__":

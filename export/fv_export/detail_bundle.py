@@ -223,3 +223,19 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
     log.info("added the %s generator(s) to %s (R = %d; parity %s)", ", ".join(loaded), root, R,
              ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     return errors
+
+
+def generator_from_bundle(bundle, kind: str) -> ConditionalGenerator:
+    """The ``kind`` generator of a bundle as a torch module (eval mode), rebuilt from the
+    manifest's network settings and the flat weight array (:func:`~fv_export.detail_graphs.weight_table`'s
+    order): the torch reference of the bundle's graphs."""
+    from .detail_networks import NetConfig
+
+    spec = bundle.manifest.model["detail"]["generators"][kind]
+    g = ConditionalGenerator(NetConfig(**spec["net"]))
+    flat = np.asarray(bundle.array(DetailNames.weights(kind)))
+    _, table = weight_table(g)
+    state = {name: torch.from_numpy(flat[off:off + int(np.prod(shape))].reshape(shape).copy())
+             for name, (off, shape) in table.items()}
+    g.load_state_dict(state)
+    return g.eval().requires_grad_(False)

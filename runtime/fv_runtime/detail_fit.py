@@ -96,7 +96,7 @@ class DetailFitter:
 
     def __init__(self, fitter):
         self.fitter = fitter
-        self.details = DetailModel(fitter.bundle)
+        self.details = DetailModel(fitter.bundle, getattr(fitter, "detail_engine", None))
         m = fitter.model
         self.lm_corners, self.lm_bary, found = grid_landmarks(self.details, m.triangles, m.tri_uv, m.uv,
                                                               fitter.lm_vertices, fitter.lm_bary)

@@ -41,16 +41,23 @@ class Latent:
 class DetailModel:
     """The generators of a bundle that has a detail model.
 
+    Args:
+        bundle: the bundle.
+        engine: ``engine(graph_name, feeds) -> outputs`` runs the generators' graphs (default:
+            the bundle's onnxruntime sessions; the torch reference of ``fv_training`` swaps in
+            autograd).
+
     Raises:
         BundleError: the bundle has no detail model, or its UV mask is not its topology's.
     """
 
-    def __init__(self, bundle: Bundle):
+    def __init__(self, bundle: Bundle, engine=None):
         m = bundle.manifest
         detail = m.model.get("detail")
         if not detail or not detail.get("generators"):
             raise BundleError(f"bundle {bundle.root} has no detail model (export one with fv-export detail)")
         self.bundle = bundle
+        self.engine = engine or (lambda name, feeds: bundle.session(name).run(None, feeds))
         self.resolution = int(detail["resolution"])
         self.generators = detail["generators"]
         self.geometry_scale = float(detail["map_units"]["geometry_scale"])
@@ -131,14 +138,14 @@ class DetailModel:
     def encode(self, kind: str, condition: np.ndarray) -> list[np.ndarray]:
         """The encoder's features of ``condition`` (``g_<kind>_encoder``), run once per fit."""
         self._spec(kind)
-        return self.bundle.session(DetailNames.graph(kind, "encoder")).run(None, {"condition": condition})
+        return list(self.engine(DetailNames.graph(kind, "encoder"), {"condition": condition}))
 
     def generate(self, kind: str, condition: np.ndarray, latent: Latent) -> np.ndarray:
         """``[1, C, R, R]`` maps of generator ``kind`` (``g_<kind>_forward``)."""
         self._spec(kind)
         feeds = {DetailNames.z(kind): latent.z, "condition": condition,
                  **{f"noise_{i}": n for i, n in enumerate(latent.noise)}}
-        return self.bundle.session(DetailNames.graph(kind, "forward")).run(None, feeds)[0]
+        return self.engine(DetailNames.graph(kind, "forward"), feeds)[0]
 
     def vjp(self, kind: str, condition: np.ndarray, features: list[np.ndarray], latent: Latent,
             grad_maps: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
@@ -148,7 +155,7 @@ class DetailModel:
         feeds = {DetailNames.z(kind): latent.z, "condition": condition, "grad_maps": grad_maps.astype(np.float32),
                  **{f"noise_{i}": n for i, n in enumerate(latent.noise)},
                  **{f"feature_{s[1]}": f for s, f in zip(spec["feature_shapes"], features)}}
-        out = self.bundle.session(DetailNames.graph(kind, "vjp")).run(None, feeds)
+        out = self.engine(DetailNames.graph(kind, "vjp"), feeds)
         return out[0], out[1], tuple(out[2:])
 
     def _spec(self, kind: str) -> dict:

@@ -170,15 +170,18 @@ class Fitter:
             embedded default.
         config: a :class:`~fv_runtime.fit_config.FitConfig` (defaults when ``None``).
         backend: what runs the gradient graphs (default :class:`OnnxBackend`).
+        detail_engine: what runs the detail generators' graphs (default the bundle's sessions;
+            see :class:`~fv_runtime.detail_model.DetailModel`).
 
     Raises:
         BundleError: the bundle has no fitting graphs or landmark embedding.
     """
 
     def __init__(self, bundle: Bundle | Path | str | None = None, config: FitConfig | None = None,
-                 backend: Backend | None = None):
+                 backend: Backend | None = None, detail_engine: Backend | None = None):
         self.bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
         self.backend = backend or OnnxBackend(self.bundle)
+        self.detail_engine = detail_engine
         self.config = config or FitConfig()
         m = self.bundle.manifest
         missing = [g for g in FIT_GRAPHS if g not in m.graphs] + [

@@ -46,3 +46,25 @@ def test_reference_fit_follows_the_runtime_fit(bundle):
     for a, b in zip(ours.stages, ref.stages):
         np.testing.assert_allclose(a.history, b.history, rtol=2e-3)
     np.testing.assert_allclose(ours.params["pose"], ref.params["pose"], rtol=1e-3, atol=1e-3)
+
+
+def test_reference_detail_phases_follow_the_runtimes(default_detail_bundle_dir):
+    """Phases 2 and 3 with the generators' graphs and fit_detail in torch (the bundle's weights
+    rebuilt as modules) give the runtime's losses and meshes."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
+    from scenes import exact_scene
+
+    config = FitConfig(refine_landmarks=False, landmark_iterations=30, rigid_iterations=5, photo_iterations=3,
+                       detail_iterations=5, exp_iterations=4)
+    ours = Fitter(default_detail_bundle_dir, config)
+    ref = reference_fitter(default_detail_bundle_dir, config)
+    scene = exact_scene(ours, 51)
+    a = ours.fit_face(scene["image"], scene["face"])
+    b = ref.fit_face(scene["image"], scene["face"])
+    assert [s.name for s in a.stages][2:] == ["fit_detail", "fit_exp"] == [s.name for s in b.stages][2:]
+    for x, y in zip(a.stages[2:], b.stages[2:]):
+        np.testing.assert_allclose(x.history, y.history, rtol=2e-3)
+    np.testing.assert_allclose(a.detail.positions, b.detail.positions, atol=2e-3)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
+from fv_export import detail_fit_graph
 from fv_export.grad_graphs import STAGES
 from fv_runtime.bundle import Bundle, load_bundle
 from fv_runtime.fit_config import FitConfig
@@ -33,7 +34,7 @@ class TorchBackend:
             torch.set_num_threads(threads)
 
     def __call__(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
-        stage = STAGES[name]
+        stage = detail_fit_graph.STAGE if name == detail_fit_graph.NAME else STAGES[name]
         params = [torch.from_numpy(np.array(feeds[p], np.float32)).requires_grad_(True) for p in stage.params]
         data = [torch.from_numpy(np.array(feeds[d])) for d in stage.data]
         loss, aux = stage.loss(*params, *data, *(self.arrays[a] for a in stage.arrays))
@@ -42,7 +43,41 @@ class TorchBackend:
         return [loss.detach().numpy()] + [g.numpy() for g in grads] + [a.detach().numpy() for a in aux]
 
 
+class TorchDetailEngine:
+    """``engine(graph_name, feeds) -> outputs`` of the detail generators' graphs (``g_<kind>_encoder``,
+    ``_forward``, ``_vjp``) in torch: the bundle's generators rebuilt as modules
+    (:func:`fv_export.detail_bundle.generator_from_bundle`), the VJP by autograd."""
+
+    def __init__(self, bundle: Bundle):
+        from fv_export.detail_bundle import generator_from_bundle
+        from fv_runtime.contract import DetailNames
+
+        detail = bundle.manifest.model.get("detail", {})
+        self.generators = {k: generator_from_bundle(bundle, k) for k in detail.get("generators", {})}
+        self.mask = torch.from_numpy(np.asarray(bundle.array(DetailNames.MASK), np.float32))[None, None]
+
+    def __call__(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
+        _, kind, what = name.split("_", 2)
+        g = self.generators[kind]
+        t = {k: torch.from_numpy(np.asarray(v)) for k, v in feeds.items()}
+        noise = [t[f"noise_{i}"] for i in range(len(g.cfg.noise_shapes))] if "noise_0" in t else []
+        if what == "encoder":
+            with torch.no_grad():
+                return [f.numpy() for f in g.encode(t["condition"])]
+        if what == "forward":
+            with torch.no_grad():
+                return [g.synthesize_z(t[f"z_{kind}"], g.encode(t["condition"]), noise, t["condition"], self.mask).numpy()]
+        z = t[f"z_{kind}"].clone().requires_grad_(True)
+        noise = [n.clone().requires_grad_(True) for n in noise]
+        feats = [t[f"feature_{r}"] for r in g.cfg.resolutions]
+        maps = g.synthesize_z(z, feats, noise, t["condition"], self.mask)
+        grads = torch.autograd.grad(maps, [z, *noise], t["grad_maps"])
+        return [maps.detach().numpy(), *(x.numpy() for x in grads)]
+
+
 def reference_fitter(bundle=None, config: FitConfig | None = None, threads: int | None = None) -> Fitter:
-    """A :class:`~fv_runtime.fitting.Fitter` whose gradient steps run in torch."""
+    """A :class:`~fv_runtime.fitting.Fitter` whose gradient steps (and, with a detail model, the
+    generators' graphs) run in torch."""
     bundle = bundle if isinstance(bundle, Bundle) else load_bundle(bundle)
-    return Fitter(bundle, config, backend=TorchBackend(bundle, threads))
+    engine = TorchDetailEngine(bundle) if bundle.manifest.model.get("detail") else None
+    return Fitter(bundle, config, backend=TorchBackend(bundle, threads), detail_engine=engine)
