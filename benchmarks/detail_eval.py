@@ -61,6 +61,26 @@ def ground_truth(data: Path, name: str, expression: int, mean_geometry: np.ndarr
     return layout.from_map(np.moveaxis(g, 0, -1)), np.clip(layout.from_map(np.moveaxis(t, 0, -1)), 0, 1)
 
 
+def test_identities(cfg: DetailDataConfig, n: int) -> list[tuple[str, int]]:
+    """The first ``n`` test identities of the data: ``(name, index in the detailed set)``."""
+    return [(name, i) for i, (name, split) in enumerate(cfg.identity_names()) if split == "test"][:n]
+
+
+def held_out_face(prior, cfg: DetailDataConfig, data: Path, layout, mean_geometry: np.ndarray, name: str, index: int,
+                  expression: int, seed: int, size: int = 512) -> dict:
+    """One held-out detailed face rendered as a photo: ``{"image": LoadedImage, "vertices": [m, 3]
+    the true detailed surface on the UV grid (cm), "albedo": [m, 3]}``."""
+    rng = np.random.default_rng([seed, index, expression])
+    person = synth_person(prior, index, cfg.detailed)
+    smooth, _, _ = expression_surface(prior, person, index, expression, cfg.detailed)
+    gt_v, gt_albedo = ground_truth(data, name, expression, mean_geometry, layout)
+    pose, camera = sample_pose(smooth, rng, size)
+    lm68 = np.array([int(np.argmin(np.linalg.norm(gt_v - smooth[k], axis=1))) for k in prior.landmarks])
+    image, _ = render_photo_like(gt_v.astype(np.float32), gt_albedo.astype(np.float32), layout.triangles, lm68, pose,
+                                 camera, size, rng)
+    return {"image": as_rgb_image(image, f"{name}_exp{expression}"), "vertices": gt_v, "albedo": gt_albedo}
+
+
 def normal_error_deg(pred: np.ndarray, truth: np.ndarray, layout, region: np.ndarray) -> float:
     """Mean angle between the normal maps of two texel-position sets ``[m, 3]`` over ``region``
     texels, after the rigid rotation that takes ``pred`` onto ``truth``."""
@@ -116,23 +136,17 @@ def main(argv: list[str] | None = None) -> int:
     layout = build_uv_layout(a("mean_shape"), a("triangles"), a("uv"), a("tri_uv"), cfg.resolution)
     region = (layout.corners < NARROW_FACE_VERTICES).all(1)
     mean_geometry = np.load(args.data / "mean_geometry.npy").astype(np.float64)
-    tests = [(n, i) for i, (n, split) in enumerate(cfg.identity_names()) if split == "test"][: args.n]
+    tests = test_identities(cfg, args.n)
     expressions = [int(e) for e in args.expressions.split(",")]
     records, t_start = [], time.perf_counter()
     for name, index in tests:
-        person = synth_person(prior, index, cfg.detailed)
         for e in expressions:
-            rng = np.random.default_rng([args.seed, index, e])
-            smooth, _, _ = expression_surface(prior, person, index, e, cfg.detailed)
-            gt_v, gt_albedo = ground_truth(args.data, name, e, mean_geometry, layout)
-            pose, camera = sample_pose(smooth, rng, args.size)
-            lm68 = np.array([int(np.argmin(np.linalg.norm(gt_v - smooth[k], axis=1))) for k in prior.landmarks])
-            image, _ = render_photo_like(gt_v.astype(np.float32), gt_albedo.astype(np.float32), layout.triangles,
-                                         lm68, pose, camera, args.size, rng)
+            face = held_out_face(prior, cfg, args.data, layout, mean_geometry, name, index, e, args.seed, args.size)
+            gt_v = face["vertices"]
             record = {"identity": name, "expression": e, "rows": {}}
             for prefix, fitter in fitters.items():
                 try:
-                    result = fitter.fit_image(as_rgb_image(image, f"{name}_exp{e}"))[0]
+                    result = fitter.fit_image(face["image"])[0]
                 except Exception as exc:  # noqa: BLE001 - report each failure and go on
                     record["rows"][prefix + "failure"] = f"{type(exc).__name__}: {exc}"
                     continue
