@@ -109,12 +109,23 @@ class _Functional:
                             condition, self.mask)
 
 
+class _Method(torch.nn.Module):
+    """``forward`` is ``module.<method>``: so that :func:`torch.func.functional_call` can call any
+    method with replaced weights."""
+
+    def __init__(self, module: torch.nn.Module, method: str):
+        super().__init__()
+        self.inner, self.method = module, method
+
+    def forward(self, *args):
+        return getattr(self.inner, self.method)(*args)
+
+
 def _call_method(module: torch.nn.Module, params: dict, method: str, *args):
     """``module.<method>(*args)`` with its parameters and buffers replaced by ``params``."""
-    from torch.nn.utils.stateless import _reparametrize_module
+    from torch.func import functional_call
 
-    with _reparametrize_module(module, params):
-        return getattr(module, method)(*args)
+    return functional_call(_Method(module, method), {f"inner.{k}": v for k, v in params.items()}, args)
 
 
 def _export(fn, args: tuple, input_names: list[str], output_names: list[str], decompose: bool) -> onnx.ModelProto:
