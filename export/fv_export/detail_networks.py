@@ -122,8 +122,13 @@ class MappingNetwork(nn.Module):
 
     @torch.no_grad()
     def track(self, w: torch.Tensor, beta: float = 0.995) -> None:
-        """Move ``w_avg`` towards the batch mean of ``w`` (during training)."""
-        self.w_avg.copy_(beta * self.w_avg + (1 - beta) * w.detach().mean(0))
+        """Move ``w_avg`` towards the batch mean of ``w`` (during training; with several
+        processes, the mean over all of theirs, so that every process keeps the same ``w_avg``)."""
+        mean = w.detach().mean(0)
+        if torch.distributed.is_available() and torch.distributed.is_initialized():
+            torch.distributed.all_reduce(mean)
+            mean /= torch.distributed.get_world_size()
+        self.w_avg.copy_(beta * self.w_avg + (1 - beta) * mean)
 
 
 class ConditionEncoder(nn.Module):
@@ -176,9 +181,11 @@ class ConditionalGenerator(nn.Module):
             self.to_maps.append(ToMaps(cfg.channels(r), cfg.out_channels, cfg.w_dim, gain))
             self.skips.append(Upsample(cfg.out_channels))
 
-    def random_noise(self, batch: int, generator: torch.Generator | None = None) -> list[torch.Tensor]:
-        """Fresh N(0, 1) noise maps for a batch, in :attr:`NetConfig.noise_shapes` order."""
-        return [torch.randn((batch,) + s, generator=generator) for s in self.cfg.noise_shapes]
+    def random_noise(self, batch: int, generator: torch.Generator | None = None,
+                     device: torch.device | str | None = None) -> list[torch.Tensor]:
+        """Fresh N(0, 1) noise maps for a batch, in :attr:`NetConfig.noise_shapes` order (drawn on
+        the CPU with ``generator``, then moved to ``device``)."""
+        return [torch.randn((batch,) + s, generator=generator).to(device) for s in self.cfg.noise_shapes]
 
     def synthesize(self, w: torch.Tensor, features: list[torch.Tensor], noise: list[torch.Tensor],
                    condition: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
@@ -212,7 +219,7 @@ class ConditionalGenerator(nn.Module):
             raise NetConfigError(f"condition must be [B, {self.cfg.in_channels}, {self.cfg.resolution}, "
                                  f"{self.cfg.resolution}], got {list(condition.shape)}")
         w = self.mapping(z, truncation)
-        noise = self.random_noise(z.shape[0]) if noise is None else noise
+        noise = self.random_noise(z.shape[0], device=z.device) if noise is None else noise
         out = self.synthesize(w, self.encoder(condition), noise, condition, mask)
         return (out, w) if return_w else out
 

@@ -49,9 +49,10 @@ def test_data_layout_and_values(world):
         assert z["texture"].shape == z["base_texture"].shape == z["base_geometry"].shape == (3, R, R)
         g, base, off = (z[k].astype(np.float64) for k in ("geometry", "base_geometry", "exp_offset"))
         assert str(z["split"]) == "train" and np.all(g[:, :, ~mask] == 0)
-        assert not off[0].any() and np.abs(off[1:]).max() > 0.05  # E_base: zero for the neutral only
-        # the base fit is close to the true neutral, not equal (detail and what the PCA misses)
-        err = np.abs(g[0] - base)[:, mask]
+        # E_base relative to expression 0: small for the neutral (what its fit's expression takes up)
+        assert np.abs(off[1:]).max() > 0.05 and np.abs(off[0][:, mask]).mean() < np.abs(off[1:][:, :, mask]).mean()
+        # the base fit is close to the true neutral less its E_base, not equal (detail, what the PCA misses)
+        err = np.abs(g[0] - off[0] - base)[:, mask]
         assert 1e-4 < err.mean() < 0.3
         assert 0.05 < z["texture"][:, mask].astype(float).mean() < 0.95
     assert str(np.load(data / "identities" / "id0003.npz")["split"]) == "test"

@@ -13,10 +13,13 @@ expressions, at the texels of the bundle's UV layout (:mod:`fv_runtime.uv_maps`,
   map ``mean_geometry.npy``: every geometry map here is an offset from the mean face, which keeps
   float16 to about 0.01 mm);
 - ``texture [3, R, R]``: the true albedo (sRGB in [0, 1], pores darkened);
-- ``base_geometry [3, R, R]``: the base model's fit of the neutral face (less the mean; shape and expression
-  coefficients by ridge regression on the true neutral surface), and ``exp_offset [21, 3, R,
-  R]``: the expression part of the fit of each expression with the shape held, less the neutral
-  fit's (``E_base``; zero for the neutral);
+- ``base_geometry [3, R, R]``: the base model's fit of the neutral face at expression 0, as the
+  runtime's condition is (less the mean; the shape part of a ridge fit of shape and expression
+  coefficients to the true neutral surface), and ``exp_offset [21, 3, R, R]``: ``E_base``, the
+  expression part of the fit of each expression with that shape held (relative to expression 0,
+  as phase 1's expression offset is; for the neutral, what its fit's expression coefficients take
+  up). ``G_detail``'s target is the true neutral less ``E_base`` of the neutral: the detailed face
+  at expression 0, to which the runtime adds phase 1's ``E_base``;
 - ``base_texture [3, R, R]``: the base model's fit of the albedo (texture coefficients by ridge
   regression on the true per-vertex albedo).
 
@@ -52,6 +55,7 @@ from ..synth.scan_detail import sample_map, wrinkle_activations
 log = logging.getLogger(__name__)
 
 SOURCES = ("synthesis",)
+DATA_FORMAT = "fv-detail-data/2"  # 2: base_geometry at expression 0, E_base relative to it
 MANIFEST = "manifest.json"
 RIDGE = 1e-3  # ridge weight of the base fits (unit-variance coefficients)
 
@@ -95,6 +99,13 @@ class DetailDataConfig:
                 raise DetailDataError(f"{name.replace('_', '-')} must be a non-negative integer, got {v!r}")
         if self.n_train + self.n_test < 1:
             raise DetailDataError("the data need at least one detailed identity")
+        r = self.resolution
+        if isinstance(r, bool) or not isinstance(r, int) or r < 8 or r > 2048 or r & (r - 1):
+            raise DetailDataError(f"resolution must be a power of two in [8, 2048] (the generators' maps), got {r!r}")
+        try:
+            self.detailed  # the detailed set's settings check themselves
+        except ValueError as exc:
+            raise DetailDataError(str(exc)) from None
 
     @property
     def detailed(self) -> DetailedConfig:
@@ -176,17 +187,17 @@ def identity_maps(prior: FacePrior, fitter: BaseFitter, layout: UVLayout, identi
     person = synth_person(prior, identity, detailed)
     mean = layout.sample(fitter.mean.reshape(-1, 3))
     geometry, exp_offset = [], []
-    shape_off = neutral_exp = None
+    shape_off = None
     for e in range(N_EXPRESSIONS):
         surface, weights, gate = expression_surface(prior, person, identity, e, detailed)
         true = detailed_surface(layout, surface, prior.triangles, person.detail, weights, gate)
         geometry.append(_maps(layout, true - mean))
         if e == 0:
-            shape_off, neutral_exp = fitter.fit_geometry(surface)
-            exp_offset.append(np.zeros_like(geometry[0]))
+            shape_off, exp_e = fitter.fit_geometry(surface)
         else:
-            exp_offset.append(_maps(layout, layout.sample(fitter.fit_expression(surface, shape_off) - neutral_exp)))
-    base_offset = shape_off + neutral_exp
+            exp_e = fitter.fit_expression(surface, shape_off)
+        exp_offset.append(_maps(layout, layout.sample(exp_e)))
+    base_offset = shape_off
     vertex_albedo = np.stack([sample_map(person.albedo[..., c], prior.vertex_uv()) for c in range(3)], 1)
     texels_uv = layout.uv()
     true_albedo = np.stack([sample_map(person.albedo[..., c], texels_uv) for c in range(3)], 1)
@@ -243,7 +254,7 @@ def build_detail_data(out_dir: Path | str, prior: FacePrior, bundle: Bundle, con
         raise DetailDataError(f"the prior has {prior.n_vertices} vertices, the bundle {bundle.manifest.dims['n_vertices']}:"
                               " the detail data need the bundle's topology")
     layout = bundle_layout(bundle, config.resolution)
-    manifest = {"format": "fv-detail-data/1", "config": config.to_dict(), "bundle_sha256": bundle.sha256,
+    manifest = {"format": DATA_FORMAT, "config": config.to_dict(), "bundle_sha256": bundle.sha256,
                 "texels": layout.n_texels}
     (out / "identities").mkdir(parents=True, exist_ok=True)
     if (out / MANIFEST).is_file():

@@ -4,9 +4,11 @@ Network units (one place for them): geometry maps are offsets from the mean face
 times :data:`GEOMETRY_SCALE` (cm -> about [-1, 1]); texture maps are ``2 t - 1`` (sRGB [0, 1] ->
 [-1, 1]); everything is zero outside the UV mask. Channel layouts:
 
-- ``G_detail``: condition ``[S_base, T_base]`` (6), target ``[S_detail, T_detail]`` (6);
-- ``G_exp``: condition ``[S_detail + E_base, E_base]`` (6), target ``S_refine`` (3), with
-  ``S_detail`` the true neutral detailed geometry and ``E_base`` the base model's expression
+- ``G_detail``: condition ``[S_base, T_base]`` (6: the base fit at expression 0), target
+  ``[S_detail, T_detail]`` (6: the true detailed neutral less the neutral's ``E_base``, i.e. the
+  detailed face at the base's expression 0);
+- ``G_exp``: condition ``[S_detail + E_base, E_base]`` (6), target ``S_refine`` (3: the true
+  detailed expression), with ``S_detail`` as above and ``E_base`` the base model's expression
   offset of one of the 20 expressions.
 
 Paired samples are the training identities (their neutral for ``G_detail``, their 20 other
@@ -23,7 +25,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .data import MANIFEST, DetailDataError
+from .data import DATA_FORMAT, MANIFEST, DetailDataError
 
 GEOMETRY_SCALE = 0.5  # network units per cm of a geometry offset
 #: the units above as the generator files and the bundle record them
@@ -80,6 +82,9 @@ class DetailDataset:
         if not (folder / MANIFEST).is_file():
             raise DetailDataError(f"{folder} is not a detail data folder (no {MANIFEST}; build it with fv-train detail-data)")
         self.manifest = json.loads((folder / MANIFEST).read_text(encoding="utf-8"))
+        if self.manifest.get("format") != DATA_FORMAT:
+            raise DetailDataError(f"{folder} holds detail data of format {self.manifest.get('format')!r}, this fv reads "
+                                  f"{DATA_FORMAT!r}: build it again with fv-train detail-data")
         self.kind = kind
         self.mask = torch.from_numpy(np.load(folder / "mask.npy").astype(np.float32))[None, None]
         self.mean_geometry = torch.from_numpy(np.load(folder / "mean_geometry.npy"))[None]
@@ -111,14 +116,18 @@ class DetailDataset:
         if self.kind == "detail":
             p = self.people[index]
             cond = torch.cat([to_net_geometry(self._t(p["base_geometry"])), to_net_texture(self._t(p["base_texture"]))])
-            target = torch.cat([to_net_geometry(self._t(p["geometry"][0])), to_net_texture(self._t(p["texture"]))])
+            target = torch.cat([to_net_geometry(self._detail_neutral(p)), to_net_texture(self._t(p["texture"]))])
             return Batch(cond[None] * m, target[None] * m)
         n_exp = self.people[0]["geometry"].shape[0] - 1
         p, e = self.people[index // n_exp], 1 + index % n_exp
-        detail = to_net_geometry(self._t(p["geometry"][0]))
+        detail = to_net_geometry(self._detail_neutral(p))
         offset = to_net_geometry(self._t(p["exp_offset"][e]))
         cond = torch.cat([detail + offset, offset])
         return Batch(cond[None] * m, to_net_geometry(self._t(p["geometry"][e]))[None] * m, offset[None] * m)
+
+    def _detail_neutral(self, p: dict) -> torch.Tensor:
+        """``[3, R, R]`` cm: the true detailed neutral less the neutral's ``E_base``."""
+        return self._t(p["geometry"][0]) - self._t(p["exp_offset"][0])
 
     def unpaired(self, index: int) -> torch.Tensor:
         """Coarse condition ``index`` (``G_detail`` only): ``[1, 6, R, R]``."""

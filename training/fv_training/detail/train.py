@@ -11,10 +11,12 @@ checkpoint), ``log.jsonl`` (the losses every
 generator's outputs and the targets) and ``config.json``. Starting again in the same folder goes
 on where the checkpoint stopped, and refuses other settings.
 
-Several processes (``torchrun --nproc_per_node N -m fv_training.cli detail ...``) train data
-parallel over ``torch.distributed`` (NCCL on GPUs, gloo on CPUs), one process per GPU: each
-draws its own share of the batches, the gradients are averaged with ``all_reduce`` after every
-backward pass, and rank 0 writes the folder. (As in StyleGAN2-ADA, the gradients are reduced by
+Several processes (``torchrun --nproc_per_node N -m fv_training.cli detail ... --device cuda``)
+train data parallel over ``torch.distributed`` (NCCL on GPUs, each process on ``cuda:<LOCAL_RANK>``;
+gloo on CPUs): each draws its own share of the batches and its own z and noise, the gradients
+are averaged with ``all_reduce`` after every backward pass (and the mapping network's ``w_avg``
+with them), and rank 0 writes the folder. A resumed run is exact for one process; with several,
+each process's random streams restart from ``(seed, rank, step)``. (As in StyleGAN2-ADA, the gradients are reduced by
 hand rather than by ``DistributedDataParallel``, whose reducer does not support the double
 backward of the R1 and path-length terms.)
 """
@@ -52,11 +54,18 @@ def world() -> tuple[int, int]:
     return 0, 1
 
 
-def init_distributed() -> None:
-    """Join the process group that ``torchrun`` describes (``WORLD_SIZE`` > 1), if any."""
+def init_distributed(device: str) -> str:
+    """Join the process group that ``torchrun`` describes (``WORLD_SIZE`` > 1), if any: NCCL for
+    CUDA devices, gloo otherwise. Returns the device of this process (``cuda`` becomes
+    ``cuda:<LOCAL_RANK>``: one GPU per process)."""
+    cuda = str(device).startswith("cuda")
+    if cuda and ":" not in str(device):
+        device = f"cuda:{int(os.environ.get('LOCAL_RANK', '0'))}"
+    if cuda:
+        torch.cuda.set_device(torch.device(device))
     if int(os.environ.get("WORLD_SIZE", "1")) > 1 and not torch.distributed.is_initialized():
-        backend = "nccl" if torch.cuda.is_available() else "gloo"
-        torch.distributed.init_process_group(backend)
+        torch.distributed.init_process_group("nccl" if cuda else "gloo")
+    return str(device)
 
 
 def _average_gradients(modules) -> None:
@@ -118,6 +127,7 @@ class DetailTrainer:
         self.mean_geometry = data.mean_geometry.to(self.device)
         _broadcast_parameters([self.G, self.D] + ([self.Dn] if self.Dn else []))
         self.G_ema.load_state_dict(self.G.state_dict())
+        torch.manual_seed(config.seed * 1009 + rank)  # each process its own z, noise and path-length images
 
     # ------------------------------------------------------------------ pieces
     def normals(self, geometry: torch.Tensor) -> torch.Tensor:
@@ -249,9 +259,14 @@ class DetailTrainer:
         self.opt_G.load_state_dict(state["opt_G"])
         self.opt_D.load_state_dict(state["opt_D"])
         self.path_length.load_state_dict(state["path_length"])
-        self.rng.bit_generator.state = state["rng"]
-        torch.set_rng_state(state["torch_rng"])
         self.step = int(state["step"])
+        rank, size = world()
+        if size == 1:  # exactly where the run stopped
+            self.rng.bit_generator.state = state["rng"]
+            torch.set_rng_state(state["torch_rng"])
+        else:  # each process's streams derived from (seed, rank, step): the checkpoint holds rank 0's only
+            self.rng = np.random.default_rng(np.random.SeedSequence([self.config.seed, rank, self.step]))
+            torch.manual_seed(int(np.random.SeedSequence([self.config.seed, rank, self.step]).generate_state(1)[0]))
 
     def save(self, folder: Path) -> None:
         """Write the checkpoint and the EMA generator's file (:func:`save_generator`)."""
@@ -306,7 +321,7 @@ def train(config: TrainConfig, data_dir: Path | str, run_dir: Path | str, device
     """
     import cv2
 
-    init_distributed()
+    device = init_distributed(device)
     rank, size = world()
     run = Path(run_dir)
     data = DetailDataset(data_dir, config.kind, "train")
