@@ -34,7 +34,6 @@ from fv_export.detail_bundle import generator_from_bundle
 from fv_export.uv_ops import normal_map
 from fv_runtime.bundle import load_bundle
 from fv_runtime.detail_model import DetailModel
-from fv_training.detail.data import MANIFEST
 from fv_training.detail.dataset import GEOMETRY_SCALE, DetailDataset
 
 BANDS_MM = ((20.0, np.inf), (10.0, 20.0), (5.0, 10.0), (2.0, 5.0), (0.0, 2.0))

@@ -8,14 +8,17 @@ vector-Jacobian products against autograd to :data:`~fv_export.detail_graphs.VJP
 relative). Shared by both: the UV mask and the mean face's geometry map at the generators'
 resolution, computed from the bundle's own topology (:mod:`fv_runtime.uv_maps`), and, for a
 bundle with a landmark embedding, the ``fit_detail`` gradient graph of fitting phases 2 and 3
-(:mod:`fv_export.detail_fit_graph`), checked against torch autograd. The bundle stays
-valid at every step: new files first, the manifest last, atomically.
+(:mod:`fv_export.detail_fit_graph`), checked against torch autograd. Everything is built and
+checked in a scratch folder beside the bundle, then moved in, the manifest last: a failed export
+leaves the bundle as it was.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import shutil
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -33,7 +36,7 @@ from fv_runtime.contract import (
     Names,
     TensorSpec,
 )
-from fv_runtime.uv_maps import build_uv_layout
+from fv_runtime.uv_maps import UVMapError, build_uv_layout
 
 from . import detail_fit_graph
 from .detail_graphs import (
@@ -117,17 +120,16 @@ def check_generator_graphs(g: ConditionalGenerator, kind: str, mask: torch.Tenso
     return worst
 
 
-def _add_fit_detail(root: Path, bundle, layout, rng: np.random.Generator) -> tuple[GraphSpec, float]:
-    """Trace :data:`fv_export.detail_fit_graph.STAGE` for ``layout`` into ``root`` and check it
+def _add_fit_detail(folder: Path, bundle, layout, rng: np.random.Generator) -> tuple[GraphSpec, float]:
+    """Trace :data:`fv_export.detail_fit_graph.STAGE` for ``layout`` into ``folder`` and check it
     against torch autograd on fresh inputs; returns its spec and the largest relative error."""
     stage = detail_fit_graph.STAGE
     a = bundle.array
     arrays = (a(Names.MEAN_SHAPE), a(Names.LM_VERTICES), a(Names.LM_BARY))
     example = {k: torch.from_numpy(v) for k, v in detail_fit_graph.realistic_inputs(layout, *arrays, rng, 64).items()}
-    proto = trace_stage(stage, example)
-    tmp = root / f".{stage.name}.onnx.tmp"
-    finish_graph(proto, stage.name, tmp)
-    sess = ort.InferenceSession(str(tmp), providers=["CPUExecutionProvider"])
+    path = folder / f"{stage.name}.onnx"
+    finish_graph(trace_stage(stage, example), stage.name, path)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     worst = 0.0
     for _ in range(2):
         feeds = detail_fit_graph.realistic_inputs(layout, *arrays, rng, int(rng.integers(200, 2000)))
@@ -136,19 +138,43 @@ def _add_fit_detail(root: Path, bundle, layout, rng: np.random.Generator) -> tup
             err = float(np.abs(g - w).max()) / max(float(np.abs(w).max()), 1e-12)
             worst = max(worst, err)
             if not err <= GRAD_TOLERANCE:
-                tmp.unlink()
                 raise ExportError(f"graph {stage.name}: {name} differs from torch autograd (relative error {err:.2e})")
-    os.replace(tmp, root / f"{stage.name}.onnx")
     return grad_graph_spec(stage, f"{stage.name}.onnx"), worst
+
+
+def _check_generators(loaded: dict, detail: dict, n_texels_of) -> int:
+    """The resolution the generators of ``loaded`` (kind -> (generator, info)) and those already
+    in the bundle (``detail``) share; raises :class:`ExportError` for a mismatch of resolution, map
+    units or topology (the texel count their training data had), or for G_exp without G_detail."""
+    if "detail" not in loaded and "detail" not in detail.get("generators", {}):
+        raise ExportError("G_exp needs G_detail: give --detail too (the bundle has no G_detail)")
+    resolution = {g.cfg.resolution for g, _ in loaded.values()} | ({detail["resolution"]} if detail else set())
+    if len(resolution) != 1:
+        raise ExportError(f"the generators' resolutions differ: {sorted(resolution)}")
+    R = resolution.pop()
+    units = [info["maps"] for _, info in loaded.values()] + ([detail["map_units"]] if detail else [])
+    if any(u != units[0] for u in units):
+        raise ExportError(f"the generators were trained with different map units: {units}")
+    for kind, (_, info) in loaded.items():
+        texels = info["meta"].get("data", {}).get("texels")
+        if texels is not None and texels != n_texels_of(R):
+            raise ExportError(f"the {kind} generator was trained on maps of {texels} texels, this bundle's topology "
+                              f"has {n_texels_of(R)} at R = {R}: another topology")
+    return R
 
 
 def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | str], seed: int = 0) -> dict:
     """Put the generators of ``generator_files`` (kind -> ``generator.pt``) into the bundle at
     ``bundle_dir`` (replacing a kind it has). Returns the parity errors per graph.
 
+    Everything new is written and checked in a scratch folder beside the bundle; only then are
+    the files moved in (renames) and the manifest replaced: a failed export leaves the bundle as
+    it was.
+
     Raises:
-        ExportError: a generator file of the wrong kind, generators of different resolutions, a
-            graph that differs from torch, or a bundle whose topology has no UVs for the maps.
+        ExportError: a generator file of the wrong kind, G_exp without G_detail, generators of
+            different resolutions, map units or topology, a graph that differs from torch, or a
+            bundle whose topology has no UVs for the maps.
     """
     bundle = load_bundle(bundle_dir)
     root, m = bundle.root, bundle.manifest
@@ -159,66 +185,68 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
             raise ExportError(f"{path} holds a {info['kind']} generator, not {kind}")
         loaded[kind] = (g, info)
     detail = dict(m.model.get("detail", {}))
-    resolution = {g.cfg.resolution for g, _ in loaded.values()} | ({detail["resolution"]} if detail else set())
-    if len(resolution) != 1:
-        raise ExportError(f"the generators' resolutions differ: {sorted(resolution)}")
-    R = resolution.pop()
     a = bundle.array
-    layout = build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV), R)
-    mask_np = layout.mask.astype(np.uint8)
-    mean_geometry = np.moveaxis(layout.unwrap(a(Names.MEAN_SHAPE)), -1, 0).astype(np.float32)
-    (root / ARRAY_DIR).mkdir(exist_ok=True)
-    arrays, files, graphs, errors = {}, {}, {}, {}
-    for name, value, shape in ((DetailNames.MASK, mask_np, (DetailNames.UV_SIZE, DetailNames.UV_SIZE)),
-                               (DetailNames.MEAN_GEOMETRY, mean_geometry, (3, DetailNames.UV_SIZE, DetailNames.UV_SIZE))):
-        rel = f"{ARRAY_DIR}/{name}.npy"
-        np.save(root / rel, value)
-        arrays[name] = ArraySpec(rel, str(value.dtype), shape)
-        files[rel] = sha256_file(root / rel)
-    mask = torch.from_numpy(layout.mask.astype(np.float32))[None, None]
-    rng = np.random.default_rng(seed)
-    generators = dict(detail.get("generators", {}))
-    for kind, (g, info) in loaded.items():
-        flat, table = weight_table(g)
-        rel = f"{ARRAY_DIR}/{DetailNames.weights(kind)}.npy"
-        np.save(root / rel, flat)
-        arrays[DetailNames.weights(kind)] = ArraySpec(rel, F32, (flat.size,))
-        files[rel] = sha256_file(root / rel)
-        specs = _tensor_specs(g, kind)
-        tmp = {}
-        for name, (proto, ins, outs) in trace_generator_graphs(g, kind, layout.mask).items():
-            weights_to_external(proto, table, rel, root / rel)
-            tmp[name] = root / f".{name}.onnx.tmp"
-            finish_graph(proto, name, tmp[name])
-            role = "vjp" if name.endswith("_vjp") else "forward"
-            graphs[name] = GraphSpec(f"{name}.onnx", role, tuple(specs[i] for i in ins), tuple(specs[o] for o in outs))
+
+    def layout_at(size):
         try:
-            errors.update({f"{kind}_{k}": v for k, v in check_generator_graphs(
-                g, kind, mask, {w: tmp[DetailNames.graph(kind, w)] for w in ("encoder", "forward", "vjp")}, rng).items()})
-        except ExportError:
-            for t in tmp.values():
-                t.unlink(missing_ok=True)
-            raise
-        for name, t in tmp.items():
-            os.replace(t, root / f"{name}.onnx")
-            files[f"{name}.onnx"] = sha256_file(root / f"{name}.onnx")
-        cfg = g.cfg
-        generators[kind] = {"z_dim": cfg.z_dim, "in_channels": cfg.in_channels, "out_channels": cfg.out_channels,
-                            "noise_shapes": [list(s) for s in cfg.noise_shapes],
-                            "feature_shapes": [[cfg.channels(r), r, r] for r in cfg.resolutions],
-                            "net": cfg.to_dict(), "meta": info["meta"]}
-        detail["map_units"] = info["maps"]
-    dims = {**m.dims, DetailNames.UV_SIZE: R, "n_texels": layout.n_texels, "n_grid_triangles": len(layout.triangles)}
-    if Names.LM_VERTICES in m.arrays:  # phases 2 and 3 fit to landmarks: only with an embedding
-        spec, errors[detail_fit_graph.NAME] = _add_fit_detail(root, bundle, layout, rng)
-        graphs[detail_fit_graph.NAME] = spec
-        files[spec.file] = sha256_file(root / spec.file)
-    detail.update(resolution=R, generators=generators)
-    model = {**m.model, "detail": detail}
-    manifest = Manifest(CONTRACT_VERSION, model, dims, {**m.arrays, **arrays},
-                        {**m.graphs, **graphs}, {**m.files, **files}, m.licences,
-                        {**m.provenance, "detail_model": {"errors": errors, "versions": export_versions()}})
-    write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
+            return build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV), size)
+        except UVMapError as exc:
+            raise ExportError(f"bundle {root}: {exc}") from None
+
+    R = _check_generators(loaded, detail, lambda size: layout_at(size).n_texels)
+    layout = layout_at(R)
+    work = Path(tempfile.mkdtemp(prefix=f".{root.name}.detail.", dir=root.parent))
+    try:
+        (work / ARRAY_DIR).mkdir()
+        arrays, new_files, graphs, errors = {}, [], {}, {}
+        mean_geometry = np.moveaxis(layout.unwrap(a(Names.MEAN_SHAPE)), -1, 0).astype(np.float32)
+        for name, value, shape in ((DetailNames.MASK, layout.mask.astype(np.uint8), (DetailNames.UV_SIZE,) * 2),
+                                   (DetailNames.MEAN_GEOMETRY, mean_geometry, (3, DetailNames.UV_SIZE, DetailNames.UV_SIZE))):
+            rel = f"{ARRAY_DIR}/{name}.npy"
+            np.save(work / rel, value)
+            arrays[name] = ArraySpec(rel, str(value.dtype), shape)
+            new_files.append(rel)
+        mask = torch.from_numpy(layout.mask.astype(np.float32))[None, None]
+        rng = np.random.default_rng(seed)
+        generators = dict(detail.get("generators", {}))
+        for kind, (g, info) in loaded.items():
+            flat, table = weight_table(g)
+            rel = f"{ARRAY_DIR}/{DetailNames.weights(kind)}.npy"
+            np.save(work / rel, flat)
+            arrays[DetailNames.weights(kind)] = ArraySpec(rel, F32, (flat.size,))
+            new_files.append(rel)
+            specs = _tensor_specs(g, kind)
+            paths = {}
+            for name, (proto, ins, outs) in trace_generator_graphs(g, kind, layout.mask).items():
+                weights_to_external(proto, table, rel, work / rel)
+                finish_graph(proto, name, work / f"{name}.onnx")
+                paths[name.rsplit("_", 1)[-1]] = work / f"{name}.onnx"
+                new_files.append(f"{name}.onnx")
+                role = "vjp" if name.endswith("_vjp") else "forward"
+                graphs[name] = GraphSpec(f"{name}.onnx", role, tuple(specs[i] for i in ins), tuple(specs[o] for o in outs))
+            errors.update({f"{kind}_{k}": v for k, v in check_generator_graphs(g, kind, mask, paths, rng).items()})
+            cfg = g.cfg
+            generators[kind] = {"z_dim": cfg.z_dim, "in_channels": cfg.in_channels, "out_channels": cfg.out_channels,
+                                "noise_shapes": [list(s) for s in cfg.noise_shapes],
+                                "feature_shapes": [[cfg.channels(r), r, r] for r in cfg.resolutions],
+                                "net": cfg.to_dict(), "meta": info["meta"]}
+            detail["map_units"] = info["maps"]
+        dims = {**m.dims, DetailNames.UV_SIZE: R, "n_texels": layout.n_texels, "n_grid_triangles": len(layout.triangles)}
+        if Names.LM_VERTICES in m.arrays:  # phases 2 and 3 fit to landmarks: only with an embedding
+            spec, errors[detail_fit_graph.NAME] = _add_fit_detail(work, bundle, layout, rng)
+            graphs[detail_fit_graph.NAME] = spec
+            new_files.append(spec.file)
+        files = {rel: sha256_file(work / rel) for rel in new_files}
+        detail.update(resolution=R, generators=generators)
+        manifest = Manifest(CONTRACT_VERSION, {**m.model, "detail": detail}, dims, {**m.arrays, **arrays},
+                            {**m.graphs, **graphs}, {**m.files, **files}, m.licences,
+                            {**m.provenance, "detail_model": {"errors": errors, "versions": export_versions()}})
+        (root / ARRAY_DIR).mkdir(exist_ok=True)
+        for rel in new_files:  # all checked: move in, then the manifest that lists them
+            os.replace(work / rel, root / rel)
+        write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
     load_bundle(root).check_graphs()
     log.info("added the %s generator(s) to %s (R = %d; parity %s)", ", ".join(loaded), root, R,
              ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))

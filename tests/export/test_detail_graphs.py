@@ -98,3 +98,37 @@ def test_fv_export_detail_adds_both_generators(bundle_copy, tmp_path, caplog):
     assert (bundle_copy / "manifest.json").read_text() == before
     assert main(["detail", "--bundle", str(bundle_copy)]) == 1
 
+
+
+def test_fv_export_detail_refusals_leave_the_bundle_as_it_was(bundle_copy, tmp_path, caplog, monkeypatch):
+    import fv_export.detail_bundle as detail_bundle
+    from fv_export.onnx_graphs import ExportError
+
+    units = {"geometry_scale": 0.5, "texture": "2t-1"}
+    files = {kind: tmp_path / f"{kind}.pt" for kind in ("detail", "exp")}
+    for kind, path in files.items():
+        save_generator(path, tiny_generator(kind), kind, units, {})
+    before = {p.relative_to(bundle_copy): p.read_bytes() for p in bundle_copy.rglob("*") if p.is_file()}
+
+    def unchanged():
+        after = {p.relative_to(bundle_copy): p.read_bytes() for p in bundle_copy.rglob("*") if p.is_file()}
+        assert after == before
+        assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no scratch left
+        load_bundle(bundle_copy).check_graphs()
+
+    assert main(["detail", "--bundle", str(bundle_copy), "--exp", str(files["exp"])]) == 1
+    assert "G_exp needs G_detail" in caplog.text
+    unchanged()
+    other = tmp_path / "other_units.pt"
+    save_generator(other, tiny_generator("exp"), "exp", {**units, "geometry_scale": 1.0}, {})
+    assert main(["detail", "--bundle", str(bundle_copy), "--detail", str(files["detail"]), "--exp", str(other)]) == 1
+    assert "different map units" in caplog.text
+    unchanged()
+
+    def broken(*args, **kwargs):  # a graph that differs from torch, found after files were written
+        raise ExportError("graph detail_vjp: differs from torch autograd")
+
+    monkeypatch.setattr(detail_bundle, "check_generator_graphs", broken)
+    assert main(["detail", "--bundle", str(bundle_copy), "--detail", str(files["detail"])]) == 1
+    assert "differs from torch autograd" in caplog.text
+    unchanged()
