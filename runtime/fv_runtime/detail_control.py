@@ -68,16 +68,20 @@ def read_fit(path: Path | str) -> dict:
 
 def latents_of(fit: dict, details: DetailModel, what: str) -> dict[str, Latent]:
     """The latents in a fit's ``params.json``, checked against the bundle's generators."""
-    found = fit.get("detail", {}).get("latents")
-    if not found:
+    section = fit.get("detail")
+    found = section.get("latents") if isinstance(section, dict) else None
+    if not found or not isinstance(found, dict):
         raise ConfigError(f"{what} has no detail codes: fit it with a bundle that has a detail model")
     out = {}
     for kind, lat in found.items():
         if not details.has(kind):
             continue
         spec = details.generators[kind]
-        z = np.asarray(lat["z"], np.float32).reshape(1, -1)
-        noise = tuple(np.asarray(n, np.float32).reshape(1, 1, *np.shape(n)) for n in lat["noise"])
+        try:
+            z = np.asarray(lat["z"], np.float32).reshape(1, -1)
+            noise = tuple(np.asarray(n, np.float32).reshape(1, 1, *np.shape(n)) for n in lat["noise"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ConfigError(f"{what}: its {kind} codes are not a latent's z and noise maps ({exc!r})") from None
         if z.shape[1] != spec["z_dim"] or [n.shape[1:] for n in noise] != [tuple(s) for s in spec["noise_shapes"]]:
             raise ConfigError(f"{what}: its {kind} codes do not fit this bundle's generator (another bundle's fit?)")
         out[kind] = Latent(z, noise)
@@ -92,20 +96,29 @@ def transfer(base_fit: Path | str, detail_fit: Path | str, out_dir: Path | str, 
     Returns the OBJ's path.
 
     Raises:
-        ConfigError: a fit folder is missing, has no detail codes, or is another bundle's.
+        ConfigError: a fit folder is missing, has no detail codes or malformed ones, is another
+            bundle's, or lies inside ``out_dir`` (which is replaced as a whole).
         BundleError: the bundle has no detail model.
     """
     from .bundle import load_bundle
 
+    out = Path(out_dir)
+    for given in (base_fit, detail_fit):
+        folder = Path(given).resolve() if Path(given).is_dir() else Path(given).resolve().parent
+        if out.resolve() == folder or out.resolve() in folder.parents:
+            raise ConfigError(f"the output folder {out} holds the fit {given}, which writing it would replace: "
+                              "give another -o")
     b = load_bundle(bundle)
     model, details = FaceModel(b), DetailModel(b)
     base, detail = read_fit(base_fit), read_fit(detail_fit)
-    coeffs = {k: np.asarray(base["params"][k], np.float32) for k in ("shape", "exp", "tex")}
+    try:
+        coeffs = {k: np.asarray(base["params"][k], np.float32).reshape(-1) for k in ("shape", "exp", "tex")}
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{base_fit}: its coefficients are not lists of numbers ({exc})") from None
     if any(len(coeffs[k]) != model.dims[k] for k in coeffs):
         raise ConfigError(f"{base_fit}: its coefficients do not fit this bundle's model (another bundle's fit?)")
     face = detailed_face(model, details, coeffs["shape"], coeffs["exp"], coeffs["tex"],
                          latents_of(detail, details, str(detail_fit)))
-    out = Path(out_dir)
     units = b.manifest.model.get("units", "?")
     with staged_directory(out) as tmp:
         write_detail_mesh(tmp, "mesh_detail", face.positions, details.layout, face.texture,

@@ -311,6 +311,8 @@ class Fitter:
                 from .detail_fit import DetailFitter
 
                 self._detail = DetailFitter(self)
+                if self.config.stages == "exp" and self.config.exp_iterations and not self._detail.details.has("exp"):
+                    log.info("bundle %s has no G_exp: the fit ends after the details (phase 2)", self.bundle.root)
             else:
                 log.info("bundle %s has no detail model: the fit ends after the base model (phase 1)", self.bundle.root)
                 self._detail = None

@@ -57,14 +57,14 @@ def write_samples(model: FaceModel, config: SampleConfig, out_dir: Path) -> list
     only once every one is complete. Returns the OBJ paths.
     """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    samples = sample_faces(model, config)
-    units = model.bundle.manifest.model.get("units", "?")
     details = None
-    if config.details:
+    if config.details:  # before anything is written: a bundle without a detail model is refused
         from .detail_model import DetailModel
 
         details = DetailModel(model.bundle)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    samples = sample_faces(model, config)
+    units = model.bundle.manifest.model.get("units", "?")
     stage = Path(tempfile.mkdtemp(prefix=".fv-sample.", dir=out_dir))
     try:
         for i, coeffs in enumerate(samples):

@@ -72,3 +72,18 @@ def test_transfer_errors(fits, default_detail_bundle_dir, tmp_path, caplog):
     assert main(["transfer", str(tmp_path / "bad.json"), str(dir_a), "-o", str(tmp_path / "x"), *bundle]) == 1
     assert "is not the params.json of a fit" in caplog.text
     assert not (tmp_path / "x").exists()
+    # malformed detail codes: a named error, not a traceback
+    import json
+
+    params = json.loads((dir_a / "params.json").read_text())
+    params["detail"]["latents"]["detail"].pop("z")
+    (tmp_path / "no_z.json").write_text(json.dumps(params))
+    assert main(["transfer", str(dir_a), str(tmp_path / "no_z.json"), "-o", str(tmp_path / "x"), *bundle]) == 1
+    assert "are not a latent's z and noise maps" in caplog.text
+    assert not (tmp_path / "x").exists()
+    # an output folder that holds an input fit would replace it: refused, the fit kept
+    before = sorted(p.name for p in dir_a.iterdir())
+    for out in (dir_a, dir_a.parent):
+        assert main(["transfer", str(dir_a), str(fits["b"][0]), "-o", str(out), *bundle]) == 1
+        assert "which writing it would replace" in caplog.text
+    assert sorted(p.name for p in dir_a.iterdir()) == before

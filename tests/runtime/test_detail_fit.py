@@ -71,6 +71,18 @@ def test_stages_and_iterations_choose_how_far(default_detail_bundle_dir):
         scene["image"], scene["face"]).detail.latents
 
 
+def test_a_bundle_without_g_exp_stops_after_phase_2_and_says_so(default_detail_bundle_dir, monkeypatch, caplog):
+    import logging
+
+    caplog.set_level(logging.INFO, logger="fv_runtime")
+    monkeypatch.setattr(DetailModel, "has", lambda self, kind: kind == "detail")  # as if only G_detail were exported
+    f = Fitter(default_detail_bundle_dir, FitConfig(**FAST))
+    scene = exact_scene(f, 35)
+    result = f.fit_face(scene["image"], scene["face"])
+    assert [s.name for s in result.stages] == ["fit_landmarks", "fit_photo", "fit_detail"]
+    assert "has no G_exp" in caplog.text
+
+
 def test_a_bundle_without_generators_fits_as_before_and_says_so(caplog):
     import logging
 

@@ -98,5 +98,6 @@ def test_sample_writes_detailed_faces(detail_bundle_dir, tmp_path):
 def test_sample_details_need_a_detail_model(tiny_bundle_dir, tmp_path, caplog):
     assert main(["sample", "--bundle", str(tiny_bundle_dir), "--details", "1", "-o", str(tmp_path / "s")]) == 1
     assert "has no detail model" in caplog.text
+    assert not (tmp_path / "s").exists()  # refused before anything was written
     assert main(["sample", "--details", "99", "-o", str(tmp_path / "s")]) == 1
     assert "details must be between 0 and 64" in caplog.text
