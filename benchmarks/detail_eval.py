@@ -20,7 +20,8 @@ phases the bundle has) and scored after each phase:
   truth (Umeyama on the texels' positions).
 
 ``--ablation DIR``: a bundle whose detail model was trained without the normal discriminator
-(``fv-train detail --normal-discriminator no``); its phase-3 rows are added. Not a test.
+(``fv-train detail --normal-discriminator no``); its phase-2 and phase-3 rows are added. Not a
+test.
 """
 
 from __future__ import annotations

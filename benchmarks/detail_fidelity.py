@@ -51,7 +51,7 @@ def height_map(maps: torch.Tensor, base: torch.Tensor, data: DetailDataset) -> n
 
 
 def band_power(h: np.ndarray, mask: np.ndarray, mm_per_texel: float) -> list[float]:
-    """Power of ``h`` per band of :data:`BANDS_MM` (mean squared mm over the band's frequencies)."""
+    """Power of ``h`` per band of :data:`BANDS_MM` (squared mm, summed over the band's frequencies)."""
     rows, cols = np.nonzero(mask)
     box = h[rows.min():rows.max() + 1, cols.min():cols.max() + 1]
     win = np.outer(np.hanning(box.shape[0]), np.hanning(box.shape[1]))

@@ -16,7 +16,8 @@ For a generator of kind ``k`` (``"detail"``: ``G_detail``, latent input ``z_deta
   ``torch.func.vjp`` under ``make_fx`` and :func:`~fv_export.decompositions.gradient_decompositions`.
 
 The maps are multiplied by the UV mask, a constant of the graphs. The generator's weights are
-stored once, as one flat ``float32`` array of the bundle (``{k}_weights``), which the three graphs
+stored once, as one flat ``float32`` array of the bundle (``g_{kind}_weights``,
+:meth:`~fv_runtime.contract.DetailNames.weights`), which the three graphs
 reference as external data at each tensor's offset (like the bases of the base model's graphs).
 """
 

@@ -9,7 +9,7 @@ export to ONNX and for onnxruntime on the CPU (docs/design.md §4):
   graph (onnxruntime's fast NCHWc path needs constant weights), unlike the grouped convolution
   with per-sample weights;
 - up-sampling by a stride-2 transposed convolution followed by a fixed ``[1, 3, 3, 1]`` blur
-  (a depthwise convolution), and down-sampling by a blur and average pooling: both export
+  (a depthwise convolution), and down-sampling by the same blur at stride 2: both export
   cleanly where ``upfirdn2d`` does not;
 - noise injection from noise maps that are inputs (so a fit can optimise them).
 

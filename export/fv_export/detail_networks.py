@@ -27,6 +27,7 @@ from dataclasses import asdict, dataclass
 
 import torch
 from torch import nn
+from fv_runtime.contract import DetailNames
 
 from .detail_layers import EqualConv2d, EqualLinear, ResDown, StyledLayer, ToMaps, Upsample, lrelu
 
@@ -262,25 +263,27 @@ class Discriminator(nn.Module):
 
 
 GENERATOR_FORMAT = "fv-detail-generator/1"
-KINDS = ("detail", "exp")
+KINDS = DetailNames.KINDS  # "detail": G_detail, "exp": G_exp
 
 
 def save_generator(path, generator: ConditionalGenerator, kind: str, maps: dict, meta: dict) -> None:
-    """Write a trained generator (``torch.save`` through a temporary file): its ``kind``
+    """Write a trained generator (``torch.save``, written atomically): its ``kind``
     (``"detail"``: ``G_detail``, ``"exp"``: ``G_exp``), network settings and weights, the map
     normalisation it was trained with (``maps``: ``geometry_scale`` network units per cm of a
     geometry offset from the mean face, ``texture`` ``"2t-1"``) and ``meta`` (training settings,
     data provenance)."""
+    import io
     from pathlib import Path
+
+    from fv_runtime.atomic import write_bytes_atomic
 
     if kind not in KINDS:
         raise NetConfigError(f"kind must be one of {', '.join(KINDS)}, got {kind!r}")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp")
+    buffer = io.BytesIO()
     torch.save({"format": GENERATOR_FORMAT, "kind": kind, "net": generator.cfg.to_dict(),
                 "state": {k: v.detach().cpu() for k, v in generator.state_dict().items()}, "maps": dict(maps),
-                "meta": dict(meta)}, tmp)
-    tmp.replace(path)
+                "meta": dict(meta)}, buffer)
+    write_bytes_atomic(Path(path), buffer.getvalue())
 
 
 def load_generator(path) -> tuple[ConditionalGenerator, dict]:

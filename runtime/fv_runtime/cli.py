@@ -29,7 +29,7 @@ FIT_OPTIONS = {
     "render_size": (int, "PX", "side in pixels of the face crop the photometric stage renders"),
     "focal_factor": (float, "F", "focal length as a multiple of the photo's larger side (default: the bundle's)"),
     "w_depth": (float, "W", "weight of the landmarks' depth (MediaPipe z) relative to their 2-D position; 0 ignores it"),
-    "seed": (int, "N", "seed of the pixel sampling"),
+    "seed": (int, "N", "seed of the pixel sampling and the starting detail codes"),
     "texture_size": (int, "PX", "side of the written UV texture"),
     "detail_iterations": (int, "N", "Adam steps of phase 2 (G_detail's z and noise; 0 skips it)"),
     "exp_iterations": (int, "N", "Adam steps of phase 3 (G_exp's z and noise; 0 skips it)"),

@@ -23,7 +23,8 @@ class FitConfig:
     """Options of a fit.
 
     Attributes:
-        seed: seed of the pixel sampling of the photometric stage (the fit is deterministic).
+        seed: seed of the pixel sampling of the photometric stages and of the starting detail
+            latents of phases 2 and 3 (the fit is deterministic).
         focal_factor: pinhole focal length as a multiple of the photo's larger side; ``None``
             takes the bundle's (``manifest.model["camera"]["focal_factor"]``).
         landmark_iterations: Adam steps of the landmark stage (shape, exp, pose).

@@ -11,7 +11,7 @@ expressions, at the texels of the bundle's UV layout (:mod:`fv_runtime.uv_maps`,
 - ``geometry [21, 3, R, R]``: the true detailed surface, the smooth expression surface plus the
   person's pores and wrinkles along its normals (cm, model frame, less the mean face's geometry
   map ``mean_geometry.npy``: every geometry map here is an offset from the mean face, which keeps
-  float16 to about 0.01 mm);
+  float16's rounding under 0.01 mm for offsets under 4 cm, under 0.005 mm under 2 cm);
 - ``texture [3, R, R]``: the true albedo (sRGB in [0, 1], pores darkened);
 - ``base_geometry [3, R, R]``: the base model's fit of the neutral face at expression 0, as the
   runtime's condition is (less the mean; the shape part of a ridge fit of shape and expression

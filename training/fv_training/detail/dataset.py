@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from fv_runtime.contract import DetailNames
 
 from .data import DATA_FORMAT, MANIFEST, DetailDataError
 
@@ -32,7 +33,7 @@ GEOMETRY_SCALE = 0.5  # network units per cm of a geometry offset
 MAP_UNITS = {"geometry_scale": GEOMETRY_SCALE, "geometry": "offset from the mean face's geometry map, cm x scale",
              "texture": "2t-1"}
 COARSE_FRACTION = 0.5
-KINDS = ("detail", "exp")
+KINDS = DetailNames.KINDS
 
 
 def to_net_geometry(offset_cm):
