@@ -5,7 +5,7 @@ Per generator: its flat weight array, and its ``encoder``, ``forward`` and ``vjp
 (:mod:`fv_export.detail_graphs`), each checked against torch on fresh random inputs before the
 manifest names it (forward outputs to :data:`~fv_export.detail_graphs.FORWARD_TOLERANCE`, the
 vector-Jacobian products against autograd to :data:`~fv_export.detail_graphs.VJP_TOLERANCE`,
-relative). Shared by both: the UV mask and the mean face's geometry map at the generators'
+relative, at the :data:`~fv_export.detail_graphs.VJP_QUANTILE` of each output's elements). Shared by both: the UV mask and the mean face's geometry map at the generators'
 resolution, computed from the bundle's own topology (:mod:`fv_runtime.uv_maps`), and, for a
 bundle with a landmark embedding, the ``fit_detail`` gradient graph of fitting phases 2 and 3
 (:mod:`fv_export.detail_fit_graph`), checked against torch autograd. Everything is built and
@@ -41,6 +41,7 @@ from fv_runtime.uv_maps import UVMapError, build_uv_layout
 from . import detail_fit_graph
 from .detail_graphs import (
     FORWARD_TOLERANCE,
+    VJP_QUANTILE,
     VJP_TOLERANCE,
     graph_names,
     torch_vjp,
@@ -89,15 +90,16 @@ def _random_inputs(g: ConditionalGenerator, mask: torch.Tensor, rng: np.random.G
 
 def check_generator_graphs(g: ConditionalGenerator, kind: str, mask: torch.Tensor, paths: dict[str, Path],
                            rng: np.random.Generator, n: int = 2) -> dict[str, float]:
-    """Largest relative errors of the graphs at ``paths`` against torch over ``n`` fresh inputs;
-    raises :class:`ExportError` above the tolerances."""
+    """Largest relative errors of the graphs at ``paths`` against torch over ``n`` fresh inputs
+    (``vjp`` at :data:`~fv_export.detail_graphs.VJP_QUANTILE` of each output's elements,
+    ``vjp_max`` its largest: see there); raises :class:`ExportError` above the tolerances."""
     names = graph_names(g, kind)
     sess = {k: ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]) for k, p in paths.items()}
-    worst = {"encoder": 0.0, "forward": 0.0, "vjp": 0.0}
+    worst = {"encoder": 0.0, "forward": 0.0, "vjp": 0.0, "vjp_max": 0.0}
 
-    def rel(a, b):
+    def rel(a, b, quantile=1.0):
         b = b.detach().numpy()
-        return float(np.abs(a - b).max()) / max(float(np.abs(b).max()), 1e-12)
+        return float(np.quantile(np.abs(a - b), quantile)) / max(float(np.abs(b).max()), 1e-12)
 
     for _ in range(n):
         cond, z, noise, cot = _random_inputs(g, mask, rng)
@@ -113,7 +115,8 @@ def check_generator_graphs(g: ConditionalGenerator, kind: str, mask: torch.Tenso
                  **{k: np.asarray(v, np.float32) for k, v in zip(names.features, got)}}
         out = sess["vjp"].run(None, feeds)
         want = torch_vjp(g, mask, z, cond, cot, noise, feats)
-        worst["vjp"] = max(worst["vjp"], *(rel(a, b) for a, b in zip(out, want)))
+        worst["vjp"] = max(worst["vjp"], *(rel(a, b, VJP_QUANTILE) for a, b in zip(out, want)))
+        worst["vjp_max"] = max(worst["vjp_max"], *(rel(a, b) for a, b in zip(out, want)))
     for what, tol in (("encoder", FORWARD_TOLERANCE), ("forward", FORWARD_TOLERANCE), ("vjp", VJP_TOLERANCE)):
         if not worst[what] <= tol:
             raise ExportError(f"graph {names.graph(what)} differs from torch (relative error {worst[what]:.2e} > {tol})")

@@ -41,6 +41,12 @@ from .onnx_graphs import OPSET, ExportError, npy_data_offset
 
 VJP_TOLERANCE = 1e-4
 FORWARD_TOLERANCE = 1e-4
+# The VJP's error is measured at this quantile of each output's elements (and relative to its
+# largest): a leaky ReLU whose input lies within float32 rounding of 0 takes either slope in
+# either implementation, which changes the gradient of the few noise-map texels below it by up
+# to a few percent (a trained 128 x 128 generator has about one such texel in four random inputs:
+# docs/design.md, the detail model's export). A real error changes many elements.
+VJP_QUANTILE = 0.999
 
 
 @dataclass(frozen=True)

@@ -132,3 +132,19 @@ def test_fv_export_detail_refusals_leave_the_bundle_as_it_was(bundle_copy, tmp_p
     assert main(["detail", "--bundle", str(bundle_copy), "--detail", str(files["detail"])]) == 1
     assert "differs from torch autograd" in caplog.text
     unchanged()
+
+
+def test_a_vjp_graph_of_other_weights_is_refused(traced, rng, tmp_path):
+    from fv_export.onnx_graphs import ExportError
+
+    kind, g, paths, _ = traced
+    other = tiny_generator(kind, seed=7)  # same shapes, other weights: every gradient differs
+    (tmp_path / "arrays").mkdir()
+    flat, table = weight_table(other)
+    np.save(tmp_path / "arrays" / "w.npy", flat)
+    proto, _, _ = trace_generator_graphs(other, kind, _mask())[f"g_{kind}_vjp"]
+    weights_to_external(proto, table, "arrays/w.npy", tmp_path / "arrays" / "w.npy")
+    finish_graph(proto, "vjp", tmp_path / "vjp.onnx")
+    mask = torch.from_numpy(_mask().astype(np.float32))[None, None]
+    with pytest.raises(ExportError, match=f"graph g_{kind}_vjp differs from torch"):
+        check_generator_graphs(g, kind, mask, {**paths, "vjp": tmp_path / "vjp.onnx"}, rng, n=1)
