@@ -41,12 +41,17 @@ from .onnx_graphs import OPSET, ExportError, npy_data_offset
 
 VJP_TOLERANCE = 1e-4
 FORWARD_TOLERANCE = 1e-4
-# The VJP's error is measured at this quantile of each output's elements (and relative to its
-# largest): a leaky ReLU whose input lies within float32 rounding of 0 takes either slope in
-# either implementation, which changes the gradient of the few noise-map texels below it by up
-# to a few percent (a trained 128 x 128 generator has about one such texel in four random inputs:
-# docs/design.md, the detail model's export). A real error changes many elements.
+# Kinks. A leaky ReLU whose input lies within float32 rounding of 0 may take the other slope in
+# onnxruntime than in torch: the gradient of the noise texel below it then differs by up to ~10 %
+# of its output's largest, and everything upstream of it by up to about 1e-2. A trained 128 x 128
+# generator has about a million activations and such a kink in one random input of six to eight
+# (measured on the cpu preset at step 250). So the VJP's error of one input is its worst output's
+# error at VJP_QUANTILE of the elements (relative to the output's largest), which passes most
+# kinks at the top resolution, and at least half of the inputs (VJP_INPUTS) must be within
+# VJP_TOLERANCE: with one input in six at a kink, a correct graph fails about one export in
+# 200 (five kinks in eight inputs; --seed draws others); a wrong graph (weights, decomposition) is off by far more on every input.
 VJP_QUANTILE = 0.999
+VJP_INPUTS = 8
 
 
 @dataclass(frozen=True)
