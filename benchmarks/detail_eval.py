@@ -43,7 +43,7 @@ from fv_runtime import FitConfig, Fitter
 from fv_runtime.bundle import load_bundle
 from fv_runtime.detail_model import DetailModel
 from fv_runtime.image_io import as_rgb_image
-from fv_runtime.uv_maps import build_uv_layout, normal_map
+from fv_runtime.uv_maps import bundle_layout, normal_map
 from fv_training.detail.data import MANIFEST, DetailDataConfig
 from fv_training.evaluation.face_metric import face_error_mm, umeyama
 from fv_training.models.ict_prior import load_face_prior
@@ -133,8 +133,7 @@ def main(argv: list[str] | None = None) -> int:
         if DetailModel(b).resolution != cfg.resolution:
             raise SystemExit(f"{b.root}'s detail model works at R = {DetailModel(b).resolution}, the data at "
                              f"R = {cfg.resolution}: build the data at the model's resolution")
-    a = base.bundle.array
-    layout = build_uv_layout(a("mean_shape"), a("triangles"), a("uv"), a("tri_uv"), cfg.resolution)
+    layout = bundle_layout(base.bundle, cfg.resolution)
     region = (layout.corners < NARROW_FACE_VERTICES).all(1)
     mean_geometry = np.load(args.data / "mean_geometry.npy").astype(np.float64)
     tests = test_identities(cfg, args.n)

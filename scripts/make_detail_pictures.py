@@ -104,14 +104,13 @@ def main() -> int:
         import json
 
         from detail_eval import DEFAULT_ICT, held_out_face, test_identities
-        from fv_runtime.uv_maps import build_uv_layout
+        from fv_runtime.uv_maps import bundle_layout
         from fv_training.detail.data import MANIFEST, DetailDataConfig
         from fv_training.models.ict_prior import load_face_prior
 
         cfg = DetailDataConfig(**json.loads((args.data / MANIFEST).read_text())["config"])
         prior = load_face_prior(DEFAULT_ICT)
-        a = bundle.array
-        layout = build_uv_layout(a("mean_shape"), a("triangles"), a("uv"), a("tri_uv"), cfg.resolution)
+        layout = bundle_layout(bundle, cfg.resolution)
         mean_geometry = np.load(args.data / "mean_geometry.npy").astype(np.float64)
         for name, index in test_identities(cfg, 2):
             face = held_out_face(prior, cfg, args.data, layout, mean_geometry, name, index, 4, 3000)

@@ -37,7 +37,7 @@ from fv_runtime.contract import (
     Names,
     TensorSpec,
 )
-from fv_runtime.uv_maps import UVMapError, build_uv_layout
+from fv_runtime.uv_maps import UVMapError, bundle_layout
 
 from . import detail_fit_graph
 from .detail_graphs import (
@@ -200,7 +200,7 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
 
     def layout_at(size):
         try:
-            return build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV), size)
+            return bundle_layout(bundle, size)
         except UVMapError as exc:
             raise ExportError(f"bundle {root}: {exc}") from None
 

@@ -33,6 +33,7 @@ import numpy as np
 import onnx
 import torch
 from torch.func import vjp
+from fv_runtime.contract import DetailNames
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from .decompositions import gradient_decompositions
@@ -56,7 +57,8 @@ VJP_INPUTS = 8
 
 @dataclass(frozen=True)
 class GraphNames:
-    """The input and output names of one generator's graphs."""
+    """The input and output names of one generator's graphs (the rules:
+    :class:`fv_runtime.contract.DetailNames`)."""
 
     kind: str
     n_noise: int
@@ -64,19 +66,19 @@ class GraphNames:
 
     @property
     def z(self) -> str:
-        return f"z_{self.kind}"
+        return DetailNames.z(self.kind)
 
     @property
     def noise(self) -> tuple[str, ...]:
-        return tuple(f"noise_{i}" for i in range(self.n_noise))
+        return tuple(DetailNames.noise(i) for i in range(self.n_noise))
 
     @property
     def features(self) -> tuple[str, ...]:
-        return tuple(f"feature_{r}" for r in self.resolutions)
+        return tuple(DetailNames.feature(r) for r in self.resolutions)
 
     def graph(self, what: str) -> str:
         """``g_{kind}_{what}`` for ``what`` in encoder, forward, vjp."""
-        return f"g_{self.kind}_{what}"
+        return DetailNames.graph(self.kind, what)
 
 
 def graph_names(generator: ConditionalGenerator, kind: str) -> GraphNames:

@@ -322,4 +322,15 @@ class DetailNames:
 
     @staticmethod
     def z(kind: str) -> str:
+        """The latent input ``[1, z_dim]`` of a generator's forward and VJP graphs."""
         return f"z_{kind}"
+
+    @staticmethod
+    def noise(i: int) -> str:
+        """The ``i``-th noise map input (``[1, 1, r, r]``, in synthesis order)."""
+        return f"noise_{i}"
+
+    @staticmethod
+    def feature(resolution: int) -> str:
+        """The encoder's feature output at ``resolution`` (an input of the VJP graph)."""
+        return f"feature_{resolution}"

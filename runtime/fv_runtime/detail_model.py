@@ -20,8 +20,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from .bundle import Bundle, load_bundle
-from .contract import BundleError, DetailNames, Names
-from .uv_maps import UVLayout, build_uv_layout, dilate_into
+from .contract import BundleError, DetailNames
+from .uv_maps import UVLayout, bundle_layout, dilate_into
 
 TEXTURE_DILATE = 8  # texels the texture's colours grow past the mask
 
@@ -61,13 +61,11 @@ class DetailModel:
         self.resolution = int(detail["resolution"])
         self.generators = detail["generators"]
         self.geometry_scale = float(detail["map_units"]["geometry_scale"])
-        a = bundle.array
-        self.layout = build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV),
-                                      self.resolution)
-        if not np.array_equal(self.layout.mask, a(DetailNames.MASK).astype(bool)):
+        self.layout = bundle_layout(bundle, self.resolution)
+        if not np.array_equal(self.layout.mask, bundle.array(DetailNames.MASK).astype(bool)):
             raise BundleError(f"bundle {bundle.root}: its detail mask is not the UV layout of its topology")
         self.mask = self.layout.mask.astype(np.float32)[None, None]
-        self.mean_geometry = np.asarray(a(DetailNames.MEAN_GEOMETRY), np.float32)[None]
+        self.mean_geometry = np.asarray(bundle.array(DetailNames.MEAN_GEOMETRY), np.float32)[None]
 
     @staticmethod
     def available(bundle: Bundle) -> bool:
@@ -144,7 +142,7 @@ class DetailModel:
         """``[1, C, R, R]`` maps of generator ``kind`` (``g_<kind>_forward``)."""
         self._spec(kind)
         feeds = {DetailNames.z(kind): latent.z, "condition": condition,
-                 **{f"noise_{i}": n for i, n in enumerate(latent.noise)}}
+                 **{DetailNames.noise(i): n for i, n in enumerate(latent.noise)}}
         return self.engine(DetailNames.graph(kind, "forward"), feeds)[0]
 
     def vjp(self, kind: str, condition: np.ndarray, features: list[np.ndarray], latent: Latent,
@@ -153,8 +151,8 @@ class DetailModel:
         (``g_<kind>_vjp``)."""
         spec = self._spec(kind)
         feeds = {DetailNames.z(kind): latent.z, "condition": condition, "grad_maps": grad_maps.astype(np.float32),
-                 **{f"noise_{i}": n for i, n in enumerate(latent.noise)},
-                 **{f"feature_{s[1]}": f for s, f in zip(spec["feature_shapes"], features)}}
+                 **{DetailNames.noise(i): n for i, n in enumerate(latent.noise)},
+                 **{DetailNames.feature(s[1]): f for s, f in zip(spec["feature_shapes"], features)}}
         out = self.engine(DetailNames.graph(kind, "vjp"), feeds)
         return out[0], out[1], tuple(out[2:])
 

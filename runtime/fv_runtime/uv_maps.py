@@ -24,6 +24,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .contract import Names
+
 #: a UV-grid edge longer than this many grid spacings (in 3-D) crosses a seam or a hole.
 MAX_EDGE_FACTOR = 3.0
 MIN_SIZE, MAX_SIZE = 8, 4096
@@ -205,6 +207,13 @@ def build_uv_layout(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
     faces[flip] = faces[flip][:, [0, 2, 1]]
     return UVLayout(size=size, texel=cell.astype(np.int32), triangle=t_of.astype(np.int64), bary=bary,
                     corners=tri[t_of], triangles=faces)
+
+
+def bundle_layout(bundle, resolution: int) -> UVLayout:
+    """The :class:`UVLayout` of a bundle's topology (``bundle.array``: mean shape, triangles, UVs)
+    at ``resolution``, on its mean face: the layout of its detail model's maps."""
+    a = bundle.array
+    return build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV), resolution)
 
 
 def dilate_into(colour: np.ndarray, covered: np.ndarray, pixels: int) -> np.ndarray:

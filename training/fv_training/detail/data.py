@@ -46,7 +46,7 @@ from fv_runtime.atomic import write_bytes_atomic, write_text_atomic
 from fv_runtime.bundle import Bundle
 from fv_runtime.contract import Names
 from fv_runtime.render import vertex_normals
-from fv_runtime.uv_maps import UVLayout, build_uv_layout
+from fv_runtime.uv_maps import UVLayout, bundle_layout
 
 from ..models.ict_prior import FacePrior
 from ..synth.detailed_scan import N_EXPRESSIONS, DetailedConfig, expression_surface, synth_person
@@ -155,12 +155,6 @@ class BaseFitter:
         """The fitted per-vertex albedo ``[n, 3]`` for ``colours [n, 3]``."""
         target = np.asarray(colours, np.float64).reshape(-1) - self.mean_tex
         return (self.mean_tex + self.tex @ self._ridge(self.tex, target)).reshape(-1, 3)
-
-
-def bundle_layout(bundle: Bundle, resolution: int) -> UVLayout:
-    """The UV layout of a bundle's topology at ``resolution`` (on its mean face)."""
-    a = bundle.array
-    return build_uv_layout(a(Names.MEAN_SHAPE), a(Names.TRIANGLES), a(Names.UV), a(Names.TRI_UV), resolution)
 
 
 def _maps(layout: UVLayout, texel_values: np.ndarray) -> np.ndarray:

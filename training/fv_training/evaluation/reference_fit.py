@@ -15,6 +15,7 @@ import torch
 from fv_export import detail_fit_graph
 from fv_export.grad_graphs import STAGES
 from fv_runtime.bundle import Bundle, load_bundle
+from fv_runtime.contract import DetailNames
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter
 
@@ -50,7 +51,6 @@ class TorchDetailEngine:
 
     def __init__(self, bundle: Bundle):
         from fv_export.detail_bundle import generator_from_bundle
-        from fv_runtime.contract import DetailNames
 
         detail = bundle.manifest.model.get("detail", {})
         self.generators = {k: generator_from_bundle(bundle, k) for k in detail.get("generators", {})}
@@ -60,16 +60,16 @@ class TorchDetailEngine:
         _, kind, what = name.split("_", 2)
         g = self.generators[kind]
         t = {k: torch.from_numpy(np.asarray(v)) for k, v in feeds.items()}
-        noise = [t[f"noise_{i}"] for i in range(len(g.cfg.noise_shapes))] if "noise_0" in t else []
+        noise = [t[DetailNames.noise(i)] for i in range(len(g.cfg.noise_shapes))] if DetailNames.noise(0) in t else []
         if what == "encoder":
             with torch.no_grad():
                 return [f.numpy() for f in g.encode(t["condition"])]
         if what == "forward":
             with torch.no_grad():
-                return [g.synthesize_z(t[f"z_{kind}"], g.encode(t["condition"]), noise, t["condition"], self.mask).numpy()]
-        z = t[f"z_{kind}"].clone().requires_grad_(True)
+                return [g.synthesize_z(t[DetailNames.z(kind)], g.encode(t["condition"]), noise, t["condition"], self.mask).numpy()]
+        z = t[DetailNames.z(kind)].clone().requires_grad_(True)
         noise = [n.clone().requires_grad_(True) for n in noise]
-        feats = [t[f"feature_{r}"] for r in g.cfg.resolutions]
+        feats = [t[DetailNames.feature(r)] for r in g.cfg.resolutions]
         maps = g.synthesize_z(z, feats, noise, t["condition"], self.mask)
         grads = torch.autograd.grad(maps, [z, *noise], t["grad_maps"])
         return [maps.detach().numpy(), *(x.numpy() for x in grads)]
