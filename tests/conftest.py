@@ -73,6 +73,19 @@ def detail_bundle_dir(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(scope="session")
+def base_only_bundle_dir(tmp_path_factory) -> Path:
+    """A copy of the embedded default bundle without its detail model (``fv-export detail
+    --remove``): the base model, its fitting graphs and the detector (read-only use)."""
+    from fv_export.detail_bundle import remove_detail_model
+    from fv_runtime import default_bundle_path
+
+    bundle = tmp_path_factory.mktemp("base_only") / "bundle"
+    shutil.copytree(default_bundle_path(), bundle)
+    remove_detail_model(bundle)
+    return bundle
+
+
+@pytest.fixture(scope="session")
 def default_detail_bundle_dir(tmp_path_factory) -> Path:
     """A copy of the embedded default bundle with tiny G_detail and G_exp generators (16 x 16 UV
     maps; untrained but for output gains that make them visible) and the fit_detail graph."""

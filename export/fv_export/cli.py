@@ -67,18 +67,25 @@ def build_parser() -> argparse.ArgumentParser:
                    help="G_detail: generator.pt of an fv-train detail run")
     p.add_argument("--exp", type=Path, default=None, metavar="GENERATOR", help="G_exp: generator.pt of an fv-train exp run")
     p.add_argument("--seed", type=int, default=0, help="seed of the parity checks against torch (default 0)")
+    p.add_argument("--remove", action="store_true",
+                   help="take the detail model out of the bundle instead (a base-model-only bundle, about 10 MB smaller)")
     return parser
 
 
 def _cmd_detail(args: argparse.Namespace) -> int:
-    from .detail_bundle import add_detail_model
+    from .detail_bundle import add_detail_model, remove_detail_model
 
     files = {k: v for k, v in (("detail", args.detail), ("exp", args.exp)) if v is not None}
+    if args.remove:
+        if files:
+            raise ExportError("--remove takes no generators")
+        gone = remove_detail_model(args.bundle)
+        log.info("removed the detail model from %s (%d files)" if gone else "%s has no detail model",
+                 args.bundle, *([len(gone)] if gone else []))
+        return 0
     if not files:
         raise ExportError("give --detail GENERATOR, --exp GENERATOR or both")
-    errors = add_detail_model(args.bundle, files, seed=args.seed)
-    log.info("added %s to %s (largest relative error against torch %.1e)", ", ".join(files), args.bundle,
-             max(errors.values()))
+    add_detail_model(args.bundle, files, seed=args.seed)  # logs what it added and the parity errors
     return 0
 
 

@@ -196,6 +196,8 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
             raise ExportError(f"{path} holds a {info['kind']} generator, not {kind}")
         loaded[kind] = (g, info)
     detail = dict(m.model.get("detail", {}))
+    if set(detail.get("generators", {})) <= set(loaded):  # every generator replaced: nothing kept to match
+        detail = {}
     a = bundle.array
 
     def layout_at(size):
@@ -262,6 +264,35 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
     log.info("added the %s generator(s) to %s (R = %d; parity %s)", ", ".join(loaded), root, R,
              ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
     return errors
+
+
+def remove_detail_model(bundle_dir: Path | str) -> list[str]:
+    """Take the detail model out of the bundle at ``bundle_dir``: ``model["detail"]``, the
+    generators' graphs and weights, the UV mask and mean geometry map, ``fit_detail``, their
+    dims and provenance. The manifest is replaced first, then the files it no longer names are
+    deleted (a crash in between leaves unlisted files, never a manifest naming missing ones).
+    Returns the files deleted; a bundle without a detail model is left as it was.
+    """
+    bundle = load_bundle(bundle_dir)
+    root, m = bundle.root, bundle.manifest
+    if "detail" not in m.model:
+        return []
+    graph_names_ = {DetailNames.graph(k, w) for k in DetailNames.KINDS for w in ("encoder", "forward", "vjp")}
+    graph_names_.add(detail_fit_graph.NAME)
+    array_names = {DetailNames.MASK, DetailNames.MEAN_GEOMETRY, *(DetailNames.weights(k) for k in DetailNames.KINDS)}
+    gone = sorted({g.file for n, g in m.graphs.items() if n in graph_names_}
+                  | {a.file for n, a in m.arrays.items() if n in array_names})
+    manifest = Manifest(m.contract_version, {k: v for k, v in m.model.items() if k != "detail"},
+                        {k: v for k, v in m.dims.items() if k not in (DetailNames.UV_SIZE, "n_texels", "n_grid_triangles")},
+                        {n: a for n, a in m.arrays.items() if n not in array_names},
+                        {n: g for n, g in m.graphs.items() if n not in graph_names_},
+                        {f: h for f, h in m.files.items() if f not in gone}, m.licences,
+                        {k: v for k, v in m.provenance.items() if k != "detail_model"})
+    write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
+    for rel in gone:
+        (root / rel).unlink(missing_ok=True)
+    load_bundle(root).check_graphs()
+    return gone
 
 
 def generator_from_bundle(bundle, kind: str) -> ConditionalGenerator:

@@ -3,6 +3,8 @@
 bundle."""
 
 
+import json
+
 import numpy as np
 import onnx
 import pytest
@@ -74,6 +76,8 @@ def test_generator_file_round_trip(tmp_path):
         load_generator(tmp_path / "bad.pt")
 
 def test_fv_export_detail_adds_both_generators(bundle_copy, tmp_path, caplog):
+    base_manifest = json.loads((bundle_copy / "manifest.json").read_text())
+    base_files = sorted(p.relative_to(bundle_copy) for p in bundle_copy.rglob("*"))
     files = {}
     for kind in ("detail", "exp"):
         files[kind] = tmp_path / f"{kind}.pt"
@@ -97,7 +101,13 @@ def test_fv_export_detail_adds_both_generators(bundle_copy, tmp_path, caplog):
     assert "holds a detail generator, not exp" in caplog.text
     assert (bundle_copy / "manifest.json").read_text() == before
     assert main(["detail", "--bundle", str(bundle_copy)]) == 1
-
+    # --remove gives back the base bundle: the same manifest, the same files
+    assert main(["detail", "--bundle", str(bundle_copy), "--remove"]) == 0
+    assert json.loads((bundle_copy / "manifest.json").read_text()) == base_manifest
+    assert sorted(p.relative_to(bundle_copy) for p in bundle_copy.rglob("*")) == base_files
+    load_bundle(bundle_copy).check_graphs()
+    assert main(["detail", "--bundle", str(bundle_copy), "--remove"]) == 0  # nothing to remove: a no-op
+    assert main(["detail", "--bundle", str(bundle_copy), "--remove", "--exp", str(files["exp"])]) == 1
 
 
 def test_fv_export_detail_refusals_leave_the_bundle_as_it_was(bundle_copy, tmp_path, caplog, monkeypatch):

@@ -22,8 +22,12 @@ from fv_runtime.fitting import Fitter
 from fv_runtime.model import FaceModel
 from fv_training.models.landmark_embedding import render_view
 
-FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128"]
+FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128", "--stages", "base"]
 OUTPUTS = ["landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
+# phases 2 and 3 with the shipped G_detail and G_exp, briefly
+DETAILED = [*FAST[:-2], "--detail-iterations", "3", "--exp-iterations", "2"]
+DETAIL_OUTPUTS = ["geometry_detail.png", "mesh_detail.mtl", "mesh_detail.obj", "mesh_detail_texture.png",
+                  "normal_detail.png"]
 
 
 @pytest.fixture(scope="module")
@@ -45,18 +49,19 @@ def photos(tmp_path_factory):
 
 def test_fit_writes_every_output(photos, tmp_path, capsys):
     out = tmp_path / "out"
-    assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), "--json", *FAST]) == 0
-    assert sorted(p.name for p in (out / "face0").iterdir()) == OUTPUTS
+    assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), "--json", *DETAILED]) == 0
+    assert sorted(p.name for p in (out / "face0").iterdir()) == sorted(OUTPUTS + DETAIL_OUTPUTS)
     summary = json.loads(capsys.readouterr().out.strip())
     assert summary["image"] == "face0.png" and summary["output"] == str(out / "face0")
     params = json.loads((out / "face0" / "params.json").read_text())
     assert len(params["params"]["shape"]) == FaceModel.load().dims["shape"]
-    assert [s["name"] for s in params["stages"]] == ["fit_landmarks", "fit_photo"]
+    assert [s["name"] for s in params["stages"]] == ["fit_landmarks", "fit_photo", "fit_detail", "fit_exp"]
+    assert params["detail"]["phases"] == ["fit_detail", "fit_exp"]
     assert params["bundle_sha256"] == summary["bundle_sha256"]
     lms = json.loads((out / "face0" / "landmarks.json").read_text())
     assert np.asarray(lms["mediapipe"]).shape == np.asarray(lms["target"]).shape == np.asarray(lms["fitted"]).shape == (468, 2)
     preview = cv2.imread(str(out / "face0" / "preview.png"))
-    assert preview.shape[1] == 4 * preview.shape[0]
+    assert preview.shape[1] == 2 * preview.shape[0]  # base and detailed rows of four panels
     mtl = (out / "face0" / "mesh.mtl").read_text()
     assert "map_Kd texture.png" in mtl and "mtllib mesh.mtl" in (out / "face0" / "mesh.obj").read_text()[:500]
 

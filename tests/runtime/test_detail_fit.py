@@ -83,11 +83,11 @@ def test_a_bundle_without_g_exp_stops_after_phase_2_and_says_so(default_detail_b
     assert "has no G_exp" in caplog.text
 
 
-def test_a_bundle_without_generators_fits_as_before_and_says_so(caplog):
+def test_a_bundle_without_generators_fits_as_before_and_says_so(base_only_bundle_dir, caplog):
     import logging
 
     caplog.set_level(logging.INFO, logger="fv_runtime")  # a -q command earlier may have raised it
-    f = Fitter(None, FitConfig(**FAST))
+    f = Fitter(base_only_bundle_dir, FitConfig(**FAST))
     scene = exact_scene(f, 33)
     result = f.fit_face(scene["image"], scene["face"])
     assert result.detail is None and [s.name for s in result.stages] == ["fit_landmarks", "fit_photo"]
@@ -130,8 +130,8 @@ def test_fit_writes_the_detailed_outputs(default_detail_bundle_dir, tmp_path):
     assert "detail" not in json.loads((base_only / "photo" / "params.json").read_text())
 
 
-def test_detail_fitter_needs_a_detail_model():
+def test_detail_fitter_needs_a_detail_model(base_only_bundle_dir):
     from fv_runtime.contract import BundleError
 
     with pytest.raises(BundleError, match="has no detail model"):
-        DetailFitter(Fitter(None, FitConfig(**FAST)))
+        DetailFitter(Fitter(base_only_bundle_dir, FitConfig(**FAST)))

@@ -23,13 +23,13 @@ MAX_ROTATION_DEG = 0.2
 
 @pytest.fixture(scope="module")
 def default_fitter():
-    return Fitter(None, FitConfig(refine_landmarks=False))
+    return Fitter(None, FitConfig(refine_landmarks=False, stages="base"))
 
 
 def exact_config(scene: dict, **options) -> FitConfig:
     """A crop at the photo's own resolution (crop pixels = photo pixels, so the render's pixel
-    samples are the crop's), MediaPipe's landmarks as given (no refiner)."""
-    return FitConfig(refine_landmarks=False, render_size=scene["side"], **options)
+    samples are the crop's), MediaPipe's landmarks as given (no refiner); phase 1 only."""
+    return FitConfig(refine_landmarks=False, render_size=scene["side"], stages="base", **options)
 
 
 def errors(result, scene) -> tuple[float, float]:

@@ -22,7 +22,7 @@ from scenes import HEIGHT, WIDTH, exact_scene
 FOCAL_FACTOR = 2.7  # not the default bundle's 2.0: the fit must take the bundle's
 CONFIG = FitConfig(refine_landmarks=False, landmark_iterations=12, rigid_iterations=5, photo_iterations=3,
                    render_size=96, lr_angle=0.004, lr_translation=0.3, w_lms=1.3, w_lms_photo=0.4, w_depth=0.6,
-                   w_shape=0.02, w_exp=0.03, w_tex=0.7, w_photo=50.0)
+                   w_shape=0.02, w_exp=0.03, w_tex=0.7, w_photo=50.0, stages="base")
 
 
 class Recorder:

@@ -15,7 +15,7 @@ from fv_runtime.fitting import Fitter, OnnxBackend, StageStop, frontal_pose, ini
 from fv_runtime.image_io import ImageError, as_rgb_image
 from fv_training.models.landmark_embedding import render_view
 
-FAST = FitConfig(landmark_iterations=40, rigid_iterations=10, photo_iterations=6)
+FAST = FitConfig(landmark_iterations=40, rigid_iterations=10, photo_iterations=6, stages="base")  # phase 1
 
 
 @pytest.fixture(scope="module")
@@ -195,7 +195,7 @@ def test_each_gradient_of_the_photometric_graph_moves_its_own_parameter():
     # by lr * sign(gradient), so the first photometric update shows which gradient reached which
     # parameter (the light's included: it must change in the photometric stage)
     config = FitConfig(refine_landmarks=False, landmark_iterations=3, rigid_iterations=0, photo_iterations=2,
-                       render_size=96)
+                       render_size=96, stages="base")
     fitter = Fitter(None, config)
     recorder = NamedRecorder(fitter.bundle)
     fitter.backend = recorder
