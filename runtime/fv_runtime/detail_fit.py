@@ -159,6 +159,45 @@ class DetailFitter:
         c = self.fitter.config
         return {k: (c.lr_z if k == "z" else c.lr_noise) for k in params}
 
+    def _latent_grads(self, kind, condition, features, latent, grad_maps) -> dict[str, np.ndarray]:
+        """The gradients of the render loss (``grad_maps`` its gradient with respect to the maps)
+        plus the noise regulariser with respect to ``z`` and the noise maps."""
+        _, gz, gn = self.details.vjp(kind, condition, features, latent, grad_maps)
+        _, g_reg = self._noise_term(latent)
+        return {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}
+
+    def _detail_step(self, cond, feats, e_map, context, rng) -> Callable:
+        """Phase 2's ``step(params, it) -> (loss, grads, ())``: ``G_detail``'s maps (plus the base
+        expression's offset map ``e_map``) rendered as the UV-grid mesh, the chain rule through
+        the map units (``1 / geometry_scale`` cm, texture ``(t + 1) / 2`` clipped to [0, 1])."""
+        d = self.details
+
+        def step(p, it):
+            latent = self._latent(p)
+            maps = d.generate("detail", cond, latent)
+            raw = maps[0, 3:6, self.rows, self.cols]  # [m, 3] (advanced indices first)
+            loss, g_pos, g_alb = self._render_step(d.texel_positions(maps[:, :3] + e_map), self._albedo(maps),
+                                                   context, rng)
+            grad_maps = np.zeros_like(maps)
+            grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale
+            grad_maps[0, 3:6, self.rows, self.cols] = np.where(np.abs(raw) < 1.0, g_alb * 0.5, 0.0)  # the clip
+            return loss + self._noise_term(latent)[0], self._latent_grads("detail", cond, feats, latent, grad_maps), ()
+        return step
+
+    def _exp_step(self, cond_e, feats_e, albedo, context, rng) -> Callable:
+        """Phase 3's ``step(params, it) -> (loss, grads, ())``: ``G_exp``'s refined geometry map
+        rendered with phase 2's ``albedo [m, 3]``."""
+        d = self.details
+
+        def step(p, it):
+            latent = self._latent(p)
+            maps = d.generate("exp", cond_e, latent)
+            loss, g_pos, _ = self._render_step(d.texel_positions(maps), albedo, context, rng)
+            grad_maps = np.zeros_like(maps)
+            grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale
+            return loss + self._noise_term(latent)[0], self._latent_grads("exp", cond_e, feats_e, latent, grad_maps), ()
+        return step
+
     # ------------------------------------------------------------------ phases
     def fit(self, params: dict[str, np.ndarray], context: dict, stages: str = "exp",
             progress: Callable | None = None) -> DetailFit:
@@ -185,22 +224,8 @@ class DetailFitter:
         cond = d.detail_condition(neutral.vertices, neutral.colours)
         feats = d.encode("detail", cond)
         p2 = self._params(d.random_latent("detail", rng))
-
-        def step_detail(p, it):
-            latent = self._latent(p)
-            maps = d.generate("detail", cond, latent)
-            loss, g_pos, g_alb = self._render_step(d.texel_positions(maps[:, :3] + e_map), self._albedo(maps),
-                                                   context, rng)
-            grad_maps = np.zeros_like(maps)
-            grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale  # (advanced indices first: [m, 3])
-            grad_maps[0, 3:6, self.rows, self.cols] = g_alb * 0.5
-            _, gz, gn = d.vjp("detail", cond, feats, latent, grad_maps)
-            reg, g_reg = self._noise_term(latent)
-            grads = {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}
-            return loss + reg, grads, ()
-
-        report, _ = run_stage("fit_detail", step_detail, p2, self._lr(p2), cfg.detail_iterations,
-                              cfg.divergence_factor, progress=progress)
+        report, _ = run_stage("fit_detail", self._detail_step(cond, feats, e_map, context, rng), p2, self._lr(p2),
+                              cfg.detail_iterations, cfg.divergence_factor, progress=progress)
         reports.append(report)
         latents = {"detail": self._latent(p2)}
         detail_maps = d.generate("detail", cond, latents["detail"])
@@ -209,21 +234,9 @@ class DetailFitter:
         if stages == "exp" and d.has("exp") and cfg.exp_iterations:
             cond_e = d.exp_condition(detail_maps[:, :3], exp_offset)
             feats_e = d.encode("exp", cond_e)
-            albedo = self._albedo(detail_maps)
             p3 = self._params(d.random_latent("exp", rng))
-
-            def step_exp(p, it):
-                latent = self._latent(p)
-                maps = d.generate("exp", cond_e, latent)
-                loss, g_pos, _ = self._render_step(d.texel_positions(maps), albedo, context, rng)
-                grad_maps = np.zeros_like(maps)
-                grad_maps[0, :3, self.rows, self.cols] = g_pos / d.geometry_scale
-                _, gz, gn = d.vjp("exp", cond_e, feats_e, latent, grad_maps)
-                reg, g_reg = self._noise_term(latent)
-                grads = {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}
-                return loss + reg, grads, ()
-
-            report, _ = run_stage("fit_exp", step_exp, p3, self._lr(p3), cfg.exp_iterations, cfg.divergence_factor,
+            step = self._exp_step(cond_e, feats_e, self._albedo(detail_maps), context, rng)
+            report, _ = run_stage("fit_exp", step, p3, self._lr(p3), cfg.exp_iterations, cfg.divergence_factor,
                                   progress=progress)
             reports.append(report)
             latents["exp"] = self._latent(p3)

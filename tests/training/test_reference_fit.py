@@ -68,3 +68,81 @@ def test_reference_detail_phases_follow_the_runtimes(default_detail_bundle_dir):
     for x, y in zip(a.stages[2:], b.stages[2:]):
         np.testing.assert_allclose(x.history, y.history, rtol=2e-3)
     np.testing.assert_allclose(a.detail.positions, b.detail.positions, atol=2e-3)
+
+
+def test_phase_gradients_match_autograd_through_the_generators_and_the_loss(default_detail_bundle_dir, rng,
+                                                                             monkeypatch):
+    """Phases 2 and 3's gradients with respect to ``z`` and the noise maps at a fresh random
+    latent (the VJP graph, the map units, the albedo's clip, the noise regulariser chained by
+    hand) against torch autograd through the generator rebuilt as a module, the UV-grid mesh and
+    the ``fit_detail`` loss, with the same pixels."""
+    import sys
+    from pathlib import Path
+
+    import torch
+    from fv_export import detail_fit_graph
+    from fv_export.detail_bundle import generator_from_bundle
+    from fv_runtime.detail_fit import DetailFitter
+
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "runtime"))
+    from scenes import exact_scene
+
+    captured, fit = {}, DetailFitter.fit
+
+    def record(self, params, context, *args, **kwargs):
+        captured.update(fitter=self, params=params, context=context)
+        return fit(self, params, context, *args, **kwargs)
+
+    monkeypatch.setattr(DetailFitter, "fit", record)
+    config = FitConfig(refine_landmarks=False, landmark_iterations=30, rigid_iterations=5, photo_iterations=3,
+                       detail_iterations=1, exp_iterations=1)
+    fitter = Fitter(default_detail_bundle_dir, config)
+    scene = exact_scene(fitter, 52)
+    fitter.fit_face(scene["image"], scene["face"])
+    df, params = captured["fitter"], captured["params"]
+    context = {**captured["context"], "pose": np.asarray(params["pose"], np.float32),
+               "light": np.asarray(params["light"], np.float32)}
+    d, model = df.details, fitter.model
+    feeds, backend = {}, fitter.backend
+    monkeypatch.setattr(fitter, "backend", lambda name, f: (feeds.update(f), backend(name, f))[1])
+
+    neutral = model.evaluate(params["shape"], None, params["tex"])
+    exp_offset = model.evaluate(params["shape"], params["exp"]).vertices - neutral.vertices
+    e_map = d.offset_map(exp_offset)
+    cond = d.detail_condition(neutral.vertices, neutral.colours)
+    cond[:, 3:6] = 0.97 * d.mask  # a nearly white albedo: the residual generator's texture crosses 1 here and there
+    detail_maps = d.generate("detail", cond, d.random_latent("detail", rng))
+    cond_e = d.exp_condition(detail_maps[:, :3], exp_offset)
+    albedo = df._albedo(detail_maps)
+    rows, cols = torch.from_numpy(df.rows), torch.from_numpy(df.cols)
+    mean = torch.from_numpy(d.mean_geometry[0].copy())
+    clipped = 0
+    for kind, c in (("detail", cond), ("exp", cond_e)):
+        p = df._params(d.random_latent(kind, rng))
+        feats = d.encode(kind, c)
+        step = (df._detail_step(c, feats, e_map, context, np.random.default_rng(0)) if kind == "detail"
+                else df._exp_step(c, feats, albedo, context, np.random.default_rng(0)))
+        loss, grads, _ = step(p, 0)
+
+        g = generator_from_bundle(fitter.bundle, kind)
+        z = torch.from_numpy(p["z"]).requires_grad_(True)
+        noise = [torch.from_numpy(p[f"noise_{i}"]).requires_grad_(True) for i in range(len(p) - 1)]
+        condition = torch.from_numpy(c)
+        maps = g.synthesize_z(z, g.encode(condition), noise, condition, torch.from_numpy(d.mask))[0]
+        geometry = maps[:3] + (torch.from_numpy(e_map[0]) if kind == "detail" else 0.0)
+        positions = (geometry / d.geometry_scale + mean)[:, rows, cols].T
+        if kind == "detail":
+            raw = maps[3:6, rows, cols].T
+            clipped += int((raw.abs() > 1).sum())
+            texel_albedo = ((raw + 1.0) * 0.5).clamp(0.0, 1.0)
+        else:
+            texel_albedo = torch.from_numpy(albedo)
+        data = [torch.from_numpy(np.asarray(feeds[k])) for k in detail_fit_graph.STAGE.data]
+        ref = detail_fit_graph.detail_render_loss(positions, texel_albedo, *data)[0]
+        ref = ref + config.w_noise * sum((n.double() ** 2).mean() for n in noise)
+        ref_grads = torch.autograd.grad(ref, [z, *noise])
+        assert loss == pytest.approx(ref.item(), rel=1e-4), kind
+        for name, r in zip(["z", *(f"noise_{i}" for i in range(len(noise)))], ref_grads):
+            r = r.numpy()
+            np.testing.assert_allclose(grads[name], r, atol=2e-3 * np.abs(r).max() + 1e-9, err_msg=f"{kind} {name}")
+    assert clipped > 0  # the clip of the albedo is exercised
