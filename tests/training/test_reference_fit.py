@@ -39,7 +39,8 @@ def test_reference_fit_follows_the_runtime_fit(bundle):
     # the backends are under test, not the landmarks (both fitters get the same ones either way);
     # without the refiner this face's photometric steps keep clear of pixels whose centre sits on
     # a triangle edge, where float noise may pick another triangle and move the loss by ~0.4 %
-    config = FitConfig(landmark_iterations=30, rigid_iterations=5, photo_iterations=4, refine_landmarks=False)
+    config = FitConfig(landmark_iterations=30, rigid_iterations=5, photo_iterations=4, refine_landmarks=False,
+                       stages="base")  # phase 1 (phases 2-3: the test below)
     image = as_rgb_image(img)
     ours = Fitter(bundle, config).fit_image(image)[0]
     ref = reference_fitter(bundle, config).fit_image(image)[0]
