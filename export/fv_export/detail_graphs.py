@@ -23,9 +23,6 @@ reference as external data at each tensor's offset (like the bases of the base m
 
 from __future__ import annotations
 
-import contextlib
-import io
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -38,7 +35,7 @@ from torch.fx.experimental.proxy_tensor import make_fx
 
 from .decompositions import gradient_decompositions
 from .detail_networks import ConditionalGenerator
-from .onnx_graphs import OPSET, ExportError, npy_data_offset
+from .onnx_graphs import OPSET, ExportError, npy_data_offset, quiet_tracing
 
 VJP_TOLERANCE = 1e-4
 FORWARD_TOLERANCE = 1e-4
@@ -143,9 +140,7 @@ def _call_method(module: torch.nn.Module, params: dict, method: str, *args):
 
 
 def _export(fn, args: tuple, input_names: list[str], output_names: list[str], decompose: bool) -> onnx.ModelProto:
-    chatter = io.StringIO()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
-        warnings.simplefilter("ignore")
+    with quiet_tracing():
         gm = make_fx(fn, decomposition_table=gradient_decompositions() if decompose else None)(*args)
         program = torch.onnx.export(gm, args, dynamo=True, optimize=False, opset_version=OPSET,
                                     input_names=input_names, output_names=output_names)

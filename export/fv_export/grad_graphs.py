@@ -11,9 +11,6 @@ initializers that point at the bundle's ``.npy`` files.
 
 from __future__ import annotations
 
-import contextlib
-import io
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,7 +22,7 @@ from torch.func import grad_and_value
 from torch.fx.experimental.proxy_tensor import make_fx
 
 from . import fit_losses as fl
-from .onnx_graphs import OPSET, ExportError, npy_data_offset
+from .onnx_graphs import OPSET, ExportError, npy_data_offset, quiet_tracing
 
 GEOMETRY_ARRAYS = ("mean_shape", "shape_basis", "shape_std", "exp_basis", "exp_std")
 TEXTURE_ARRAYS = ("mean_tex", "tex_basis", "tex_std")
@@ -118,9 +115,7 @@ def trace_stage(stage: Stage, example: dict[str, torch.Tensor]) -> onnx.ModelPro
     """Trace loss and gradients of ``stage`` at the example inputs into an ONNX model."""
     args = tuple(example[name] for name in stage.inputs)
     symbolic = bool(stage.dynamic)
-    chatter = io.StringIO()
-    with warnings.catch_warnings(), contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
-        warnings.simplefilter("ignore")
+    with quiet_tracing():
         gm = make_fx(grad_function(stage), decomposition_table=core_aten_decompositions(),
                      tracing_mode="symbolic" if symbolic else "real")(*args)
         dims = {}

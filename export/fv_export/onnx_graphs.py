@@ -45,17 +45,38 @@ def amend_manifest(m: Manifest, graphs: dict[str, GraphSpec], digests: dict[str,
                     m.licences, {**m.provenance, **provenance})
 
 
+# torch's exporter logs a warning per torchvision operator it cannot register (we use none)
+_TORCH_CHATTER_LOGGERS = ("torch.onnx._internal.exporter._registration",)
+
+
+@contextlib.contextmanager
+def quiet_tracing():
+    """Trace and export without torch's progress prints, warnings and registration logs (kept
+    in a debug log record when the block ends)."""
+    chatter = io.StringIO()
+    loggers = [logging.getLogger(n) for n in _TORCH_CHATTER_LOGGERS]
+    levels = [lg.level for lg in loggers]
+    try:
+        for lg in loggers:
+            lg.setLevel(logging.ERROR)
+        with warnings.catch_warnings(), contextlib.redirect_stdout(chatter), contextlib.redirect_stderr(chatter):
+            warnings.simplefilter("ignore")
+            yield
+    finally:
+        for lg, level in zip(loggers, levels):
+            lg.setLevel(level)
+        if chatter.getvalue().strip():
+            log.debug("torch.onnx.export: %s", chatter.getvalue().strip())
+
+
 def export_module(module: torch.nn.Module, args: tuple, input_names: list[str], output_names: list[str]) -> onnx.ModelProto:
     """Trace ``module(*args)`` to an ONNX model with the given input and output names."""
     module.eval()
-    chatter = io.StringIO()  # the exporter prints progress to stdout; keep it for debug logs
-    with warnings.catch_warnings(), contextlib.redirect_stdout(chatter):
-        warnings.simplefilter("ignore")
+    with quiet_tracing():
         program = torch.onnx.export(
             module, args, dynamo=True, optimize=False, opset_version=OPSET,
             input_names=input_names, output_names=output_names, verbose=False,
         )
-    log.debug("torch.onnx.export: %s", chatter.getvalue().strip())
     return program.model_proto
 
 
