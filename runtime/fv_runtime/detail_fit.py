@@ -28,7 +28,6 @@ from .detail_model import DetailModel, Latent
 from .fit_result import StageReport
 from .raster import rasterize
 
-MIN_PIXELS = 50
 GRID_LANDMARK_EPS = 1e-9
 
 
@@ -114,19 +113,13 @@ class DetailFitter:
         """``(loss, grad_positions [m, 3], grad_albedo [m, 3])`` of the ``fit_detail`` graph for
         the UV-grid mesh at ``positions`` with ``albedo``; raises StageStop when too few face
         pixels are covered."""
-        from .fitting import StageStop
+        from .fitting import covered_pixels
 
         cfg = self.fitter.config
         size = cfg.render_size
         tri_id = rasterize(model_to_screen(positions, context["pose"], context["camera"]), self.grid_triangles,
                            size, size, impl=cfg.impl).tri_id
-        ii, jj = np.nonzero((tri_id >= 0) & context["face_mask"])
-        if len(ii) < MIN_PIXELS:
-            raise StageStop(f"the detailed mesh covers only {len(ii)} pixels inside the face outline "
-                            f"(fewer than {MIN_PIXELS})")
-        if len(ii) > cfg.max_pixels:
-            pick = np.sort(rng.choice(len(ii), cfg.max_pixels, replace=False))
-            ii, jj = ii[pick], jj[pick]
+        ii, jj = covered_pixels(tri_id, context["face_mask"], cfg.max_pixels, rng, "the detailed mesh")
         feeds = {"texel_positions": positions.astype(np.float32), "texel_albedo": albedo.astype(np.float32),
                  "pose": context["pose"], "light": context["light"], "camera": context["camera"],
                  "grid_triangles": self.grid_triangles,

@@ -112,6 +112,20 @@ class StageStop(Exception):
     gives (for example too few covered pixels)."""
 
 
+def covered_pixels(tri_id: np.ndarray, face_mask: np.ndarray, max_pixels: int, rng: np.random.Generator,
+                   what: str = "the mesh") -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the pixels that a rasterized mesh (``tri_id [H, W]``, -1 where empty)
+    covers inside ``face_mask [H, W]``; at most ``max_pixels`` of them, drawn without
+    replacement, in raster order. Raises :class:`StageStop` for fewer than :data:`MIN_PIXELS`."""
+    ii, jj = np.nonzero((tri_id >= 0) & face_mask)
+    if len(ii) < MIN_PIXELS:
+        raise StageStop(f"{what} covers only {len(ii)} pixels inside the face outline (fewer than {MIN_PIXELS})")
+    if len(ii) > max_pixels:
+        pick = np.sort(rng.choice(len(ii), max_pixels, replace=False))
+        ii, jj = ii[pick], jj[pick]
+    return ii, jj
+
+
 def run_stage(name: str, step: Callable[[dict[str, np.ndarray], int], tuple[float, dict, tuple]],
               params: dict[str, np.ndarray], lr: dict[str, object], iterations: int, divergence: float,
               frozen: Callable[[int], tuple[str, ...]] = lambda it: (),
@@ -382,13 +396,7 @@ class Fitter:
         def step(p, it):
             verts = self.model.evaluate(p["shape"], p["exp"]).vertices
             tri_id = rasterize(model_to_screen(verts, p["pose"], cam), triangles, size, size, impl=c.impl).tri_id
-            ii, jj = np.nonzero((tri_id >= 0) & face_mask)
-            if len(ii) < MIN_PIXELS:
-                raise StageStop(f"the mesh covers only {len(ii)} pixels inside the face outline "
-                                f"(fewer than {MIN_PIXELS})")
-            if len(ii) > c.max_pixels:
-                pick = np.sort(rng.choice(len(ii), c.max_pixels, replace=False))
-                ii, jj = ii[pick], jj[pick]
+            ii, jj = covered_pixels(tri_id, face_mask, c.max_pixels, rng)
             feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
                      "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
                      "pixel_weight": np.ones(len(ii), np.float32), **const}
