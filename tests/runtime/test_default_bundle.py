@@ -16,7 +16,7 @@ def test_default_bundle_is_valid_and_small(model):
     b.check_graphs()
     assert b.root == default_bundle_path()
     total = sum(p.stat().st_size for p in b.root.rglob("*") if p.is_file())
-    assert total <= 40e6
+    assert total <= 45e6  # of the installed package's 60 MB budget (the detail model: about 10 MB)
     assert "MIT License" in (b.root / "LICENSE.ict-facekit.txt").read_text()
     assert model.n_vertices == 9409
     prov = b.manifest.provenance
@@ -59,6 +59,20 @@ def test_default_bundle_can_fit_photos():
     offset = b.array("lm_depth_offset")
     assert offset.shape == (468,) and np.isfinite(offset).all() and 0 < np.sqrt((offset ** 2).mean()) < 0.2
     assert b.manifest.model["camera"]["focal_factor"] > 0
+
+
+def test_default_bundle_ships_trained_detail_generators():
+    from fv_runtime.contract import DetailNames
+
+    b = load_bundle()
+    detail = b.manifest.model["detail"]
+    assert set(detail["generators"]) == set(DetailNames.KINDS) and detail["resolution"] == b.manifest.dims["uv_size"]
+    for kind, g in detail["generators"].items():
+        assert g["meta"]["step"] >= 1000, kind  # trained, not a fresh network
+        assert g["meta"]["data"]["config"]["source"] == "synthesis"  # which data trained it, for the README
+        for what, role in (("encoder", "forward"), ("forward", "forward"), ("vjp", "vjp")):
+            assert b.manifest.graphs[DetailNames.graph(kind, what)].role == role
+    assert b.manifest.graphs["fit_detail"].role == "grad"
 
 
 @pytest.mark.parametrize("yaw, pitch", [(0, 0), (-20, 5), (15, -8)])
