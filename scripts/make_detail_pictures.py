@@ -72,8 +72,9 @@ def main() -> int:
     coeffs = model.random_coefficients(np.random.default_rng([args.seed, 1]), 0.7)
     coeffs["exp"][:] = 0
     base = model.evaluate(**coeffs)
-    top, bottom = [label(shaded(base.vertices, model.triangles), "base")], [label(shaded(base.vertices, model.triangles,
-                                                                                          zoom=2.0), "base, close-up")]
+    grid = details.layout.sample(base.vertices)  # the base on the same UV-grid mesh: only the details differ
+    top = [label(shaded(grid, tris), "base")]
+    bottom = [label(shaded(grid, tris, zoom=2.0), "base, close-up")]
     for k in range(5):
         latents = {kind: details.random_latent(kind, rng) for kind in details.kinds}
         face = detailed_face(model, details, coeffs["shape"], coeffs["exp"], coeffs["tex"], latents)
@@ -91,7 +92,7 @@ def main() -> int:
     rows = [np.concatenate([np.full((28, PANEL, 3), 255, np.uint8)] +
                            [label(np.full((28, PANEL, 3), 255, np.uint8), f"detail code {j + 1}") for j in range(3)], 1)]
     for i, c in enumerate(bases):
-        row = [label(shaded(model.evaluate(**c).vertices, model.triangles), f"base {i + 1}")]
+        row = [label(shaded(details.layout.sample(model.evaluate(**c).vertices), tris), f"base {i + 1}")]
         for code in codes:
             row.append(shaded(detailed_face(model, details, c["shape"], c["exp"], c["tex"], code).positions, tris))
         rows.append(np.concatenate(row, 1))
