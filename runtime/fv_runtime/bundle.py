@@ -92,6 +92,9 @@ class Bundle:
                 raise BundleError(f"bundle {self.root} has no graph {name!r}")
             opts = ort.SessionOptions()
             opts.log_severity_level = 3
+            # a fit alternates between several graphs and numpy: threads that spin after a run
+            # take the cores from the next graph's threads (phases 2-3 ran 1.9x slower with it on)
+            opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
             try:
                 sess = ort.InferenceSession(str(self.root / spec.file), opts, providers=["CPUExecutionProvider"])
             except Exception as exc:  # onnxruntime raises its own exception types
