@@ -80,8 +80,10 @@ def _cmd_detail(args: argparse.Namespace) -> int:
         if files:
             raise ExportError("--remove takes no generators")
         gone = remove_detail_model(args.bundle)
-        log.info("removed the detail model from %s (%d files)" if gone else "%s has no detail model",
-                 args.bundle, *([len(gone)] if gone else []))
+        if gone:
+            log.info("removed the detail model from %s (%d files)", args.bundle, len(gone))
+        else:
+            log.info("%s has no detail model: left as it was", args.bundle)
         return 0
     if not files:
         raise ExportError("give --detail GENERATOR, --exp GENERATOR or both")
