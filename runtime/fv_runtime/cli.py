@@ -58,6 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true",
                    help="print one JSON summary per face (or {image, error} per failed photo) to stdout")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
+    p.add_argument("--formats", default="obj,glb", metavar="LIST",
+                   help="mesh formats, comma-separated: obj (+ mtl), glb (binary glTF 2.0) or both (default obj,glb)")
     p.add_argument("--stages", choices=STAGES, default=None,
                    help="how far to fit: base (phase 1), detail (+ G_detail) or exp (+ G_exp; default: all the bundle has)")
     p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
@@ -139,8 +141,14 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .image_io import expand_inputs, read_image, unique_stems
     from .progress import FitProgress
 
+    from .fit_outputs import check_formats
+
     config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks, stages=args.stages,
                                     **{k: getattr(args, k) for k in FIT_OPTIONS})
+    try:
+        formats = check_formats(f.strip() for f in args.formats.split(",") if f.strip())
+    except ValueError as exc:
+        raise ConfigError(f"--formats: {exc}") from None
     paths = expand_inputs(args.images)
     fitter = Fitter(args.bundle, config)
     out_root = Path(args.out)
@@ -159,10 +167,11 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             if args.all_faces:
                 with staged_directory(out) as stage:
                     dirs = [write_fit_outputs(stage / f"face{k}", r, image.rgb, fitter.model, config.impl,
-                                              config.texture_size) for k, r in enumerate(results, 1)]
+                                              config.texture_size, formats) for k, r in enumerate(results, 1)]
                 dirs = [out / d.name for d in dirs]
             else:
-                dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size)]
+                dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size,
+                                          formats)]
         except (BundleError, ConfigError, BrokenPipeError):
             raise  # the same for every photo (or the reader went away): the whole run stops
         except Exception as exc:  # this photo failed (KeyboardInterrupt still stops the run)

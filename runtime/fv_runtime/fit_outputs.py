@@ -2,6 +2,8 @@
 
 - ``mesh.obj``, ``mesh.mtl``, ``texture.png``: the fitted mesh (model frame and units) with a UV
   texture: the photo unwrapped where the surface is seen, the fitted albedo elsewhere;
+- ``mesh.glb``: the same mesh as binary glTF 2.0 (metres, normals, the texture embedded;
+  :mod:`fv_runtime.gltf_io`); ``formats`` chooses OBJ, glTF or both;
 - ``params.json``: every parameter, the camera, the conventions, stages, timings, versions;
 - ``landmarks.json``: MediaPipe's, refined (where the bundle refines them) and fitted 468 landmarks in
   image pixels, and their weights;
@@ -33,7 +35,8 @@ from .render import render_colours, render_texture, vertex_normals
 from .uv_maps import dilate_into
 from .sh import shade
 
-MESH_OBJ, MESH_MTL, TEXTURE_PNG, MATERIAL = "mesh.obj", "mesh.mtl", "texture.png", "face"
+MESH_OBJ, MESH_MTL, MESH_GLB, TEXTURE_PNG, MATERIAL = "mesh.obj", "mesh.mtl", "mesh.glb", "texture.png", "face"
+MESH_FORMATS = ("obj", "glb")  # what fit writes by default: both
 PARAMS_JSON, LANDMARKS_JSON, PREVIEW_PNG = "params.json", "landmarks.json", "preview.png"
 #: the photo's weight in the texture ramps from 0 to 1 as the facing cosine goes over this range
 FACING_RAMP = (0.1, 0.4)
@@ -217,21 +220,41 @@ def _png(image_rgb: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
+def check_formats(formats) -> tuple[str, ...]:
+    """``formats`` (names of :data:`MESH_FORMATS`) as a tuple; raises ValueError for an unknown
+    or empty choice."""
+    formats = tuple(formats)
+    unknown = [f for f in formats if f not in MESH_FORMATS]
+    if unknown or not formats:
+        raise ValueError(f"mesh formats must be some of {', '.join(MESH_FORMATS)}, got {', '.join(formats) or 'none'}")
+    return formats
+
+
 def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
-               texture: np.ndarray) -> Path:
-    """Write ``mesh.obj`` (``v`` = ``result.vertices`` in model units, ``vt``, 1-based ``f v/vt``
-    faces in the given counter-clockwise winding, ``mtllib mesh.mtl``, ``usemtl face``),
-    ``mesh.mtl`` (``map_Kd texture.png``) and ``texture.png`` (``texture [S, S, 3] uint8`` RGB)
-    into ``directory``. Returns the OBJ's path."""
-    directory = Path(directory)
-    header = (f"fv fit of {result.image_name}\nmodel frame, units of the bundle (see params.json)\n"
-              f"bundle sha256 {result.bundle_sha256}")
-    write_text_atomic(directory / MESH_OBJ, obj_text(result.vertices, triangles, uv=uv, tri_uv=tri_uv,
-                                                     header=header, mtl=(MESH_MTL, MATERIAL)))
-    write_text_atomic(directory / MESH_MTL, f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
-                                            f"d 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n")
-    write_bytes_atomic(directory / TEXTURE_PNG, _png(np.asarray(texture, np.uint8)))
-    return directory / MESH_OBJ
+               texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm") -> Path:
+    """Write ``texture.png`` (``texture [S, S, 3] uint8`` RGB) and, per ``formats``, ``mesh.obj``
+    (``v`` = ``result.vertices`` in model units, ``vt``, 1-based ``f v/vt`` faces in the given
+    counter-clockwise winding, ``mtllib mesh.mtl``, ``usemtl face``) with ``mesh.mtl`` (``map_Kd
+    texture.png``), and ``mesh.glb`` (the same mesh in metres, from the bundle's ``units``, with
+    vertex normals and the texture embedded) into ``directory``. Returns the first mesh's path."""
+    from .gltf_io import METRES_PER_UNIT, write_glb
+
+    directory, formats = Path(directory), check_formats(formats)
+    png = _png(np.asarray(texture, np.uint8))
+    write_bytes_atomic(directory / TEXTURE_PNG, png)
+    if "obj" in formats:
+        header = (f"fv fit of {result.image_name}\nmodel frame, units of the bundle (see params.json)\n"
+                  f"bundle sha256 {result.bundle_sha256}")
+        write_text_atomic(directory / MESH_OBJ, obj_text(result.vertices, triangles, uv=uv, tri_uv=tri_uv,
+                                                         header=header, mtl=(MESH_MTL, MATERIAL)))
+        write_text_atomic(directory / MESH_MTL, f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
+                                                f"d 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n")
+    if "glb" in formats:
+        if units not in METRES_PER_UNIT:
+            raise ValueError(f"glTF needs metres: the bundle's unit {units!r} is none of {', '.join(METRES_PER_UNIT)}")
+        write_glb(directory / MESH_GLB, result.vertices, triangles, uv, tri_uv,
+                  vertex_normals(result.vertices, triangles), png, METRES_PER_UNIT[units], name=MATERIAL)
+    return directory / (MESH_OBJ if "obj" in formats else MESH_GLB)
 
 
 def _floats(a) -> list:
@@ -420,20 +443,21 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
 
 
 def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, model: FaceModel,
-                      impl: str = "egl", texture_size: int = 512) -> Path:
-    """Write ``mesh.obj``, ``mesh.mtl``, ``texture.png``, ``params.json``, ``landmarks.json`` and
-    ``preview.png`` of one fit into ``out_dir`` (all or nothing; an existing folder is replaced
-    only once the new one is complete), and after phases 2 and 3 the detailed mesh and maps
+                      impl: str = "egl", texture_size: int = 512, formats=MESH_FORMATS) -> Path:
+    """Write ``mesh.obj`` + ``mesh.mtl`` and ``mesh.glb`` (``formats``: either or both),
+    ``texture.png``, ``params.json``, ``landmarks.json`` and ``preview.png`` of one fit into
+    ``out_dir`` (all or nothing; an existing folder is replaced only once the new one is
+    complete), and after phases 2 and 3 the detailed mesh and maps
     (:func:`~fv_runtime.detail_outputs.write_detail_fit`; ``params.json`` gains ``detail``).
     Returns ``out_dir``."""
-    out_dir = Path(out_dir)
+    out_dir, formats = Path(out_dir), check_formats(formats)
     triangles, uv, tri_uv = model.triangles, model.uv, model.tri_uv
     units = str(model.bundle.manifest.model.get("units", "?"))
     details = None
     with staged_directory(out_dir) as tmp:
         texture, visibility = unwrap_texture(result, image_rgb, triangles, uv, tri_uv, size=texture_size,
                                              impl=impl)
-        write_mesh(tmp, result, triangles, uv, tri_uv, texture)
+        write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units)
         params = params_dict(result, units=units)
         if getattr(result, "detail", None) is not None:
             from .detail_model import DetailModel

@@ -23,7 +23,7 @@ from fv_runtime.model import FaceModel
 from fv_training.models.landmark_embedding import render_view
 
 FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128", "--stages", "base"]
-OUTPUTS = ["landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
+OUTPUTS = ["landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
 # phases 2 and 3 with the shipped G_detail and G_exp, briefly
 DETAILED = [*FAST[:-2], "--detail-iterations", "3", "--exp-iterations", "2"]
 DETAIL_OUTPUTS = ["geometry_detail.png", "mesh_detail.mtl", "mesh_detail.obj", "mesh_detail_texture.png",
@@ -64,6 +64,28 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
     assert preview.shape[1] == 2 * preview.shape[0]  # base and detailed rows of four panels
     mtl = (out / "face0" / "mesh.mtl").read_text()
     assert "map_Kd texture.png" in mtl and "mtllib mesh.mtl" in (out / "face0" / "mesh.obj").read_text()[:500]
+    # the glTF file, read by an independent reader: the OBJ's mesh in metres, with its texture
+    trimesh = pytest.importorskip("trimesh")
+    pytest.importorskip("PIL")
+    from fv_runtime.meshio import read_obj
+
+    (glb,) = trimesh.load(out / "face0" / "mesh.glb", process=False).geometry.values()
+    obj = read_obj(out / "face0" / "mesh.obj")
+    np.testing.assert_allclose(glb.vertices[glb.faces], obj["vertices"][obj["triangles"]] * 0.01, atol=1e-6)
+    texture = cv2.imread(str(out / "face0" / "texture.png"))[..., ::-1]
+    np.testing.assert_array_equal(np.asarray(glb.visual.material.baseColorTexture.convert("RGB")), texture)
+
+
+def test_formats_choose_the_mesh_files(photos, tmp_path, caplog):
+    for formats, present, absent in (("obj", ["mesh.obj", "mesh.mtl"], ["mesh.glb"]),
+                                     ("glb", ["mesh.glb"], ["mesh.obj", "mesh.mtl"])):
+        out = tmp_path / formats
+        assert main(["-q", "fit", str(photos / "face0.png"), "-o", str(out), "--formats", formats, *FAST]) == 0
+        names = {p.name for p in (out / "face0").iterdir()}
+        assert set(present) <= names and not set(absent) & names and "texture.png" in names
+    assert main(["fit", str(photos / "face0.png"), "-o", str(tmp_path / "bad"), "--formats", "obj,stl", *FAST]) == 1
+    assert "--formats" in caplog.text and "stl" in caplog.text
+    assert not (tmp_path / "bad").exists()
 
 
 def test_no_refine_fits_mediapipes_landmarks(photos, tmp_path):

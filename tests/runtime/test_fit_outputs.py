@@ -356,7 +356,7 @@ def stand_in_model(vertices, triangles, uv, tri_uv):
     return SimpleNamespace(triangles=triangles, uv=uv, tri_uv=tri_uv, bundle=SimpleNamespace(manifest=manifest))
 
 
-EXPECTED_FILES = {"mesh.obj", "mesh.mtl", "texture.png", "params.json", "landmarks.json", "preview.png"}
+EXPECTED_FILES = {"mesh.obj", "mesh.mtl", "mesh.glb", "texture.png", "params.json", "landmarks.json", "preview.png"}
 
 
 @parametrize_impl

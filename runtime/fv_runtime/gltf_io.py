@@ -1,0 +1,92 @@
+"""Binary glTF 2.0 (``.glb``) meshes with an embedded texture, written with ``pygltflib``.
+
+glTF's conventions: metres, +Y up, the asset's front towards +Z (the model frame's axes already
+are those: y up, z towards the viewer), counter-clockwise front faces, texture coordinates with
+v down from the image's top row (OBJ's v is up: ``v_gltf = 1 - v``), one UV per vertex (a vertex
+with several UVs, at a seam of the UV layout, is split into one vertex per UV).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from .atomic import write_bytes_atomic
+
+#: metres per unit of the bundle's ``model["units"]``
+METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+def split_seams(triangles: np.ndarray, tri_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One vertex per distinct (position, UV) corner pair: ``(vertex [k], uv [k], faces [t, 3])``,
+    ``vertex`` and ``uv`` the position and UV index of each new vertex, ``faces`` the triangles
+    over the new vertices."""
+    pairs = np.stack([np.asarray(triangles).reshape(-1), np.asarray(tri_uv).reshape(-1)], 1)
+    unique, inverse = np.unique(pairs, axis=0, return_inverse=True)
+    return unique[:, 0], unique[:, 1], inverse.reshape(-1, 3).astype(np.uint32)
+
+
+def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
+              normals: np.ndarray, texture_png: bytes, metres_per_unit: float = 0.01, name: str = "face") -> bytes:
+    """A ``.glb`` of a textured triangle mesh.
+
+    Args:
+        vertices: ``[n, 3]`` positions in the model frame (bundle units).
+        triangles: ``[t, 3]`` vertex indices, counter-clockwise.
+        uv: ``[n_uv, 2]`` texture coordinates (OBJ convention, v up); ``tri_uv [t, 3]`` their
+            indices per corner.
+        normals: ``[n, 3]`` unit vertex normals.
+        texture_png: the base colour texture as PNG bytes (embedded).
+        metres_per_unit: the bundle unit in metres (:data:`METRES_PER_UNIT`).
+    """
+    import pygltflib as g
+
+    vertex, uv_index, faces = split_seams(triangles, tri_uv)
+    positions = (np.asarray(vertices, np.float64)[vertex] * metres_per_unit).astype(np.float32)
+    n = np.asarray(normals, np.float64)[vertex]
+    n = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    texcoords = np.asarray(uv, np.float64)[uv_index]
+    texcoords = np.stack([texcoords[:, 0], 1.0 - texcoords[:, 1]], 1).astype(np.float32)
+
+    blob, views = bytearray(), []
+
+    def add(data: bytes, target: int | None) -> int:
+        blob.extend(b"\0" * (-len(blob) % 4))  # every view starts 4-byte aligned
+        views.append(g.BufferView(buffer=0, byteOffset=len(blob), byteLength=len(data), target=target))
+        blob.extend(data)
+        return len(views) - 1
+
+    accessors = []
+    for array, kind in ((positions, g.VEC3), (n, g.VEC3), (texcoords, g.VEC2)):
+        view = add(array.tobytes(), g.ARRAY_BUFFER)
+        accessors.append(g.Accessor(bufferView=view, componentType=g.FLOAT, count=len(array), type=kind,
+                                    min=array.min(0).tolist() if array is positions else None,
+                                    max=array.max(0).tolist() if array is positions else None))
+    view = add(faces.reshape(-1).tobytes(), g.ELEMENT_ARRAY_BUFFER)
+    accessors.append(g.Accessor(bufferView=view, componentType=g.UNSIGNED_INT, count=faces.size, type=g.SCALAR))
+    image_view = add(bytes(texture_png), None)
+    blob.extend(b"\0" * (-len(blob) % 4))
+
+    gltf = g.GLTF2(
+        asset=g.Asset(version="2.0", generator="fv"),
+        scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name=name)],
+        meshes=[g.Mesh(name=name, primitives=[g.Primitive(
+            attributes=g.Attributes(POSITION=0, NORMAL=1, TEXCOORD_0=2), indices=3, material=0, mode=g.TRIANGLES)])],
+        materials=[g.Material(name=name, doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
+            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))],
+        textures=[g.Texture(source=0, sampler=0)],
+        samplers=[g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR, wrapS=g.CLAMP_TO_EDGE,
+                            wrapT=g.CLAMP_TO_EDGE)],
+        images=[g.Image(bufferView=image_view, mimeType="image/png")],
+        accessors=accessors, bufferViews=views, buffers=[g.Buffer(byteLength=len(blob))],
+    )
+    gltf.set_binary_blob(bytes(blob))
+    return b"".join(gltf.save_to_bytes())
+
+
+def write_glb(path: Path | str, *args, **kwargs) -> Path:
+    """Write :func:`glb_bytes` (same arguments) to ``path`` atomically; returns the path."""
+    path = Path(path)
+    write_bytes_atomic(path, glb_bytes(*args, **kwargs))
+    return path
