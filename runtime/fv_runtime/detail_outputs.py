@@ -29,18 +29,26 @@ def png_bytes(image: np.ndarray) -> bytes:
 
 
 def write_detail_mesh(directory: Path, stem: str, vertices: np.ndarray, layout: UVLayout, texture: np.ndarray,
-                      header: str = "") -> Path:
-    """Write ``{stem}.obj`` (the UV-grid mesh: ``vertices [m, 3]``, one per texel of ``layout``,
-    with their UVs), ``{stem}.mtl`` and ``{stem}_texture.png`` (``texture [R, R, 3] uint8``) into
-    ``directory``; returns the OBJ's path."""
+                      header: str = "", formats: tuple[str, ...] = ("obj",), metres_per_unit: float = 0.01) -> Path:
+    """Write ``{stem}_texture.png`` (``texture [R, R, 3] uint8``) and, per ``formats``,
+    ``{stem}.obj`` + ``{stem}.mtl`` (the UV-grid mesh: ``vertices [m, 3]`` in the bundle's units,
+    one per texel of ``layout``, with their UVs) and ``{stem}.glb`` (the same in metres, with
+    normals and the texture embedded) into ``directory``; returns the first mesh's path."""
+    from .gltf_io import write_glb
+    from .render import vertex_normals
+
     directory = Path(directory)
-    uv = layout.uv()
-    write_text_atomic(directory / f"{stem}.obj", obj_text(vertices, layout.triangles, uv=uv, tri_uv=layout.triangles,
-                                                         header=header, mtl=(f"{stem}.mtl", "face")))
-    write_text_atomic(directory / f"{stem}.mtl", f"# fv detailed face\nnewmtl face\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
-                                                 f"d 1\nillum 1\nmap_Kd {stem}_texture.png\n")
-    write_bytes_atomic(directory / f"{stem}_texture.png", png_bytes(texture))
-    return directory / f"{stem}.obj"
+    uv, png = layout.uv(), png_bytes(texture)
+    write_bytes_atomic(directory / f"{stem}_texture.png", png)
+    if "obj" in formats:
+        write_text_atomic(directory / f"{stem}.obj", obj_text(vertices, layout.triangles, uv=uv, tri_uv=layout.triangles,
+                                                             header=header, mtl=(f"{stem}.mtl", "face")))
+        write_text_atomic(directory / f"{stem}.mtl", f"# fv detailed face\nnewmtl face\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
+                                                     f"d 1\nillum 1\nmap_Kd {stem}_texture.png\n")
+    if "glb" in formats:
+        write_glb(directory / f"{stem}.glb", vertices, layout.triangles, uv, layout.triangles,
+                  vertex_normals(np.asarray(vertices, np.float64), layout.triangles), png, metres_per_unit, name=stem)
+    return directory / f"{stem}.{'obj' if 'obj' in formats else 'glb'}"
 
 
 def geometry_png(geometry: np.ndarray, mask: np.ndarray) -> tuple[bytes, dict]:
@@ -64,13 +72,16 @@ MESH_DETAIL = "mesh_detail"
 GEOMETRY_DETAIL_PNG, NORMAL_DETAIL_PNG = "geometry_detail.png", "normal_detail.png"
 
 
-def write_detail_fit(directory: Path, fit, details, header: str = "") -> dict:
-    """Write what phases 2 and 3 found into ``directory``: ``mesh_detail.obj`` (+ ``.mtl`` and
-    ``mesh_detail_texture.png``: the final UV-grid mesh with ``G_detail``'s texture),
-    ``geometry_detail.png`` and ``normal_detail.png`` (16-bit maps of the final geometry).
-    Returns the ``detail`` section of ``params.json`` (latents, resolution, the geometry PNG's range)."""
+def write_detail_fit(directory: Path, fit, details, header: str = "", formats: tuple[str, ...] = ("obj",),
+                     metres_per_unit: float = 0.01) -> dict:
+    """Write what phases 2 and 3 found into ``directory``: ``mesh_detail.obj`` (+ ``.mtl``) and/or
+    ``mesh_detail.glb`` (``formats``) with ``mesh_detail_texture.png`` (the final UV-grid mesh
+    with ``G_detail``'s texture), ``geometry_detail.png`` and ``normal_detail.png`` (16-bit maps of
+    the final geometry). Returns the ``detail`` section of ``params.json`` (latents, resolution,
+    the geometry PNG's range, the files)."""
     layout = details.layout
-    write_detail_mesh(directory, MESH_DETAIL, fit.positions, layout, details.texture_image(fit.detail_maps), header)
+    mesh = write_detail_mesh(directory, MESH_DETAIL, fit.positions, layout, details.texture_image(fit.detail_maps),
+                             header, formats, metres_per_unit)
     geometry = layout.to_map(fit.positions)
     png, span = geometry_png(geometry, layout.mask)
     write_bytes_atomic(Path(directory) / GEOMETRY_DETAIL_PNG, png)
@@ -78,7 +89,8 @@ def write_detail_fit(directory: Path, fit, details, header: str = "") -> dict:
     return {"resolution": details.resolution, "phases": [s.name for s in fit.stages],
             "latents": {k: lat.to_dict() for k, lat in fit.latents.items()},
             "geometry_png": {"file": GEOMETRY_DETAIL_PNG, "units": "cm, model frame", **span},
-            "mesh": f"{MESH_DETAIL}.obj", "texture": f"{MESH_DETAIL}_texture.png", "normal_map": NORMAL_DETAIL_PNG}
+            "mesh": mesh.name, "meshes": [f"{MESH_DETAIL}.{f}" for f in formats],
+            "texture": f"{MESH_DETAIL}_texture.png", "normal_map": NORMAL_DETAIL_PNG}
 
 
 def detail_preview_row(result, details, crop_rgb: np.ndarray, camera: np.ndarray, base_screen: np.ndarray,

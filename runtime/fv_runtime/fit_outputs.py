@@ -230,6 +230,16 @@ def check_formats(formats) -> tuple[str, ...]:
     return formats
 
 
+def _metres_per_unit(units: str, formats) -> float:
+    """Metres per bundle unit where glTF is written (it needs metres); raises ValueError for a
+    unit it does not know."""
+    from .gltf_io import METRES_PER_UNIT
+
+    if "glb" in formats and units not in METRES_PER_UNIT:
+        raise ValueError(f"glTF needs metres: the bundle's unit {units!r} is none of {', '.join(METRES_PER_UNIT)}")
+    return METRES_PER_UNIT.get(units, 1.0)
+
+
 def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
                texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm") -> Path:
     """Write ``texture.png`` (``texture [S, S, 3] uint8`` RGB) and, per ``formats``, ``mesh.obj``
@@ -237,7 +247,7 @@ def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np
     counter-clockwise winding, ``mtllib mesh.mtl``, ``usemtl face``) with ``mesh.mtl`` (``map_Kd
     texture.png``), and ``mesh.glb`` (the same mesh in metres, from the bundle's ``units``, with
     vertex normals and the texture embedded) into ``directory``. Returns the first mesh's path."""
-    from .gltf_io import METRES_PER_UNIT, write_glb
+    from .gltf_io import write_glb
 
     directory, formats = Path(directory), check_formats(formats)
     png = _png(np.asarray(texture, np.uint8))
@@ -250,10 +260,8 @@ def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np
         write_text_atomic(directory / MESH_MTL, f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
                                                 f"d 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n")
     if "glb" in formats:
-        if units not in METRES_PER_UNIT:
-            raise ValueError(f"glTF needs metres: the bundle's unit {units!r} is none of {', '.join(METRES_PER_UNIT)}")
         write_glb(directory / MESH_GLB, result.vertices, triangles, uv, tri_uv,
-                  vertex_normals(result.vertices, triangles), png, METRES_PER_UNIT[units], name=MATERIAL)
+                  vertex_normals(result.vertices, triangles), png, _metres_per_unit(units, formats), name=MATERIAL)
     return directory / (MESH_OBJ if "obj" in formats else MESH_GLB)
 
 
@@ -465,7 +473,8 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
 
             details = DetailModel(model.bundle)
             params["detail"] = write_detail_fit(tmp, result.detail, details,
-                                                header=f"fv detailed fit of {result.image_name}\nmodel frame, {units}")
+                                                header=f"fv detailed fit of {result.image_name}\nmodel frame, {units}",
+                                                formats=formats, metres_per_unit=_metres_per_unit(units, formats))
         write_text_atomic(tmp / PARAMS_JSON, _json(params, indent=2))
         write_text_atomic(tmp / LANDMARKS_JSON, _json(landmarks_dict(result)))
         preview = make_preview(result, image_rgb, triangles, uv, tri_uv, texture, impl=impl,

@@ -26,8 +26,8 @@ FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-siz
 OUTPUTS = ["landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
 # phases 2 and 3 with the shipped G_detail and G_exp, briefly
 DETAILED = [*FAST[:-2], "--detail-iterations", "3", "--exp-iterations", "2"]
-DETAIL_OUTPUTS = ["geometry_detail.png", "mesh_detail.mtl", "mesh_detail.obj", "mesh_detail_texture.png",
-                  "normal_detail.png"]
+DETAIL_OUTPUTS = ["geometry_detail.png", "mesh_detail.glb", "mesh_detail.mtl", "mesh_detail.obj",
+                  "mesh_detail_texture.png", "normal_detail.png"]
 
 
 @pytest.fixture(scope="module")
@@ -74,6 +74,10 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
     np.testing.assert_allclose(glb.vertices[glb.faces], obj["vertices"][obj["triangles"]] * 0.01, atol=1e-6)
     texture = cv2.imread(str(out / "face0" / "texture.png"))[..., ::-1]
     np.testing.assert_array_equal(np.asarray(glb.visual.material.baseColorTexture.convert("RGB")), texture)
+    (detail_glb,) = trimesh.load(out / "face0" / "mesh_detail.glb", process=False).geometry.values()
+    detail_obj = read_obj(out / "face0" / "mesh_detail.obj")
+    np.testing.assert_allclose(detail_glb.vertices, detail_obj["vertices"] * 0.01, atol=1e-6)  # no seams to split
+    assert params["detail"]["meshes"] == ["mesh_detail.obj", "mesh_detail.glb"]
 
 
 def test_formats_choose_the_mesh_files(photos, tmp_path, caplog):
