@@ -50,7 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = _bundle_command(sub, "faceverse", "bundle a FaceVerse model file (.npy, versions 0 to 4) from its authors",
                         "FaceVerse model file (.npy)")
     p.add_argument("--unit-cm", type=float, default=None, metavar="CM",
-                   help="centimetres per unit of the file (default: by version, 0.1 for v3/v4, 10 for v0-v2)")
+                   help="centimetres per unit of the file (default: the power of ten that puts the file's outer eye "
+                        "corners 6-14 cm apart; without landmarks by version, 0.1 for v3/v4, 10 for v0-v2)")
     p.add_argument("--mediapipe", type=Path, default=None, metavar="DIR",
                    help="folder of the MediaPipe .tflite models and LICENSE: adds the face detector and landmark "
                         "model (needs a file with MediaPipe keypoints: FaceVerse v3 or v4)")

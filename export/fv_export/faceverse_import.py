@@ -40,9 +40,10 @@ away, which fits raw millimetres with y up and z out of the face (ours) -- hence
 y and z too -- hence raw y down / z into the face for v0-v2; their scale is not evident from
 the loaders (assumed decimetres). Because these are inferences, every import checks the result
 against the file's own landmark indices (chin below brow, nose in front, left eye at +x) and
-corrects the axis signs when they disagree, and checks that the outer-eye-corner distance is a
-human 6-14 cm, else it refuses with the scale that would give 9.5 cm (pass it as
-``unit_cm``).
+corrects the axis signs when they disagree. The unit, unless given (``unit_cm``), is the power
+of ten that puts the mean face's outer eye corners a human 6-14 cm apart (the layout's usual
+unit when that fits; refused when no power of ten does); a given unit that does not is refused
+with the scale that would give 9.5 cm.
 """
 
 from __future__ import annotations
@@ -347,18 +348,68 @@ def _landmarks_68(data: dict, version: int, n: int, verts: np.ndarray) -> np.nda
     return None
 
 
+class _EyeDistanceError(FaceVerseError):
+    """The outer eye corners are not a human distance apart; ``raw_distance`` in raw units."""
+
+    def __init__(self, message: str, raw_distance: float):
+        super().__init__(message)
+        self.raw_distance = raw_distance
+
+
+def power_of_ten_unit(raw_distance: float) -> float | None:
+    """The power of ten (cm per raw unit) that puts outer eye corners ``raw_distance`` raw units
+    apart within :data:`EYE_DISTANCE_CM` (at most one does: the range spans less than a factor
+    of ten), or None."""
+    lo, hi = EYE_DISTANCE_CM
+    if not np.isfinite(raw_distance) or raw_distance <= 0:
+        return None
+    k = int(np.ceil(np.log10(lo / raw_distance)))
+    unit = 10.0 ** k
+    return unit if lo <= raw_distance * unit <= hi else None
+
+
 def convert_faceverse(data: dict, source: str = "faceverse.npy", sha256: str = "",
                       unit_cm: float | None = None) -> BaseModelArrays:
     """Convert a FaceVerse dictionary to our base model (units cm, our axes, unit-norm bases).
 
-    ``unit_cm`` overrides :data:`RAW_UNIT_CM` (centimetres per raw unit of the file).
+    ``unit_cm``: centimetres per raw unit of the file. Without it the unit is inferred from the
+    file's own landmarks: the power of ten that puts the mean face's outer eye corners a human
+    6-14 cm apart (:func:`power_of_ten_unit`; refused when none does); a file without landmarks
+    takes its layout's :data:`RAW_UNIT_CM`. The bundle's provenance records the unit and how it
+    was chosen.
     """
+    if unit_cm is not None:
+        return _convert(data, source, sha256, unit_cm, "given")
+    version = detect_version(data)
+    try:
+        model = _convert(data, source, sha256, RAW_UNIT_CM[version], "inferred from the outer eye corners")
+    except _EyeDistanceError as exc:
+        unit = power_of_ten_unit(exc.raw_distance)
+        if unit is None:
+            raise FaceVerseError(f"no power of ten of centimetres per raw unit puts the mean face's outer eye corners "
+                                 f"({exc.raw_distance:.4g} raw units apart) a human {EYE_DISTANCE_CM[0]:g}-"
+                                 f"{EYE_DISTANCE_CM[1]:g} cm apart: give the unit (fv-export faceverse --unit-cm CM)"
+                                 ) from None
+        model = _convert(data, source, sha256, unit, "inferred from the outer eye corners")
+    how = model.meta["source"]["raw_unit_from"]
+    if how.startswith("inferred"):
+        log.info("FaceVerse v%d: %g cm per raw unit, inferred from the outer eye corners (the layout's usual unit is "
+                 "%g)", version, model.meta["source"]["raw_unit_cm"], RAW_UNIT_CM[version])
+    else:
+        log.warning("FaceVerse v%d: no landmarks to check the unit with; assuming the layout's %g cm per raw unit "
+                    "(--unit-cm overrides)", version, RAW_UNIT_CM[version])
+    return model
+
+
+def _convert(data: dict, source: str, sha256: str, unit_cm: float, unit_from: str) -> BaseModelArrays:
+    """:func:`convert_faceverse` with ``unit_cm`` centimetres per raw unit (``unit_from``: how it
+    was chosen, for the provenance)."""
     version = detect_version(data)
     for key in REQUIRED[version]:
         _get(data, key, version)
     mean_raw = _points(_get(data, "meanshape", version), "meanshape")
     n = mean_raw.shape[0]
-    unit = float(unit_cm) if unit_cm is not None else RAW_UNIT_CM[version]
+    unit = float(unit_cm)
     if not np.isfinite(unit) or unit <= 0:
         raise FaceVerseError(f"unit_cm must be a positive number, got {unit_cm}")
     signs = np.array(RAW_AXES[version], np.float64)
@@ -422,9 +473,12 @@ def convert_faceverse(data: dict, source: str = "faceverse.npy", sha256: str = "
         lo, hi = EYE_DISTANCE_CM
         if not lo <= dist <= hi:
             suggested = unit * TYPICAL_EYE_DISTANCE_CM / dist if dist > 0 else float("nan")
-            raise FaceVerseError(f"with {unit:g} cm per raw unit the mean face's outer eye corners are {dist:.3g} cm "
-                                 f"apart (a human face: {lo:g}-{hi:g} cm); the file is in other units: try "
-                                 f"unit_cm={suggested:.3g} (fv-export faceverse --unit-cm {suggested:.3g})")
+            raise _EyeDistanceError(f"with {unit:g} cm per raw unit the mean face's outer eye corners are {dist:.3g} "
+                                    f"cm apart (a human face: {lo:g}-{hi:g} cm); the file is in other units: try "
+                                    f"unit_cm={suggested:.3g} (fv-export faceverse --unit-cm {suggested:.3g})",
+                                    dist / unit)
+    elif unit_from.startswith("inferred"):
+        unit_from = "the layout's default (the file has no landmarks to infer it from)"
 
     emb: dict[str, np.ndarray] = {}
     if mp_idx is not None:
@@ -439,7 +493,7 @@ def convert_faceverse(data: dict, source: str = "faceverse.npy", sha256: str = "
         "name": name,
         "units": "cm",
         "source": {"file": source, "sha256": sha256, "faceverse_layout": version,
-                   "raw_unit_cm": unit, "axis_signs_raw_to_ours": [int(s) for s in signs],
+                   "raw_unit_cm": unit, "raw_unit_from": unit_from, "axis_signs_raw_to_ours": [int(s) for s in signs],
                    "texture_scale": tex_scale},
         "coefficients": "FaceVerse's own coefficients (basis rows are their columns normalised, std their norms)",
         "licence_files": {LICENCE_FILE: LICENCE_TEXT.format(source=source, version=version, sha256=sha256 or "?")},

@@ -277,6 +277,9 @@ def test_keypoints_of_neither_66_nor_68_points_give_no_landmarks(caplog):
     model = convert_faceverse(d)
     assert model.landmarks_68 is None
     assert any("neither 66 nor 68" in m for m in _importer_warnings(caplog))
+    # nothing to infer the unit from: the layout's, said so
+    assert model.meta["source"]["raw_unit_from"].startswith("the layout's default")
+    assert any("no landmarks to check the unit" in m for m in _importer_warnings(caplog))
 
 
 @pytest.mark.parametrize("version", [1, 2])
@@ -292,13 +295,40 @@ def test_wrong_axes_are_corrected_from_the_landmarks(caplog):
     assert "flipping yz" in caplog.text
 
 
-def test_implausible_scale_is_refused_with_a_suggestion():
+@pytest.mark.parametrize("factor, unit", [(0.1, 1.0), (10.0, 0.01), (0.01, 10.0)])
+def test_a_file_in_other_units_is_read_in_the_power_of_ten_its_eye_corners_give(factor, unit, caplog):
+    import logging
+
+    caplog.set_level(logging.INFO, logger="fv_export")
     d, verts, *_ = faceverse_dict(3)
-    d["meanshape"] = d["meanshape"] / 10  # centimetres, not millimetres
-    with pytest.raises(FaceVerseError, match=r"unit_cm=1\b|unit_cm=1\.0"):
-        convert_faceverse(d)
-    model = convert_faceverse(d, unit_cm=1.0)
+    d["meanshape"] = d["meanshape"] * factor  # e.g. 0.1: centimetres, not millimetres
+    for key in ("idBase", "exBase_52"):
+        d[key] = d[key] * factor
+    model = convert_faceverse(d)
     np.testing.assert_allclose(model.mean_shape, verts, atol=1e-4)
+    assert model.meta["source"]["raw_unit_cm"] == pytest.approx(unit)
+    assert model.meta["source"]["raw_unit_from"] == "inferred from the outer eye corners"
+    assert f"{unit:g} cm per raw unit, inferred from the outer eye corners" in caplog.text
+
+
+def test_a_scale_no_power_of_ten_fits_is_refused_and_a_wrong_given_unit_gets_a_suggestion():
+    d, verts, *_ = faceverse_dict(3)
+    d["meanshape"] = d["meanshape"] * 0.2  # eyes ~17 raw units apart: 1.7 cm at 0.1 cm a unit, 17 cm at 1
+    with pytest.raises(FaceVerseError, match="no power of ten"):
+        convert_faceverse(d)
+    with pytest.raises(FaceVerseError, match=r"try unit_cm=0\.5"):
+        convert_faceverse(d, unit_cm=0.1)
+    model = convert_faceverse(d, unit_cm=0.5)
+    np.testing.assert_allclose(model.mean_shape, verts, atol=1e-3)
+    assert model.meta["source"]["raw_unit_from"] == "given"
+
+
+def test_power_of_ten_unit():
+    from fv_export.faceverse_import import power_of_ten_unit
+
+    assert power_of_ten_unit(95.0) == pytest.approx(0.1) and power_of_ten_unit(0.95) == pytest.approx(10.0)
+    assert power_of_ten_unit(6.0) == pytest.approx(1.0) and power_of_ten_unit(140.0) == pytest.approx(0.1)
+    assert power_of_ten_unit(19.0) is None and power_of_ten_unit(0.0) is None and power_of_ten_unit(np.nan) is None
 
 
 def test_bundle_export_and_cli(tmp_path):
