@@ -142,6 +142,7 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     from .progress import FitProgress
 
     from .fit_outputs import check_formats
+    from .quality import assess_quality
 
     config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks, stages=args.stages,
                                     **{k: getattr(args, k) for k in FIT_OPTIONS})
@@ -188,10 +189,13 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             continue
         for result, d in zip(results, dirs):
             stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
+            quality = assess_quality(result, image.rgb)
+            for warning in quality["warnings"]:
+                log.warning("%s: %s", image.name, warning)
             log.info("%s: wrote %s (landmark error %.2f px; %s; %.2f s)", image.name, d, result.landmark_error(),
                      stages, sum(result.timings.values()))
             if args.json:
-                print(json.dumps({**result.summary(), "output": str(d)}), flush=True)
+                print(json.dumps({**result.summary(), "quality": quality, "output": str(d)}), flush=True)
     if failures:
         log.error("fv-runtime fit: %d of %d image(s) failed", failures, len(paths))
     return 1 if failures else 0

@@ -30,6 +30,7 @@ from .crop import crop_box
 from .fit_result import FitResult
 from .meshio import obj_text
 from .model import FaceModel
+from .quality import assess_quality
 from .raster import rasterize
 from .render import render_colours, render_texture, vertex_normals
 from .uv_maps import dilate_into
@@ -467,6 +468,7 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
                                              impl=impl)
         write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units)
         params = params_dict(result, units=units)
+        params["quality"] = assess_quality(result, image_rgb)
         if getattr(result, "detail", None) is not None:
             from .detail_model import DetailModel
             from .detail_outputs import write_detail_fit
