@@ -165,14 +165,18 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             finally:
                 progress.close()
             out = out_root / stem
+            if not args.all_faces:
+                results = results[:1]
+            qualities = [assess_quality(r, image.rgb) for r in results]
             if args.all_faces:
                 with staged_directory(out) as stage:
                     dirs = [write_fit_outputs(stage / f"face{k}", r, image.rgb, fitter.model, config.impl,
-                                              config.texture_size, formats) for k, r in enumerate(results, 1)]
+                                              config.texture_size, formats, q)
+                            for k, (r, q) in enumerate(zip(results, qualities), 1)]
                 dirs = [out / d.name for d in dirs]
             else:
                 dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size,
-                                          formats)]
+                                          formats, qualities[0])]
         except (BundleError, ConfigError, BrokenPipeError):
             raise  # the same for every photo (or the reader went away): the whole run stops
         except Exception as exc:  # this photo failed (KeyboardInterrupt still stops the run)
@@ -187,9 +191,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps({"image": str(path), "error": message}), flush=True)
             continue
-        for result, d in zip(results, dirs):
+        for result, d, quality in zip(results, dirs, qualities):
             stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
-            quality = assess_quality(result, image.rgb)
             for warning in quality["warnings"]:
                 log.warning("%s: %s", image.name, warning)
             log.info("%s: wrote %s (landmark error %.2f px; %s; %.2f s)", image.name, d, result.landmark_error(),

@@ -452,13 +452,15 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
 
 
 def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, model: FaceModel,
-                      impl: str = "egl", texture_size: int = 512, formats=MESH_FORMATS) -> Path:
+                      impl: str = "egl", texture_size: int = 512, formats=MESH_FORMATS,
+                      quality: dict | None = None) -> Path:
     """Write ``mesh.obj`` + ``mesh.mtl`` and ``mesh.glb`` (``formats``: either or both),
     ``texture.png``, ``params.json``, ``landmarks.json`` and ``preview.png`` of one fit into
     ``out_dir`` (all or nothing; an existing folder is replaced only once the new one is
     complete), and after phases 2 and 3 the detailed mesh and maps
     (:func:`~fv_runtime.detail_outputs.write_detail_fit`; ``params.json`` gains ``detail``).
-    Returns ``out_dir``."""
+    ``quality``: :func:`~fv_runtime.quality.assess_quality` of the fit when the caller has it
+    (computed here otherwise). Returns ``out_dir``."""
     out_dir, formats = Path(out_dir), check_formats(formats)
     triangles, uv, tri_uv = model.triangles, model.uv, model.tri_uv
     units = str(model.bundle.manifest.model.get("units", "?"))
@@ -468,7 +470,7 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
                                              impl=impl)
         write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units)
         params = params_dict(result, units=units)
-        params["quality"] = assess_quality(result, image_rgb)
+        params["quality"] = quality if quality is not None else assess_quality(result, image_rgb)
         if getattr(result, "detail", None) is not None:
             from .detail_model import DetailModel
             from .detail_outputs import write_detail_fit
