@@ -11,6 +11,10 @@ import numpy as np
 
 #: |yaw| past which MediaPipe's landmark model (trained on mostly frontal faces) is unreliable
 MAX_YAW_DEG = 50.0
+#: |fitted yaw| at which to warn: the fit reads turned faces low (renders of held-out faces,
+#: true yaw 45 / 55 / 65 / 75 degrees fitted as about 43 / 49 / 55 / 58), so a fitted 45 is about
+#: a true 50
+WARN_FITTED_YAW_DEG = 45.0
 #: |pitch| past which it is unreliable
 MAX_PITCH_DEG = 35.0
 #: face width in pixels (MediaPipe's landmarks' extent) under which landmarks lose accuracy
@@ -50,8 +54,9 @@ def assess_quality(result, image_rgb: np.ndarray) -> dict:
     face_px = int(hi[0] - lo[0])
     sharp = sharpness(image_rgb, (lo[0], lo[1], hi[0], hi[1]))
     warnings = []
-    if abs(yaw) > MAX_YAW_DEG:
-        warnings.append(f"yaw {yaw:.0f}°: the landmark model is unreliable past about {MAX_YAW_DEG:.0f}°")
+    if abs(yaw) > WARN_FITTED_YAW_DEG:
+        warnings.append(f"yaw {yaw:.0f}° as fitted, which reads turned faces low (a true 55° fits as about 49°): "
+                        f"the landmark model is unreliable past about {MAX_YAW_DEG:.0f}°")
     if abs(pitch) > MAX_PITCH_DEG:
         warnings.append(f"pitch {pitch:.0f}°: the landmark model is unreliable past about {MAX_PITCH_DEG:.0f}°")
     if face_px < MIN_FACE_PX:

@@ -2,6 +2,7 @@
 
 import json
 import logging
+from pathlib import Path
 from types import SimpleNamespace
 
 import cv2
@@ -59,3 +60,19 @@ def test_a_turned_face_is_fitted_with_a_yaw_warning(tmp_path, caplog, capsys):
     assert "yaw70.png: yaw" in caplog.text and "yaw0.png: yaw" not in caplog.text
     params = json.loads((tmp_path / "out" / "yaw70" / "params.json").read_text())
     assert params["quality"]["warnings"] == turned["warnings"]
+
+
+def test_a_real_profile_photo_gets_the_yaw_warning_and_a_frontal_one_none():
+    """The CC0 cameraman photo (in profile, greyscale) and the public-domain Grace Hopper portrait
+    (frontal) of examples/photos, fitted with the default bundle's base model."""
+    from fv_runtime import FitConfig, Fitter, read_image
+    photos = Path(__file__).resolve().parents[2] / "examples" / "photos"
+    fitter = Fitter(config=FitConfig.from_options(stages="base", landmark_iterations=40, photo_iterations=2))
+    quality = {}
+    for name in ("cameraman.png", "grace_hopper.jpg"):
+        image = read_image(photos / name)
+        (r,) = fitter.fit_image(image)
+        quality[name] = assess_quality(r, image.rgb)
+    profile, frontal = quality["cameraman.png"], quality["grace_hopper.jpg"]
+    assert profile["yaw_deg"] > 45 and any("landmark model is unreliable" in w for w in profile["warnings"])
+    assert frontal["warnings"] == [] and abs(frontal["yaw_deg"]) < 10
