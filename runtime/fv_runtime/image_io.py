@@ -14,13 +14,21 @@ every other format is decoded with ``IMREAD_UNCHANGED`` to keep its alpha channe
 and an orientation tag in a PNG, WebP or TIFF file is not applied.
 
 Image sizes: at most :data:`MAX_PIXELS` pixels and at least :data:`MIN_SIDE` pixels a side. For
-JPEG, PNG and BMP the size is read from the file header, so a huge image is refused before it is
-decoded; other formats are checked after decoding.
+JPEG, PNG, BMP, TIFF (the first page), WebP and GIF the size is read from the file header, so a
+huge image (a small file that decodes to gigabytes) is refused before it is decoded; the other
+formats OpenCV reads are checked after decoding (OpenCV itself refuses more than 2^30 pixels).
+Files over :data:`MAX_FILE_BYTES` and anything but a regular file are refused unread.
+
+Multi-page TIFF and animated WebP or GIF files give their first frame (OpenCV's ``imdecode``).
+A damaged file ends in :class:`ImageError` (or, where the decoder recovers, in an image);
+``tests/runtime/test_fuzz_image_io.py`` checks that on truncated, bit-flipped and mislabelled
+files of every format.
 """
 
 from __future__ import annotations
 
 import os
+import stat
 import struct
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -32,6 +40,8 @@ import numpy as np
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
 MAX_PIXELS = 50_000_000
 MIN_SIDE = 32
+#: the largest file read: a 50 M pixel 16-bit RGBA TIFF, uncompressed, is 400 MB
+MAX_FILE_BYTES = 1 << 30
 
 #: what each EXIF orientation value (2..8) asks a reader to do to the stored pixels.
 EXIF_ORIENTATIONS = {
@@ -96,13 +106,64 @@ def _exif_orientation(tiff: bytes) -> int | None:
     return None
 
 
+def _tiff_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` of a TIFF's (or BigTIFF's) first page, or None where the header does
+    not say (the decoder then reports the damage)."""
+    order = {b"II": "<", b"MM": ">"}[data[:2]]
+    (version,) = struct.unpack_from(order + "H", data, 2)
+    if version == 42:
+        (ifd,) = struct.unpack_from(order + "I", data, 4)
+        (count,) = struct.unpack_from(order + "H", data, ifd)
+        entry, first, size = order + "HHI", ifd + 2, 12
+    elif version == 43:
+        (ifd,) = struct.unpack_from(order + "Q", data, 8)
+        (count,) = struct.unpack_from(order + "Q", data, ifd)
+        entry, first, size = order + "HHQ", ifd + 8, 20
+    else:
+        return None
+    found = {}
+    for k in range(min(count, 4096)):
+        at = first + size * k
+        tag, kind, _ = struct.unpack_from(entry, data, at)
+        if tag in (256, 257) and kind in (3, 4, 16):  # SHORT, LONG, LONG8: the value is inline
+            code = {3: "H", 4: "I", 16: "Q"}[kind]
+            (found[tag],) = struct.unpack_from(order + code, data, at + struct.calcsize(entry))
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def _webp_size(data: bytes) -> tuple[int, int] | None:
+    """``(width, height)`` of a WebP file's canvas (simple lossy, lossless or extended), or None."""
+    chunk = data[12:16]
+    if chunk == b"VP8 " and data[23:26] == b"\x9d\x01\x2a":
+        w, h = struct.unpack_from("<HH", data, 26)
+        return w & 0x3FFF, h & 0x3FFF
+    if chunk == b"VP8L" and data[20] == 0x2F:
+        (bits,) = struct.unpack_from("<I", data, 21)
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if chunk == b"VP8X":
+        w = int.from_bytes(data[24:27], "little") + 1
+        h = int.from_bytes(data[27:30], "little") + 1
+        return (w, h) if len(data) >= 30 else None
+    return None
+
+
 def _header_info(data: bytes) -> tuple[tuple[int, int] | None, int | None]:
-    """``((width, height) or None, EXIF orientation or None)`` from a JPEG, PNG or BMP header."""
-    if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
-        return struct.unpack_from(">II", data, 16), None
-    if data[:2] == b"BM" and len(data) >= 26 and struct.unpack_from("<I", data, 14)[0] >= 40:
-        w, h = struct.unpack_from("<ii", data, 18)
-        return (abs(w), abs(h)), None
+    """``((width, height) or None, EXIF orientation or None)`` from a JPEG, PNG, BMP, TIFF, WebP
+    or GIF header; a header too short or damaged to say gives ``(None, None)``."""
+    try:
+        if data[:8] == b"\x89PNG\r\n\x1a\n" and data[12:16] == b"IHDR":
+            return struct.unpack_from(">II", data, 16), None
+        if data[:2] == b"BM" and len(data) >= 26 and struct.unpack_from("<I", data, 14)[0] >= 40:
+            w, h = struct.unpack_from("<ii", data, 18)
+            return (abs(w), abs(h)), None
+        if data[:2] in (b"II", b"MM"):
+            return _tiff_size(data), None
+        if data[:4] == b"RIFF" and data[8:12] == b"WEBP":
+            return _webp_size(data), None
+        if data[:6] in (b"GIF87a", b"GIF89a"):
+            return struct.unpack_from("<HH", data, 6), None
+    except (IndexError, OverflowError, struct.error):  # OverflowError: an offset past any buffer
+        return None, None
     if data[:3] != b"\xff\xd8\xff":
         return None, None
     size, orientation, i = None, None, 2
@@ -184,14 +245,23 @@ def read_image(path: str | os.PathLike[str]) -> LoadedImage:
     """Read an image file as ``[H, W, 3] uint8`` RGB (see the module docstring for EXIF).
 
     Raises:
-        ImageError: the file does not exist, is a folder, cannot be read or decoded, is too
-            large or too small, or has a pixel type other than 8/16-bit or float in [0, 1].
+        ImageError: the file does not exist, is a folder or not a regular file, cannot be read
+            or decoded, is too large or too small, or has a pixel type other than 8/16-bit or
+            float in [0, 1].
     """
     p = Path(path)
-    if not p.exists():
-        raise ImageError(f"image {p} does not exist")
-    if p.is_dir():
+    try:
+        st = os.stat(p)
+    except FileNotFoundError:
+        raise ImageError(f"image {p} does not exist") from None
+    except (OSError, ValueError) as exc:  # ValueError: a NUL in the name
+        raise ImageError(f"image {p} cannot be read: {getattr(exc, 'strerror', None) or exc}") from None
+    if stat.S_ISDIR(st.st_mode):
         raise ImageError(f"{p} is a folder, not an image file")
+    if not stat.S_ISREG(st.st_mode):
+        raise ImageError(f"{p} is not a regular file (a device, pipe or socket), not an image file")
+    if st.st_size > MAX_FILE_BYTES:
+        raise ImageError(f"{p}: file too large, {st.st_size:,} bytes; the limit is {MAX_FILE_BYTES:,} bytes")
     try:
         data = p.read_bytes()
     except OSError as exc:
