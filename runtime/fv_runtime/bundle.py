@@ -59,6 +59,8 @@ class Bundle:
         manifest: its parsed :class:`~fv_runtime.contract.Manifest`.
         sha256: sha256 of ``manifest.json``; as the manifest lists the sha256 of every other
             file, this identifies the whole bundle.
+        threads: onnxruntime threads of each session made from now on (``None``: onnxruntime's
+            default, one per core); a Ray actor sets the CPUs it was given (docs/ray.md).
     """
 
     def __init__(self, root: Path, manifest: Manifest, sha256: str):
@@ -67,6 +69,7 @@ class Bundle:
         self.sha256 = sha256
         self._arrays: dict[str, np.ndarray] = {}
         self._sessions: dict[str, object] = {}
+        self.threads: int | None = None
 
     def __repr__(self) -> str:
         return f"Bundle({str(self.root)!r}, sha256={self.sha256[:12]})"
@@ -95,6 +98,8 @@ class Bundle:
             # a fit alternates between several graphs and numpy: threads that spin after a run
             # take the cores from the next graph's threads (phases 2-3 ran 1.9x slower with it on)
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
+            if self.threads is not None:
+                opts.intra_op_num_threads, opts.inter_op_num_threads = int(self.threads), 1
             try:
                 sess = ort.InferenceSession(str(self.root / spec.file), opts, providers=["CPUExecutionProvider"])
             except Exception as exc:  # onnxruntime raises its own exception types

@@ -64,6 +64,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how far to fit: base (phase 1), detail (+ G_detail) or exp (+ G_exp; default: all the bundle has)")
     p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
                    help="fit to MediaPipe's landmarks as they are, without the bundle's landmark refiner")
+    p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="fit on a Ray cluster (pip install fv[ray]; docs/ray.md): ADDRESS of its head, or none to "
+                        "start a local one; resumable, failures in OUT/failures.json. Put it after the images")
+    p.add_argument("--actors", type=int, default=None, metavar="N",
+                   help="with --ray: fitting actors (default: the cluster's CPUs / --actor-cpus)")
+    p.add_argument("--actor-cpus", type=int, default=1, metavar="C",
+                   help="with --ray: CPUs (onnxruntime threads) per actor (default 1)")
+    p.add_argument("--ray-cpus", type=int, default=None, metavar="N",
+                   help="with --ray and no ADDRESS: CPUs of the local Ray instance (default: all)")
     defaults = FitConfig()
     for name, (kind, metavar, text) in FIT_OPTIONS.items():
         default = getattr(defaults, name)
@@ -128,21 +137,9 @@ def _photo_error(exc: Exception) -> str:
     return f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
 
 
-def _cmd_fit(args: argparse.Namespace) -> int:
-    """Fit every photo. One photo's failure (any :class:`Exception` but a bundle or configuration
-    error or a closed stdout, which stop the run) is reported on its own line (and as a JSON
-    ``{"image", "error"}`` line with ``--json``), leaves no output of that photo, and the next
-    photo is fitted; the status is 1 when any photo failed."""
-    from pathlib import Path
-
-    from .atomic import staged_directory
-    from .fit_outputs import write_fit_outputs
-    from .fitting import Fitter
-    from .image_io import expand_inputs, read_image, unique_stems
-    from .progress import FitProgress
-
+def fit_options(args: argparse.Namespace) -> tuple[FitConfig, tuple[str, ...]]:
+    """The :class:`FitConfig` and the mesh formats of ``fit``'s options (raises ConfigError)."""
     from .fit_outputs import check_formats
-    from .quality import assess_quality
 
     config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks, stages=args.stages,
                                     **{k: getattr(args, k) for k in FIT_OPTIONS})
@@ -150,33 +147,55 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         formats = check_formats(f.strip() for f in args.formats.split(",") if f.strip())
     except ValueError as exc:
         raise ConfigError(f"--formats: {exc}") from None
+    return config, formats
+
+
+def report_face(face, as_json: bool) -> None:
+    """Log one written face (:class:`~fv_runtime.fit_job.FittedFace`): its quality warnings and a
+    summary line; with ``as_json`` also print its JSON summary to stdout."""
+    result, name = face.result, face.result.image_name
+    stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
+    for warning in face.quality["warnings"]:
+        log.warning("%s: %s", name, warning)
+    log.info("%s: wrote %s (landmark error %.2f px; %s; %.2f s)", name, face.directory, result.landmark_error(),
+             stages, sum(result.timings.values()))
+    if as_json:
+        print(json.dumps(face_summary(face)), flush=True)
+
+
+def face_summary(face) -> dict:
+    """The JSON summary ``fit --json`` prints for one written face."""
+    return {**face.result.summary(), "quality": face.quality, "output": str(face.directory)}
+
+
+def _cmd_fit(args: argparse.Namespace) -> int:
+    """Fit every photo. One photo's failure (any :class:`Exception` but a bundle or configuration
+    error or a closed stdout, which stop the run) is reported on its own line (and as a JSON
+    ``{"image", "error"}`` line with ``--json``), leaves no output of that photo, and the next
+    photo is fitted; the status is 1 when any photo failed."""
+    from pathlib import Path
+
+    from .fit_job import fit_photo
+    from .fitting import Fitter
+    from .image_io import expand_inputs, unique_stems
+    from .progress import FitProgress
+
+    config, formats = fit_options(args)
+    if args.ray is not None:
+        from .batch import run_batch
+
+        return run_batch(args, config, formats)
     paths = expand_inputs(args.images)
     fitter = Fitter(args.bundle, config)
     out_root = Path(args.out)
     failures = 0
     for path, stem in zip(paths, unique_stems(paths)):
         try:
-            image = read_image(path)
-            for note in image.notes:
-                log.warning("%s: %s", image.name, note)
-            progress = FitProgress(image.name, enabled=not args.quiet)
+            progress = FitProgress(path.name, enabled=not args.quiet)
             try:
-                results = fitter.fit_image(image, all_faces=args.all_faces, progress=progress)
+                faces, _ = fit_photo(fitter, path, out_root / stem, formats, args.all_faces, progress)
             finally:
                 progress.close()
-            out = out_root / stem
-            if not args.all_faces:
-                results = results[:1]
-            qualities = [assess_quality(r, image.rgb) for r in results]
-            if args.all_faces:
-                with staged_directory(out) as stage:
-                    dirs = [write_fit_outputs(stage / f"face{k}", r, image.rgb, fitter.model, config.impl,
-                                              config.texture_size, formats, q)
-                            for k, (r, q) in enumerate(zip(results, qualities), 1)]
-                dirs = [out / d.name for d in dirs]
-            else:
-                dirs = [write_fit_outputs(out, results[0], image.rgb, fitter.model, config.impl, config.texture_size,
-                                          formats, qualities[0])]
         except (BundleError, ConfigError, BrokenPipeError):
             raise  # the same for every photo (or the reader went away): the whole run stops
         except Exception as exc:  # this photo failed (KeyboardInterrupt still stops the run)
@@ -191,14 +210,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps({"image": str(path), "error": message}), flush=True)
             continue
-        for result, d, quality in zip(results, dirs, qualities):
-            stages = ", ".join(f"{s.name} {s.loss_start:.4g} -> {s.loss_end:.4g}" for s in result.stages)
-            for warning in quality["warnings"]:
-                log.warning("%s: %s", image.name, warning)
-            log.info("%s: wrote %s (landmark error %.2f px; %s; %.2f s)", image.name, d, result.landmark_error(),
-                     stages, sum(result.timings.values()))
-            if args.json:
-                print(json.dumps({**result.summary(), "quality": quality, "output": str(d)}), flush=True)
+        for face in faces:
+            report_face(face, args.json)
     if failures:
         log.error("fv-runtime fit: %d of %d image(s) failed", failures, len(paths))
     return 1 if failures else 0

@@ -232,6 +232,11 @@ class Fitter:
         and the bundle has one)."""
         return self.config.refine_landmarks and Names.LANDMARK_REFINER in self.bundle.manifest.graphs
 
+    def resolved_config(self) -> dict:
+        """The options a fit runs with, as ``FitResult.config`` (and ``params.json``) record them:
+        the config, with ``refine_landmarks`` true only where the bundle has a refiner."""
+        return {**self.config.to_dict(), "refine_landmarks": self.refines_landmarks}
+
     def fit_image(self, image: LoadedImage | str | Path | np.ndarray, all_faces: bool = False,
                   progress: Progress | None = None) -> list[FitResult]:
         """Detect and fit every face (or the best one) of ``image``; best detection first.
@@ -309,7 +314,7 @@ class Fitter:
             landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
             detection_score=float(face.detection.score), presence=float(face.presence),
             stages=tuple(stages), timings=timings,
-            config={**cfg.to_dict(), "refine_landmarks": self.refines_landmarks}, bundle_sha256=self.bundle.sha256,
+            config=self.resolved_config(), bundle_sha256=self.bundle.sha256,
             detail=detail,
         )
 

@@ -52,3 +52,62 @@ class FitProgress:
             self.stream.write("\n")
             self.stream.flush()
             self._drawn = False
+
+
+class BatchProgress:
+    """Progress of a batch fit over many photos (``fit --ray``): photos done of the total, faces
+    per second across every worker since the start, failures and the time left.
+
+    On a terminal it redraws one line (``fit  [#####.....] 120/480  3.1 faces/s  2 failed  1m56s
+    left``); elsewhere it logs an INFO line at most every ``every_s`` seconds and at the end.
+
+    Args:
+        total: photos to fit (those already complete excluded).
+        stream, enabled: as for :class:`FitProgress`.
+        every_s: seconds between log lines off a terminal.
+    """
+
+    WIDTH = 24
+
+    def __init__(self, total: int, stream=None, enabled: bool = True, every_s: float = 10.0):
+        self.total, self.done, self.failed, self.faces = total, 0, 0, 0
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.every_s = every_s
+        self._t0 = self._last = time.monotonic()
+        self._drawn = False
+
+    def rate(self) -> float:
+        """Faces written per second since the start."""
+        return self.faces / max(time.monotonic() - self._t0, 1e-9)
+
+    def update(self, faces: int = 0, failed: bool = False) -> None:
+        """One photo finished: ``faces`` written from it (0 when it ``failed``)."""
+        self.done += 1
+        self.faces += faces
+        self.failed += bool(failed)
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        rate = self.rate()
+        left = (self.total - self.done) * (now - self._t0) / max(self.done, 1)
+        m, s = divmod(int(round(left)), 60)
+        text = (f"{self.done}/{self.total}  {rate:.2f} faces/s" + (f"  {self.failed} failed" if self.failed else "")
+                + f"  {m}m{s:02d}s left")
+        end = self.done >= self.total
+        if self.tty:
+            filled = int(self.WIDTH * self.done / max(self.total, 1))
+            self.stream.write(f"\rfit  [{'#' * filled}{'.' * (self.WIDTH - filled)}] {text}   ")
+            self.stream.flush()
+            self._drawn = True
+        elif end or now - self._last >= self.every_s:
+            log.info("fit: %s", text)
+            self._last = now
+
+    def close(self) -> None:
+        """End the bar's line."""
+        if self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = False
