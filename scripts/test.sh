@@ -6,5 +6,6 @@ cd "$(dirname "$0")/.."
 source scripts/venv.sh
 make_venv .venv
 install_egl
+install_gltf_validator .venv/npm
 .venv/bin/pip install -q -e ".[test]"
 exec .venv/bin/python -m pytest -q "$@"

@@ -29,3 +29,17 @@ install_egl() {
     echo "warning: EGL libraries missing and not root: rendering will use the numpy fallback" >&2
   fi
 }
+
+# install_gltf_validator DIR: the Khronos glTF validator from npm into DIR/node_modules, where
+# node and npm are installed (tests/runtime/test_gltf_validator.py is skipped without it).
+install_gltf_validator() {
+  local dir=$1
+  if [ -d "$dir/node_modules/gltf-validator" ]; then return 0; fi
+  if command -v node >/dev/null && command -v npm >/dev/null; then
+    mkdir -p "$dir"
+    npm install --silent --no-audit --no-fund --prefix "$dir" gltf-validator@2.0.0-dev.3.10 \
+      || echo "warning: npm could not install gltf-validator: its test will be skipped" >&2
+  else
+    echo "note: no node/npm: the Khronos glTF validator's test will be skipped" >&2
+  fi
+}
