@@ -29,12 +29,14 @@ from __future__ import annotations
 import logging
 import time
 from collections.abc import Callable
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from .adam import Adam
+from .arkit import fit_weights
 from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
@@ -176,6 +178,31 @@ def run_stage(name: str, step: Callable[[dict[str, np.ndarray], int], tuple[floa
     return report, aux_best
 
 
+@dataclass(frozen=True)
+class PhotoView:
+    """One face of one photo, prepared for fitting (:meth:`Fitter.prepare_view`).
+
+    Attributes:
+        image: the photo; face: its detected (and refined) landmarks.
+        crop: the square :class:`~fv_runtime.crop.WorkCrop` the fit works in.
+        camera_image: ``[3] float32`` ``(f, cx, cy)`` of the photo; camera: ``[3]`` the crop's.
+        target: ``[468, 2] float32`` the landmarks the fit matches, crop pixels (continuous).
+        depth: ``[468] float32`` their relative depth in crop pixels (the embedding's offset removed).
+        face_mask: ``[R, R] bool`` crop pixels inside the detected face outline and the photo.
+        timings: seconds by step, filled in as the fit goes.
+    """
+
+    image: LoadedImage
+    face: FaceLandmarks
+    crop: WorkCrop
+    camera_image: np.ndarray
+    camera: np.ndarray
+    target: np.ndarray
+    depth: np.ndarray
+    face_mask: np.ndarray
+    timings: dict = field(default_factory=dict)
+
+
 class Fitter:
     """Fits a bundle's base model to photos; holds the sessions so that many images share them.
 
@@ -265,38 +292,61 @@ class Fitter:
                  progress: Progress | None = None, timings: dict[str, float] | None = None) -> FitResult:
         """Fit one face of ``image`` (as for :meth:`fit_image`) to ``face.target``, the
         landmarks :meth:`find_faces` gives (OpenCV pixel indices, z the relative depth)."""
+        view = self.prepare_view(image, face, timings)
+        params, stages = self.fit_base(view, progress)
+        return self.finish_fit(view, params, stages, progress)
+
+    def prepare_view(self, image: LoadedImage | str | Path | np.ndarray, face: FaceLandmarks,
+                     timings: dict[str, float] | None = None) -> PhotoView:
+        """The :class:`PhotoView` of one face of ``image``: its crop, cameras and targets
+        (``timings`` are carried into the view, ``crop`` added)."""
         image = load_image(image)
-        cfg = self.config
         timings = dict(timings or {})
         h, w = image.rgb.shape[:2]
         points = face.target
         given = points[:, :2].astype(np.float64) + 0.5  # OpenCV indices -> continuous
         t0 = time.perf_counter()
-        crop = make_crop(image.rgb, given, cfg.render_size)
+        crop = make_crop(image.rgb, given, self.config.render_size)
         cam_img = self.camera(w, h)
-        cam = crop.camera(cam_img)
         target = crop.image_to_crop(given).astype(np.float32)
         iod = float(np.linalg.norm(given[RIGHT_EYE_OUTER] - given[LEFT_EYE_OUTER]))
         # MediaPipe's z without its per-landmark bias (learnt with the embedding), in crop pixels
         depth = ((points[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
+        view = PhotoView(image=image, face=face, crop=crop, camera_image=cam_img, camera=crop.camera(cam_img),
+                         target=target, depth=depth, face_mask=self._photo_mask(crop, target), timings=timings)
         timings["crop"] = time.perf_counter() - t0
+        return view
 
+    def fit_base(self, view: PhotoView, progress: Progress | None = None) -> tuple[dict[str, np.ndarray], list]:
+        """Phase 1 on one view: the landmark stage, then the photometric stage (where the config
+        has steps). Returns the parameters (``shape``, ``exp``, ``pose``, ``tex``, ``light``;
+        float32) and the stages' reports (their seconds also go to ``view.timings``)."""
         d = self.model.dims
         params = {"shape": np.zeros(d["shape"], np.float32), "exp": np.zeros(d["exp"], np.float32),
-                  "pose": self._initial_pose(target, cam)}
+                  "pose": self._initial_pose(view.target, view.camera)}
         stages = []
-        report, _ = self._landmark_stage(params, target, depth, cam, progress)
+        report, _ = self._landmark_stage(params, view.target, view.depth, view.camera, progress)
         stages.append(report)
-        timings[report.name] = report.seconds
+        view.timings[report.name] = report.seconds
         params["tex"] = np.zeros(d["tex"], np.float32)
         params["light"] = ambient_light(1.0)
-        if cfg.photo_iterations:
-            report, _ = self._photo_stage(params, crop, target, depth, cam, progress)
+        if self.config.photo_iterations:
+            report, _ = self._photo_stage(params, view.crop, view.target, view.depth, view.camera, progress)
             stages.append(report)
-            timings[report.name] = report.seconds
+            view.timings[report.name] = report.seconds
+        return params, stages
+
+    def finish_fit(self, view: PhotoView, params: dict[str, np.ndarray], stages: list,
+                   progress: Progress | None = None) -> FitResult:
+        """Phases 2 and 3 (where the config and the bundle have them) from the base ``params`` of
+        ``view``, and the :class:`FitResult`."""
+        cfg, crop, cam, target, depth = self.config, view.crop, view.camera, view.target, view.depth
+        image, face, timings, cam_img = view.image, view.face, view.timings, view.camera_image
+        stages = list(stages)
+        h, w = image.rgb.shape[:2]
         detail = None
         if self._detail_fitter() is not None:
-            context = {"camera": cam, "rgb": crop.rgb, "face_mask": self._photo_mask(crop, target), "target": target,
+            context = {"camera": cam, "rgb": crop.rgb, "face_mask": view.face_mask, "target": target,
                        "depth": depth}
             detail = self._detail.fit(params, context, cfg.stages, progress)
             for report in detail.stages:
@@ -313,9 +363,10 @@ class Fitter:
             landmarks_fitted=lm2d.astype(np.float32),
             landmark_weight=np.asarray(self.lm_weight, np.float32).copy(),
             detection_score=float(face.detection.score), presence=float(face.presence),
-            stages=tuple(stages), timings=timings,
+            stages=tuple(stages), timings=dict(timings),
             config=self.resolved_config(), bundle_sha256=self.bundle.sha256,
             detail=detail,
+            arkit=fit_weights(self.bundle, fitted.vertices, params["exp"]),
         )
 
     def _detail_fitter(self):
@@ -352,17 +403,32 @@ class Fitter:
                  "pose": np.array([c.lr_angle] * 3 + [c.lr_translation] * 3)}
         return {k: table[k] for k in names}
 
+    def landmark_feeds(self, target, depth, cam, w_shape: float | None = None) -> dict[str, np.ndarray]:
+        """The data feeds of ``fit_landmarks`` for one view (``target [468, 2]``, ``depth [468]``,
+        crop camera ``[3]``); ``w_shape``: the shape regulariser's weight (default the config's)."""
+        c = self.config
+        return {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
+                "camera": cam, "w_lms": np.array(c.w_lms, np.float32),
+                "w_depth": np.array(c.w_depth * c.w_lms, np.float32),
+                "w_shape": np.array(c.w_shape if w_shape is None else w_shape, np.float32),
+                "w_exp": np.array(c.w_exp, np.float32)}
+
+    def landmark_gradient(self, feeds: dict[str, np.ndarray], p: dict[str, np.ndarray]
+                          ) -> tuple[float, dict[str, np.ndarray], np.ndarray]:
+        """``fit_landmarks`` at ``p`` (``shape``, ``exp``, ``pose``) with :meth:`landmark_feeds`:
+        ``(loss, {name: gradient}, landmarks_2d [468, 2])``."""
+        loss, g_shape, g_exp, g_pose, lm2d = self.backend(
+            Names.FIT_LANDMARKS, {**feeds, "shape": p["shape"], "exp": p["exp"], "pose": p["pose"]})
+        return float(loss), {"shape": g_shape, "exp": g_exp, "pose": g_pose}, lm2d
+
     def _landmark_stage(self, params, target, depth, cam, progress):
         c = self.config
-        feeds = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
-                 "camera": cam, "w_lms": np.array(c.w_lms, np.float32),
-                 "w_depth": np.array(c.w_depth * c.w_lms, np.float32), "w_shape": np.array(c.w_shape, np.float32),
-                 "w_exp": np.array(c.w_exp, np.float32)}
+        feeds = self.landmark_feeds(target, depth, cam)
         names = ("shape", "exp", "pose")
 
         def step(p, it):
-            loss, g_shape, g_exp, g_pose, lm2d = self.backend(Names.FIT_LANDMARKS, {**feeds, **{k: p[k] for k in names}})
-            return float(loss), {"shape": g_shape, "exp": g_exp, "pose": g_pose}, (lm2d,)
+            loss, grads, lm2d = self.landmark_gradient(feeds, p)
+            return loss, grads, (lm2d,)
 
         sub = {k: params[k] for k in names}
         return run_stage(Names.FIT_LANDMARKS, step, sub, self._lr(names), c.landmark_iterations,
@@ -385,28 +451,51 @@ class Fitter:
                 light[9 * ch:9 * ch + 9] = ambient_light(float(np.median(rgb[:, ch])) / albedo)[:9]
             params["light"] = light
 
-    def _photo_stage(self, params, crop, target, depth, cam, progress):
+    #: the parameters of the photometric graph, in the order of its gradients
+    PHOTO_PARAMS = ("shape", "exp", "tex", "pose", "light")
+
+    def photo_feeds(self, target, depth, cam, w_shape: float | None = None, w_tex: float | None = None
+                    ) -> dict[str, np.ndarray]:
+        """The per-view constant feeds of ``fit_photo`` (as :meth:`landmark_feeds`); ``w_shape``,
+        ``w_tex``: the regularisers' weights (default the config's)."""
+        c = self.config
+        return {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
+                "camera": cam, "w_photo": np.array(c.w_photo, np.float32), "w_lms": np.array(c.w_lms_photo, np.float32),
+                "w_depth": np.array(c.w_depth * c.w_lms_photo, np.float32),
+                "w_shape": np.array(c.w_shape if w_shape is None else w_shape, np.float32),
+                "w_exp": np.array(c.w_exp, np.float32),
+                "w_tex": np.array(c.w_tex if w_tex is None else w_tex, np.float32)}
+
+    def photo_gradient(self, const: dict[str, np.ndarray], crop: WorkCrop, face_mask: np.ndarray,
+                       p: dict[str, np.ndarray], rng: np.random.Generator, what: str = "the mesh"
+                       ) -> tuple[float, dict[str, np.ndarray], np.ndarray]:
+        """``fit_photo`` at ``p`` (:data:`PHOTO_PARAMS`) on one view: rasterizes the mesh, samples
+        up to ``max_pixels`` covered pixels inside ``face_mask`` (raises :class:`StageStop` for
+        too few) and runs the graph with ``const`` (:meth:`photo_feeds`). Returns ``(loss,
+        {name: gradient}, landmarks_2d [468, 2])``."""
         c = self.config
         size = c.render_size
+        cam = const["camera"]
+        verts = self.model.evaluate(p["shape"], p["exp"]).vertices
+        tri_id = rasterize(model_to_screen(verts, p["pose"], cam), self.model.triangles, size, size, impl=c.impl).tri_id
+        ii, jj = covered_pixels(tri_id, face_mask, c.max_pixels, rng, what)
+        feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                 "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
+                 "pixel_weight": np.ones(len(ii), np.float32), **const}
+        out = self.backend(Names.FIT_PHOTO, {**feeds, **{k: p[k] for k in self.PHOTO_PARAMS}})
+        return float(out[0]), dict(zip(self.PHOTO_PARAMS, out[1:6])), out[7]
+
+    def _photo_stage(self, params, crop, target, depth, cam, progress):
+        c = self.config
         face_mask = self._photo_mask(crop, target)
         self._init_light(params, crop, face_mask, cam)
         rng = np.random.default_rng(c.seed)
-        triangles = self.model.triangles
-        const = {"lm_target": target, "lm_weight": np.asarray(self.lm_weight, np.float32), "lm_depth": depth,
-                 "camera": cam, "w_photo": np.array(c.w_photo, np.float32), "w_lms": np.array(c.w_lms_photo, np.float32),
-                 "w_depth": np.array(c.w_depth * c.w_lms_photo, np.float32), "w_shape": np.array(c.w_shape, np.float32),
-                 "w_exp": np.array(c.w_exp, np.float32), "w_tex": np.array(c.w_tex, np.float32)}
-        names = ("shape", "exp", "tex", "pose", "light")
+        const = self.photo_feeds(target, depth, cam)
+        names = self.PHOTO_PARAMS
 
         def step(p, it):
-            verts = self.model.evaluate(p["shape"], p["exp"]).vertices
-            tri_id = rasterize(model_to_screen(verts, p["pose"], cam), triangles, size, size, impl=c.impl).tri_id
-            ii, jj = covered_pixels(tri_id, face_mask, c.max_pixels, rng)
-            feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
-                     "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
-                     "pixel_weight": np.ones(len(ii), np.float32), **const}
-            out = self.backend(Names.FIT_PHOTO, {**feeds, **{k: p[k] for k in names}})
-            return float(out[0]), dict(zip(names, out[1:6])), (out[7],)
+            loss, grads, lm2d = self.photo_gradient(const, crop, face_mask, p, rng)
+            return loss, grads, (lm2d,)
 
         sub = {k: params[k] for k in names}
         return run_stage(Names.FIT_PHOTO, step, sub, self._lr(names), c.photo_iterations, c.divergence_factor,
