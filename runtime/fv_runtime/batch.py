@@ -125,12 +125,20 @@ class FitWorker:
         return {"image": path, "faces": [face_summary(f) for f in faces], "warnings": warnings}
 
 
+def check_address(address: str) -> None:
+    """Refuse an ``--ray`` ADDRESS that is an existing path: ``--ray`` took an input as the address."""
+    if address and Path(address).exists():
+        raise ConfigError(f"--ray took {address!r} as the cluster's address: put --ray after the inputs "
+                          f"(or write --ray=ADDRESS)")
+
+
 def connect_ray(address: str, cpus: int | None = None, hint: str = INSTALL_HINT):
     """``(ray, started)``: Ray connected to the cluster at ``address`` (``""``: a new local
     instance with ``cpus`` CPUs, default all), and whether this call made the connection (and so
     must end it with ``ray.shutdown()``). An existing connection (a program that called
     ``ray.init`` itself) is used as it is. Raises ConfigError (with ``hint`` when Ray is not
     installed, or when no connection could be made)."""
+    check_address(address)
     try:
         import ray
     except ImportError:
@@ -180,13 +188,11 @@ def run_batch(args, config: FitConfig, formats: tuple[str, ...]) -> int:
         raise ConfigError(f"--actor-cpus must be at least 1, got {args.actor_cpus}")
     if args.actors is not None and args.actors < 1:
         raise ConfigError(f"--actors must be at least 1, got {args.actors}")
-    if args.ray and Path(args.ray).exists():
-        raise ConfigError(f"--ray took {args.ray!r} as the cluster's address: put --ray after the images "
-                          f"(or write --ray=ADDRESS)")
-    import importlib.util
-
-    if importlib.util.find_spec("ray") is None:
-        raise ConfigError(INSTALL_HINT)
+    check_address(args.ray)
+    try:  # fail before any work when Ray is missing
+        import ray  # noqa: F401
+    except ImportError:
+        raise ConfigError(INSTALL_HINT) from None
     paths = batch_inputs(args.images)
     fitter = Fitter(args.bundle, config)  # the bundle is checked here, before Ray starts
     expected, sha = fitter.resolved_config(), fitter.bundle.sha256

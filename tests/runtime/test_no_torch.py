@@ -1,9 +1,11 @@
-"""The runtime imports neither torch nor onnx, and its CLI works with both blocked."""
+"""The runtime imports neither torch, onnx nor ray, and its CLI works with them blocked."""
 
 import subprocess
 import sys
 
-BLOCK = "import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None; sys.modules['onnxscript'] = None\n"
+# ray too: only ``fit --ray`` imports it (fv_runtime.batch)
+BLOCK = ("import sys; sys.modules['torch'] = None; sys.modules['onnx'] = None; sys.modules['onnxscript'] = None; "
+         "sys.modules['ray'] = None\n")
 
 
 def run(code: str) -> subprocess.CompletedProcess:

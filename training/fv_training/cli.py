@@ -20,8 +20,10 @@ from pathlib import Path
 
 import numpy as np
 from fv_export.base_model_file import ModelFileError
+from fv_runtime.batch import check_address
 from fv_runtime.logs import setup_logging
 
+from .ray_pool import add_ray_option
 from .models.base_model import BaseBuildConfig, BuildConfigError, build_base_model
 from .synth.coarse_capture import CoarseConfig, CoarseConfigError
 from .synth.detailed_scan import DetailedConfig, DetailedConfigError
@@ -131,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
         q.add_argument("-o", "--out", type=Path, required=True, help="dataset folder")
         q.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
                        help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
+        add_ray_option(q)
         add_dataclass_options(q, cls)
 
     p = sub.add_parser("register", help="register the template to a dataset or to your own scans")
@@ -144,6 +147,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="for scan files: one landmark file per scan (468 MediaPipe or 68 Multi-PIE "
                         "points, x y z per line or a JSON list), in the scan's frame")
     p.add_argument("--workers", type=int, default=1, help="processes registering in parallel (default 1)")
+    add_ray_option(p)
     p.add_argument("--limit", type=int, default=None, help="register only the first N samples of a dataset")
     add_dataclass_options(p, RegisterConfig)
 
@@ -270,6 +274,8 @@ def _cmd_base(args: argparse.Namespace) -> int:
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
+    if args.ray:
+        check_address(args.ray)
     if args.dataset == "coarse":
         from .synth.coarse_capture import synth_coarse as synth
 
@@ -278,7 +284,7 @@ def _cmd_synth(args: argparse.Namespace) -> int:
         from .synth.detailed_scan import synth_detailed as synth
 
         config = DetailedConfig.from_options(**_options(args, DetailedConfig))
-    stats = synth(args.out, load_face_prior(args.prior), config)
+    stats = synth(args.out, load_face_prior(args.prior), config, ray_address=args.ray)
     log.info("%s dataset %s: %d samples (%d written now, %d already there) in %.1f s", args.dataset, args.out,
              stats["total"], stats["written"], stats["skipped"], stats["seconds"])
     return 0
@@ -290,13 +296,18 @@ def _cmd_register(args: argparse.Namespace) -> int:
     if not args.verbose:  # one detector line per frame and view would drown the progress lines
         logging.getLogger("fv_runtime.detect").setLevel(logging.WARNING)
     config = RegisterConfig.from_options(**_options(args, RegisterConfig))
+    if args.ray:
+        check_address(args.ray)
     if args.workers < 1:
         raise RegistrationError(f"--workers must be at least 1, got {args.workers}")
     if len(args.inputs) == 1 and args.inputs[0].is_dir():
         if args.landmarks:
             raise RegistrationError("--landmarks goes with scan files, not with a dataset folder")
-        summary = register_dataset(args.inputs[0], args.out, config, args.bundle, args.workers, args.limit)
+        summary = register_dataset(args.inputs[0], args.out, config, args.bundle, args.workers, args.limit,
+                                   ray_address=args.ray)
     else:
+        if args.ray is not None:
+            raise RegistrationError("--ray registers a dataset folder; your own scan files are registered here")
         summary = register_scan_files(args.inputs, args.out, config, args.bundle, args.landmarks)
     for split, row in summary["splits"].items():
         log.info("registered %s: %d samples, error vs ground truth %.3f mm mean, p95 %.3f mm (median over samples)",

@@ -43,10 +43,14 @@ def _register_one(args) -> tuple[str, Registration | None, str | None]:
 
 
 def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, workers: int = 1,
-                     limit: int | None = None) -> dict:
+                     limit: int | None = None, ray_address: str | None = None) -> dict:
     """Register every sample of a coarse or detailed dataset folder into a "registered" dataset
     folder (resumable: samples already registered are skipped; the settings and what
     registration reads from the bundle, :func:`template_sha256`, must match).
+
+    ``workers > 1`` registers in a local process pool; ``ray_address`` (``""``: a local
+    instance) on Ray actors instead (:func:`fv_training.ray_pool.ray_imap`; the bundle and the
+    dataset on storage every node sees). Either way this process writes every registration.
 
     Returns the summary also written to ``out_dir/summary.json``: counts, failures (name ->
     reason), and the error statistics against the ground truth (mm over the narrow face: the
@@ -69,13 +73,18 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
                                                    "register": asdict(config)})
     names = src.names()[:limit] if limit else src.names()
     todo = [n for n in names if not writer.has(n)]
-    log.info("register %s: %d samples, %d to do, %d worker(s)", src.kind, len(names), len(todo), workers)
+    log.info("register %s: %d samples, %d to do, %s", src.kind, len(names), len(todo),
+             f"{workers} worker(s)" if ray_address is None else "on Ray")
     failures_path = Path(out_dir) / "failures.json"
     failures = json.loads(failures_path.read_text()) if failures_path.exists() else {}
     jobs = [(src.kind, src.sample_path(n)) for n in todo if n not in failures]
     t0 = last = time.monotonic()
     done = 0
-    if workers > 1:
+    if ray_address is not None:
+        from ..ray_pool import ray_imap
+
+        pool, results = None, ray_imap(_register_one, jobs, ray_address, _worker_init, (bundle_obj.root, config))
+    elif workers > 1:
         pool = mp.get_context("fork").Pool(workers, _worker_init, (bundle_obj.root, config))
         results = pool.imap(_register_one, jobs)
     else:

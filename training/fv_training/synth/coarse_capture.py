@@ -289,8 +289,9 @@ def make_coarse_capture(prior: FacePrior, index: int, config: CoarseConfig, name
         gt_albedo=albedo.astype(np.float32), meta=meta)
 
 
-def synth_coarse(out_dir: Path | str, prior: FacePrior, config: CoarseConfig) -> dict:
-    """Build (or resume) the coarse dataset of ``config`` in ``out_dir``.
+def synth_coarse(out_dir: Path | str, prior: FacePrior, config: CoarseConfig, ray_address: str | None = None) -> dict:
+    """Build (or resume) the coarse dataset of ``config`` in ``out_dir`` (on Ray with ``ray_address``,
+    ``""`` for a local instance: :func:`~fv_training.synth.hybrid_dataset.build_samples`).
 
     Returns the :func:`~fv_training.synth.hybrid_dataset.build_samples` stats plus, over the samples
     written by this call, the mean number of cloud points, the worst ICP rotation error (deg)
@@ -301,14 +302,15 @@ def synth_coarse(out_dir: Path | str, prior: FacePrior, config: CoarseConfig) ->
     points, worst_rot, med = [], 0.0, []
 
     def make(index: int, name: str) -> CoarseCapture:
+        return make_coarse_capture(prior, index, config, name)
+
+    def seen(sample: CoarseCapture) -> None:
         nonlocal worst_rot
-        sample = make_coarse_capture(prior, index, config, name)
         points.append(len(sample.points))
         worst_rot = max([worst_rot] + [e["rotation_deg"] for e in sample.meta["icp_error"]])
         med.append(sample.meta["gt_distance_mm"]["median"])
-        return sample
 
-    stats = build_samples(writer, names, make, label="coarse captures")
+    stats = build_samples(writer, names, make, label="coarse captures", seen=seen, ray_address=ray_address)
     if points:
         stats.update(mean_points=float(np.mean(points)), worst_icp_rotation_deg=worst_rot,
                      median_gt_distance_mm=float(np.median(med)))

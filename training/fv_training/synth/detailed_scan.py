@@ -441,13 +441,15 @@ def make_detailed_scan(prior: FacePrior, index: int, config: DetailedConfig) -> 
     )
 
 
-def synth_detailed(out_dir: Path | str, prior: FacePrior, config: DetailedConfig) -> dict:
-    """Build (or resume) the detailed dataset in ``out_dir``; returns the stats of
+def synth_detailed(out_dir: Path | str, prior: FacePrior, config: DetailedConfig,
+                   ray_address: str | None = None) -> dict:
+    """Build (or resume) the detailed dataset in ``out_dir`` (on Ray with ``ray_address``, ``""`` for
+    a local instance); returns the stats of
     :func:`~fv_training.synth.hybrid_dataset.build_samples` plus ``"identities"`` and ``"expressions"``."""
     writer = DatasetWriter(out_dir, "detailed", config.to_dict())
     names = config.names()
     log.info("detailed scans: %d identities (%d train, %d test) x %d expressions -> %s",
              config.n_identities, config.n_train, config.n_test, N_EXPRESSIONS, writer.root)
     stats = build_samples(writer, names, lambda i, _name: make_detailed_scan(prior, i, config),
-                          label="detailed scans")
+                          label="detailed scans", ray_address=ray_address)
     return {**stats, "identities": config.n_identities, "expressions": N_EXPRESSIONS}

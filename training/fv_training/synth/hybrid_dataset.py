@@ -334,16 +334,25 @@ class DatasetWriter:
         return path
 
 
+def _make_job(make, job):
+    """``make(*job)``: one sample of :func:`build_samples` on a Ray actor."""
+    return make(*job)
+
+
 def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "samples",
-                  log_every_s: float = 10.0) -> dict:
+                  log_every_s: float = 10.0, seen=None, ray_address: str | None = None) -> dict:
     """Make and write every sample of ``names`` not yet in the folder, logging progress and ETA.
 
     Args:
         writer: the :class:`DatasetWriter`.
         names: every sample name of the full build, in build order.
         make: ``make(index, name) -> sample`` (index into ``names``; must be deterministic for a
-            given index so that a resumed build equals an uninterrupted one).
+            given index so that a resumed build equals an uninterrupted one; with Ray it runs in
+            other processes, so it must not rely on changing the caller's state: ``seen`` does that).
         label: what is being built, for the log.
+        seen: ``seen(sample)`` called here for each new sample before it is written (statistics).
+        ray_address: make the samples on Ray actors (``""``: a local instance;
+            :func:`fv_training.ray_pool.ray_imap`); this process still writes them, in order.
 
     Returns:
         ``{"total", "skipped", "written", "seconds"}``.
@@ -355,8 +364,18 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
     if skipped:
         log.info("%s: %d of %d already in %s, resuming", label, skipped, len(names), writer.root)
     t0 = last = time.monotonic()
-    for done, (i, name) in enumerate(todo, 1):
-        writer.write(make(i, name))
+    if ray_address is None:
+        samples = (make(i, name) for i, name in todo)
+    else:
+        from functools import partial
+
+        from ..ray_pool import ray_imap
+
+        samples = ray_imap(partial(_make_job, make), todo, ray_address)
+    for done, sample in enumerate(samples, 1):
+        if seen is not None:
+            seen(sample)
+        writer.write(sample)
         now = time.monotonic()
         if now - last >= log_every_s or done == len(todo):
             rate = done / max(now - t0, 1e-9)

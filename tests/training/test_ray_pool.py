@@ -1,0 +1,90 @@
+"""``fv-train synth ... --ray`` and ``fv-train register ... --ray`` on a real local Ray instance
+(2 CPUs, started once for the module) write the same files as the local path."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from synthetic import find_ict_prior_dir  # noqa: E402
+
+from fv_training.cli import main  # noqa: E402
+from fv_training.ray_pool import ray_imap  # noqa: E402
+
+ICT = find_ict_prior_dir()
+needs_ict = pytest.mark.skipif(ICT is None, reason="the ICT prior (../shared/data) is not available")
+#: wall-clock timings a registration records in its meta: they differ between any two runs, local ones too
+TIMINGS = ("seconds_align", "seconds_nicp", "seconds_landmarks", "seconds_detail")
+
+
+@pytest.fixture(scope="module", autouse=True)
+def local_ray():
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    yield
+    ray.shutdown()
+
+
+def test_ray_imap_keeps_the_order_and_raises_the_jobs_error():
+    def _square(x):  # a closure: shipped by value (the workers cannot import test modules)
+        if x == 3:
+            raise ValueError("three is refused")
+        return x * x
+
+    assert list(ray_imap(_square, [5, 1, 4, 2, 0], "")) == [25, 1, 16, 4, 0]
+    with pytest.raises(ValueError, match="three is refused"):
+        list(ray_imap(_square, [1, 3, 2], ""))
+    assert list(ray_imap(_square, [], "")) == []
+
+
+def _files(folder: Path) -> dict:
+    return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+def _npz_members(path: Path) -> dict:
+    with np.load(path, allow_pickle=False) as npz:
+        return {k: npz[k].tobytes() for k in npz.files}
+
+
+@needs_ict
+def test_synth_and_register_on_ray_write_the_local_files(tmp_path):
+    synth = ["synth", "coarse", "--prior", str(ICT), "--n", "2", "--impl", "numpy", "--frames", "2"]
+    assert main([*synth, "-o", str(tmp_path / "c_local")]) == 0
+    assert main([*synth, "-o", str(tmp_path / "c_ray"), "--ray"]) == 0
+    local = _files(tmp_path / "c_local")
+    assert sorted(local) == ["manifest.json", "samples/c00000.npz", "samples/c00001.npz"]
+    assert _files(tmp_path / "c_ray") == local  # byte for byte
+
+    data = str(tmp_path / "c_local")
+    assert main(["register", data, "-o", str(tmp_path / "r_local")]) == 0
+    # an interrupted Ray run: the first sample is there, only the second is registered now
+    assert main(["register", data, "-o", str(tmp_path / "r_ray"), "--limit", "1", "--ray"]) == 0
+    first = (tmp_path / "r_ray" / "samples" / "c00000.npz").stat().st_mtime_ns
+    assert main(["register", data, "-o", str(tmp_path / "r_ray"), "--ray"]) == 0
+    assert (tmp_path / "r_ray" / "samples" / "c00000.npz").stat().st_mtime_ns == first
+    a, b = _files(tmp_path / "r_local"), _files(tmp_path / "r_ray")
+    assert sorted(a) == sorted(b) == ["manifest.json", "samples/c00000.npz", "samples/c00001.npz", "summary.json"]
+    assert a["manifest.json"] == b["manifest.json"]
+    for name in ("samples/c00000.npz", "samples/c00001.npz"):
+        la, lb = _npz_members(tmp_path / "r_local" / name), _npz_members(tmp_path / "r_ray" / name)
+        assert sorted(la) == sorted(lb)
+        assert {k: v for k, v in la.items() if k != "meta_json"} == {k: v for k, v in lb.items() if k != "meta_json"}
+        ma, mb = (json.loads(m["meta_json"]) for m in (la, lb))
+        assert {k for k in ma if ma[k] != mb.get(k)} <= set(TIMINGS)  # only the clocks differ
+        assert {k: v for k, v in ma.items() if k not in TIMINGS} == {k: v for k, v in mb.items() if k not in TIMINGS}
+    sa, sb = (json.loads(s["summary.json"]) for s in (a, b))
+    assert sa["samples"] == sb["samples"] == 2 and sa["failures"] == sb["failures"] == {}
+    for key in ("error_mean_mm", "error_p95_mm_median", "surface_error_mean_mm"):
+        assert sa["splits"]["train"][key] == sb["splits"]["train"][key]
+
+
+def test_ray_refuses_scan_files_and_a_swallowed_input(tmp_path, caplog):
+    scan = tmp_path / "scan.ply"
+    scan.write_text("ply\n")
+    assert main(["register", str(scan), "-o", str(tmp_path / "out"), "--ray"]) == 1
+    assert "--ray registers a dataset folder" in caplog.text
+    caplog.clear()
+    assert main(["register", "--ray", str(tmp_path), str(tmp_path), "-o", str(tmp_path / "out")]) == 1
+    assert "put --ray after the inputs" in caplog.text
