@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import hashlib
 import logging
+import math
 from importlib import resources
 from pathlib import Path
 
@@ -75,12 +76,18 @@ class Bundle:
         return f"Bundle({str(self.root)!r}, sha256={self.sha256[:12]})"
 
     def array(self, name: str) -> np.ndarray:
-        """The array ``name``, loaded once and read-only, with the manifest's dtype and shape."""
+        """The array ``name``, loaded once and read-only, with the manifest's dtype and shape;
+        raises :class:`BundleError` for an unknown name or non-finite floating-point values."""
         if name not in self._arrays:
             spec = self.manifest.arrays.get(name)
             if spec is None:
                 raise BundleError(f"bundle {self.root} has no array {name!r}")
-            arr = np.load(self.root / spec.file, allow_pickle=False)
+            try:
+                arr = np.load(self.root / spec.file, allow_pickle=False)
+            except (OSError, ValueError) as exc:  # changed on disk since load_bundle checked it
+                raise BundleError(f"array {name}: {spec.file} cannot be read: {exc}") from None
+            if arr.dtype.kind == "f" and not np.isfinite(arr).all():
+                raise BundleError(f"array {name}: {spec.file} holds non-finite values (NaN or infinity)")
             arr.setflags(write=False)
             self._arrays[name] = arr
         return self._arrays[name]
@@ -141,14 +148,27 @@ class Bundle:
 
 
 def _listed_files(root: Path) -> set[str]:
+    """The regular files under ``root`` (relative POSIX names), the manifest left out.
+
+    Raises BundleError for a symbolic link that leads outside ``root`` or in a loop, and for
+    anything that is neither a file nor a folder (a pipe, socket or device)."""
     out = set()
+    inside = root.resolve()
     for p in root.rglob("*"):
+        name = p.relative_to(root).as_posix()
         if p.is_symlink():
-            target = p.resolve()
-            if root.resolve() not in target.parents:
-                raise BundleError(f"bundle {root}: {p.relative_to(root)} links outside the bundle directory")
+            try:
+                target = p.resolve(strict=True)
+            except FileNotFoundError:
+                raise BundleError(f"bundle {root}: {name} is a symbolic link to nothing") from None
+            except (RuntimeError, OSError):  # Python < 3.13 raises RuntimeError for a loop
+                raise BundleError(f"bundle {root}: {name} is a symbolic link in a loop") from None
+            if inside not in target.parents:
+                raise BundleError(f"bundle {root}: {name} links outside the bundle directory")
         if p.is_file():
-            out.add(p.relative_to(root).as_posix())
+            out.add(name)
+        elif not p.is_dir():
+            raise BundleError(f"bundle {root}: {name} is neither a file nor a folder (a pipe, socket or device)")
     out.discard(MANIFEST_NAME)
     return out
 
@@ -159,7 +179,8 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
     Raises:
         BundleError: for a missing directory or manifest, a malformed manifest, an unknown
             contract major version, a missing or extra file, a sha256 mismatch, a file name
-            that escapes the directory, or an array whose dtype or shape differ from the manifest.
+            or symbolic link that escapes the directory, a file that cannot be read, or an
+            array whose dtype, shape or data size differ from the manifest.
     """
     root = Path(path) if path is not None else default_bundle_path()
     if not root.is_dir():
@@ -167,6 +188,14 @@ def load_bundle(path: Path | str | None = None) -> Bundle:
     manifest_path = root / MANIFEST_NAME
     if not manifest_path.is_file():
         raise BundleError(f"{root} is not a bundle: it has no {MANIFEST_NAME}")
+    try:
+        return _load(root, manifest_path)
+    except OSError as exc:  # a file that cannot be read (permissions, I/O error, a name too long)
+        raise BundleError(f"bundle {root}: {exc.filename or ''} cannot be read: {exc.strerror or exc}") from None
+
+
+def _load(root: Path, manifest_path: Path) -> Bundle:
+    """:func:`load_bundle` once ``root`` and its manifest are known to exist."""
     text = manifest_path.read_bytes()
     try:
         manifest = Manifest.from_json(text.decode("utf-8"))
@@ -204,7 +233,7 @@ def read_npy_header(path: Path) -> tuple[tuple[int, ...], bool, np.dtype, int]:
 
 def _check_array_header(path: Path, name: str, dtype: str, shape: tuple[int, ...]) -> None:
     try:
-        got_shape, fortran, got_dtype, _ = read_npy_header(path)
+        got_shape, fortran, got_dtype, offset = read_npy_header(path)
     except (ValueError, OSError) as exc:
         raise BundleError(f"array {name}: {path.name} is not a .npy file: {exc}") from None
     if fortran or got_dtype.hasobject:
@@ -213,3 +242,8 @@ def _check_array_header(path: Path, name: str, dtype: str, shape: tuple[int, ...
         raise BundleError(
             f"array {name}: {path.name} holds {got_dtype}{list(got_shape)}, the manifest says {dtype}{list(shape)}"
         )
+    expected = offset + math.prod(shape) * got_dtype.itemsize
+    size = path.stat().st_size
+    if size != expected:
+        raise BundleError(f"array {name}: {path.name} has {size:,} bytes, its header says {expected:,} "
+                          f"(truncated or padded)")

@@ -185,6 +185,8 @@ class Manifest:
             raw = json.loads(text)
         except json.JSONDecodeError as exc:
             raise BundleError(f"{MANIFEST_NAME} is not valid JSON: {exc}") from None
+        except RecursionError:
+            raise BundleError(f"{MANIFEST_NAME} nests arrays or objects too deeply to be a manifest") from None
         d = _expect_dict(raw, MANIFEST_NAME, ("contract_version", "model", "dims", "arrays", "graphs", "files"))
         version = d["contract_version"]
         major = contract_major(version)

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from .bundle import Bundle, load_bundle
-from .contract import Names, NoLandmarks68Error
+from .contract import BundleError, Names, NoLandmarks68Error
 
 ENGINES = ("onnx", "numpy")
 
@@ -50,10 +50,32 @@ class FaceModel:
     """
 
     def __init__(self, bundle: Bundle):
+        """Raises :class:`~fv_runtime.contract.BundleError` where the bundle lacks a dimension of
+        the base model, or its triangles, UV triangles, 68 landmarks or landmark triangles index
+        past the vertices or UVs they number."""
         self.bundle = bundle
         m = bundle.manifest
+        needed = [sym for _, _, sym in Names.COEFFICIENTS.values()] + ["n_vertices"]
+        missing = [sym for sym in needed if sym not in m.dims]
+        if missing:
+            raise BundleError(f"bundle {bundle.root}: dims lacks {', '.join(missing)}, which a base model needs")
         self.dims = {name: m.dims[sym] for name, (_, _, sym) in Names.COEFFICIENTS.items()}
         self.n_vertices = m.dims["n_vertices"]
+        self._check_indices()
+
+    def _check_indices(self) -> None:
+        """Every index array of the base model within the range of what it numbers."""
+        arrays = self.bundle.manifest.arrays
+        ranges = [(n, self.n_vertices, "vertices") for n in (Names.TRIANGLES, Names.LANDMARKS_68, Names.LM_VERTICES)]
+        if Names.UV in arrays:
+            ranges.append((Names.TRI_UV, len(self.bundle.array(Names.UV)), "UVs"))
+        for name, count, what in ranges:
+            if name not in arrays:
+                continue
+            a = self.bundle.array(name)
+            if a.size and (a.min() < 0 or a.max() >= count):
+                raise BundleError(f"bundle {self.bundle.root}: array {name} holds indices in [{a.min()}, {a.max()}], "
+                                  f"outside the {count} {what}")
 
     @classmethod
     def load(cls, path: Path | str | None = None) -> FaceModel:
