@@ -14,7 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from synthetic import tiny_generator, tiny_model  # noqa: E402
+from synthetic import tiny_arkit_shapes, tiny_generator, tiny_model  # noqa: E402
 
 SEED_VARIABLE = "FV_TEST_SEED"
 
@@ -41,10 +41,15 @@ def rng(request) -> np.random.Generator:
 
 @pytest.fixture(scope="session")
 def tiny_bundle_dir(tmp_path_factory) -> Path:
-    """A bundle exported from :func:`synthetic.tiny_model` (read-only use)."""
+    """A bundle exported from :func:`synthetic.tiny_model`, with the ARKit readout of
+    :func:`synthetic.tiny_arkit_shapes` (read-only use)."""
+    from fv_export.arkit_bundle import add_arkit_mapping
     from fv_export.bundle_writer import write_base_bundle
 
-    return write_base_bundle(tiny_model(), tmp_path_factory.mktemp("tiny") / "bundle")
+    model = tiny_model()
+    bundle = write_base_bundle(model, tmp_path_factory.mktemp("tiny") / "bundle")
+    add_arkit_mapping(bundle, *tiny_arkit_shapes(model))
+    return bundle
 
 
 @pytest.fixture

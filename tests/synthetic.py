@@ -126,6 +126,24 @@ def tiny_model(n_vertices: int = 40, dims: tuple[int, int, int] = (6, 4, 5), see
     )
 
 
+#: ICT-named blendshapes of :func:`tiny_arkit_shapes`: four ARKit shapes (browInnerUp from two
+#: halves) and two without an ARKit counterpart
+TINY_ICT_NAMES = ("jawOpen", "mouthSmile_L", "mouthSmile_R", "browInnerUp_L", "browInnerUp_R", "cheekRaiser_L",
+                  "PupilDilate_L")
+
+
+def tiny_arkit_shapes(model: BaseModelArrays, seed: int = 0) -> tuple[list[str], np.ndarray]:
+    """ICT-named blendshape offsets ``[7, n_vertices, 3]`` (cm) for :func:`tiny_model`: the four
+    ARKit shapes are expressions of the model (offsets of random coefficients), so that the
+    readout on the mean face is exact; cheekRaiser_L is another one, PupilDilate_L zero."""
+    rng = np.random.default_rng(seed + 7)
+    coeffs = rng.normal(size=(6, len(model.exp_std))) * 1.5
+    deltas = ((coeffs * model.exp_std) @ model.exp_basis).reshape(6, -1, 3)
+    deltas[4] = deltas[3] * 0.5  # browInnerUp = the halves' sum
+    deltas[3] *= 0.5
+    return list(TINY_ICT_NAMES), np.concatenate([deltas, np.zeros((1, *deltas.shape[1:]))]).astype(np.float32)
+
+
 def synthetic_face_drawing(size: int) -> np.ndarray:
     """A frontal, face-like RGB uint8 ``[size, size, 3]`` drawing (eyes at (100, 115) and
     (156, 115) of a 256 canvas, eye half-width 13)."""

@@ -1,6 +1,7 @@
 """The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``,
 ``fv-export faceverse MODEL.npy -o BUNDLE``, ``fv-export refiner REFINER.pt --bundle BUNDLE``,
-``fv-export grad-graphs --bundle BUNDLE``."""
+``fv-export grad-graphs --bundle BUNDLE``, ``fv-export detail --bundle BUNDLE ...``, ``fv-export arkit --bundle
+BUNDLE --prior ICT_DIR``."""
 
 from __future__ import annotations
 
@@ -70,7 +71,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the parity checks against torch (default 0)")
     p.add_argument("--remove", action="store_true",
                    help="take the detail model out of the bundle instead (a base-model-only bundle, about 10 MB smaller)")
+    p = sub.add_parser("arkit", help="add the ARKit blendshape readout (ICT FaceKit's ARKit-named expression shapes "
+                                     "in the bundle's expression space) to a bundle")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
+    p.add_argument("--prior", type=Path, required=True, metavar="DIR",
+                   help="ICT FaceKit Light folder (its ict_face_model.npz), the prior the bundle's model was built from")
     return parser
+
+
+def _cmd_arkit(args: argparse.Namespace) -> int:
+    from .arkit_bundle import add_arkit_from_prior
+
+    add_arkit_from_prior(args.bundle, args.prior)  # logs what it added
+    return 0
 
 
 def _cmd_detail(args: argparse.Namespace) -> int:
@@ -144,7 +157,7 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     try:
         return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner,
-                "grad-graphs": _cmd_grad_graphs, "detail": _cmd_detail}[args.command](args)
+                "grad-graphs": _cmd_grad_graphs, "detail": _cmd_detail, "arkit": _cmd_arkit}[args.command](args)
     except (ModelFileError, ExportError, BundleError, OSError, NetConfigError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1

@@ -13,7 +13,9 @@ that each call chooses (the number of pixels a photometric gradient graph is fed
 Contract history: 1.0 base model; 1.1 adds the fitting graphs (detector, landmarks, gradient
 graphs with dynamic dims) and the landmark embedding arrays; 1.2 adds the detail model (graphs of
 role ``vjp``, the generators' weights, the UV mask and mean geometry map, ``model["detail"]``;
-:class:`DetailNames`). A runtime of 1.2 reads 1.0 and 1.1 bundles: they have no detail model.
+:class:`DetailNames`); 1.3 adds the optional ARKit readout (the ``arkit_shapes`` array, dims ``n_arkit``,
+``model["arkit"]``; :class:`ArkitNames`). A runtime of 1.3 reads 1.0 to 1.2 bundles: they have no
+detail model before 1.2 and no ARKit readout before 1.3.
 
 The manifest declares the arrays a bundle has; none is required by name. ``landmarks_68`` in
 particular is absent from a bundle whose source model has no 68 Multi-PIE points (a FaceVerse
@@ -28,7 +30,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
-CONTRACT_VERSION = "1.2"
+CONTRACT_VERSION = "1.3"
 MANIFEST_NAME = "manifest.json"
 #: ``forward``: maps inputs to outputs; ``grad``: returns a loss and its gradients; ``vjp``: returns
 #: outputs and the vector-Jacobian product with a given output gradient (``grad_<output>`` in)
@@ -239,6 +241,7 @@ class Manifest:
             provenance=_expect_dict(d.get("provenance", {}), "provenance", ()),
         )
         manifest.check_references()
+        ArkitNames.check(manifest)
         return manifest
 
     def check_references(self) -> None:
@@ -336,3 +339,56 @@ class DetailNames:
     def feature(resolution: int) -> str:
         """The encoder's feature output at ``resolution`` (an input of the VJP graph)."""
         return f"feature_{resolution}"
+
+
+class ArkitNames:
+    """Names of the ARKit readout part of a bundle (contract 1.3, optional; docs/bundle.md,
+    docs/arkit.md). ``model["arkit"]`` holds ``names`` (the blendshapes, in :data:`ALL`'s order)
+    and a description of the readout; :data:`SHAPES` holds each blendshape's vertex offsets on the
+    mean face (``[n_arkit, n_coords]``, like a basis row). The weights of a fitted expression are
+    the bounded least squares ``argmin_{w in [0, 1]} |sum_k w_k P(J T_k) - (exp * exp_std) @
+    exp_basis|``: ``J`` the deformation transfer to the fitted identity, ``P`` the projection
+    onto the expression space (:mod:`fv_runtime.arkit`)."""
+
+    SHAPES = "arkit_shapes"  # [n_arkit, n_coords] float16, model units
+    DIM = "n_arkit"  # dims symbol: the number of blendshapes
+    #: ARKit's 52 blendshape names (ARFaceAnchor.BlendShapeLocation) in the column order of the
+    #: ARKit-recording apps' CSV files (Live Link Face)
+    ALL = (
+        "eyeBlinkLeft", "eyeLookDownLeft", "eyeLookInLeft", "eyeLookOutLeft", "eyeLookUpLeft", "eyeSquintLeft",
+        "eyeWideLeft", "eyeBlinkRight", "eyeLookDownRight", "eyeLookInRight", "eyeLookOutRight", "eyeLookUpRight",
+        "eyeSquintRight", "eyeWideRight", "jawForward", "jawRight", "jawLeft", "jawOpen", "mouthClose",
+        "mouthFunnel", "mouthPucker", "mouthRight", "mouthLeft", "mouthSmileLeft", "mouthSmileRight",
+        "mouthFrownLeft", "mouthFrownRight", "mouthDimpleLeft", "mouthDimpleRight", "mouthStretchLeft",
+        "mouthStretchRight", "mouthRollLower", "mouthRollUpper", "mouthShrugLower", "mouthShrugUpper",
+        "mouthPressLeft", "mouthPressRight", "mouthLowerDownLeft", "mouthLowerDownRight", "mouthUpperUpLeft",
+        "mouthUpperUpRight", "browDownLeft", "browDownRight", "browInnerUp", "browOuterUpLeft",
+        "browOuterUpRight", "cheekPuff", "cheekSquintLeft", "cheekSquintRight", "noseSneerLeft",
+        "noseSneerRight", "tongueOut",
+    )
+
+    @staticmethod
+    def check(manifest: Manifest) -> None:
+        """Refuse an ARKit part that is half there or inconsistent: ``model["arkit"]`` without the
+        array or the other way round, names that are not distinct ARKit names in :data:`ALL`'s
+        order, or an array that is not ``float16 [n_arkit, n_coords]`` with ``n_arkit`` the names'
+        count. A bundle without either has no ARKit readout (contract 1.2 and older)."""
+        info, spec = manifest.model.get("arkit"), manifest.arrays.get(ArkitNames.SHAPES)
+        if info is None and spec is None:
+            return
+        if info is None or spec is None:
+            raise BundleError(f"the ARKit readout needs both model['arkit'] and the array {ArkitNames.SHAPES}")
+        names = info.get("names") if isinstance(info, dict) else None
+        if not isinstance(names, list) or not names or not all(isinstance(n, str) for n in names):
+            raise BundleError("model['arkit']['names'] must be a non-empty list of ARKit blendshape names")
+        unknown = [n for n in names if n not in ArkitNames.ALL]
+        if unknown:
+            raise BundleError(f"model['arkit']['names']: {', '.join(unknown[:3])} are not ARKit blendshape names")
+        order = [ArkitNames.ALL.index(n) for n in names]
+        if order != sorted(set(order)):
+            raise BundleError("model['arkit']['names'] must be distinct and in ARKit's order (ArkitNames.ALL)")
+        if manifest.dims.get(ArkitNames.DIM) != len(names):
+            raise BundleError(f"dims {ArkitNames.DIM} must be {len(names)}, the number of model['arkit']['names']")
+        if spec.dtype != "float16" or tuple(spec.shape) != (ArkitNames.DIM, "n_coords"):
+            raise BundleError(f"array {ArkitNames.SHAPES} must be float16 [{ArkitNames.DIM}, n_coords], the manifest "
+                              f"says {spec.dtype}{list(spec.shape)}")

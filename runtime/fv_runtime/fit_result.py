@@ -64,6 +64,9 @@ class FitResult:
         bundle_sha256: sha256 of the bundle's manifest (identifies the model).
         detail: what phases 2 and 3 found (:class:`~fv_runtime.detail_fit.DetailFit`), or
             ``None`` (a bundle without a detail model, or ``stages="base"``).
+        arkit: ARKit blendshape weights in [0, 1] by name (ARKit's order) of the fitted
+            expression on the fitted identity (:func:`fv_runtime.arkit.read_fit`), or ``None``
+            for a bundle without an ARKit readout.
     """
 
     image_name: str
@@ -83,6 +86,7 @@ class FitResult:
     config: dict = field(default_factory=dict)
     bundle_sha256: str = ""
     detail: object | None = None
+    arkit: dict[str, float] | None = None
 
     def screen(self) -> np.ndarray:
         """``[n_vertices, 3] float32`` vertices in image pixels (x, y) and positive depth."""
@@ -112,4 +116,5 @@ class FitResult:
             "stages": [s.to_dict() for s in self.stages],
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "bundle_sha256": self.bundle_sha256,
+            "arkit": self.arkit,
         }

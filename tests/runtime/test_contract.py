@@ -83,3 +83,44 @@ def test_escaping_file_in_manifest_is_refused():
 
     with pytest.raises(BundleError, match="escapes the bundle directory"):
         Manifest.from_json(edit(mutate))
+
+
+def arkit_manifest(names=None, dtype="float16", shape=("n_arkit", "n_coords"), n_arkit=None, info=True, array=True):
+    from fv_runtime.contract import ArkitNames
+
+    names = list(ArkitNames.ALL) if names is None else names
+    m = small_manifest()
+    arrays = {**m.arrays, **({"arkit_shapes": ArraySpec("arrays/arkit_shapes.npy", dtype, shape)} if array else {})}
+    return small_manifest(
+        model={**m.model, **({"arkit": {"names": names}} if info else {})},
+        dims={**m.dims, "n_coords": 12, "n_exp": 3, "n_arkit": len(names) if n_arkit is None else n_arkit},
+        arrays=arrays, files={**m.files, "arrays/arkit_shapes.npy": SHA})
+
+
+def test_arkit_part_round_trips_and_is_optional():
+    from fv_runtime.contract import ArkitNames
+
+    m = arkit_manifest()
+    assert Manifest.from_json(m.to_json()) == m
+    assert Manifest.from_json(arkit_manifest(names=["jawOpen", "tongueOut"]).to_json()).model["arkit"]["names"] == [
+        "jawOpen", "tongueOut"]
+    assert len(ArkitNames.ALL) == len(set(ArkitNames.ALL)) == 52
+    older = json.loads(small_manifest().to_json())
+    older["contract_version"] = "1.2"  # a bundle from before the readout: valid, without one
+    assert "arkit" not in Manifest.from_json(json.dumps(older)).model
+
+
+@pytest.mark.parametrize("kw, message", [
+    ({"info": False}, "needs both"),
+    ({"array": False}, "needs both"),
+    ({"names": []}, "non-empty list"),
+    ({"names": ["jawOpen", "smile"]}, "not ARKit blendshape names"),
+    ({"names": ["jawOpen", "jawOpen"]}, "distinct and in ARKit's order"),
+    ({"names": ["tongueOut", "jawOpen"]}, "distinct and in ARKit's order"),
+    ({"n_arkit": 51}, "dims n_arkit must be 52"),
+    ({"dtype": "float32"}, "must be float16"),
+    ({"shape": ("n_arkit", "n_exp")}, "must be float16"),
+])
+def test_inconsistent_arkit_part_is_refused(kw, message):
+    with pytest.raises(BundleError, match=message):
+        Manifest.from_json(arkit_manifest(**kw).to_json())

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from fv_runtime.deformation_transfer import deformation_jacobians  # noqa: F401 (its home; used here and re-exported)
+
 from .ict_prior import FacePrior
 
 # Blendshapes that do not move the face area (the pupils belong to the eyeballs).
@@ -47,29 +49,6 @@ def expression_weights(prior: FacePrior, n: int, rng: np.random.Generator, max_a
             if j in mirror and rng.random() < 0.6:
                 row[mirror[j]] = max(row[mirror[j]], float(np.clip(value + rng.normal(0, 0.1), 0, 1)))
     return w
-
-
-def _triangle_frames(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """``[t, 3, 3]`` matrices whose columns are two edges and the scaled normal of each triangle."""
-    v0, v1, v2 = (vertices[triangles[:, i]] for i in range(3))
-    e1, e2 = v1 - v0, v2 - v0
-    normal = np.cross(e1, e2)
-    normal /= np.sqrt(np.linalg.norm(normal, axis=1, keepdims=True)) + 1e-12
-    return np.stack([e1, e2, normal], axis=2)
-
-
-def deformation_jacobians(template: np.ndarray, target: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Per-vertex local linear maps from ``template`` to ``target`` (both ``[n, 3]``): ``[n, 3, 3]``."""
-    a = _triangle_frames(template.astype(np.float64), triangles)
-    b = _triangle_frames(target.astype(np.float64), triangles)
-    jac_t = b @ np.linalg.inv(a)
-    n = template.shape[0]
-    acc = np.zeros((n, 3, 3))
-    count = np.zeros(n)
-    for c in range(3):
-        np.add.at(acc, triangles[:, c], jac_t)
-        np.add.at(count, triangles[:, c], 1.0)
-    return acc / np.maximum(count, 1.0)[:, None, None]
 
 
 def sample_expression_offsets(

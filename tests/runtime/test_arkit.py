@@ -1,0 +1,92 @@
+"""The ARKit readout (fv_runtime.arkit): the bounded least squares against scipy's, exact readout of
+the tiny bundle's shapes, the deformation transfer onto an identity, and the default bundle's ICT
+shapes read back under their own names."""
+
+import numpy as np
+import pytest
+
+from fv_runtime.arkit import ArkitReadout, bounded_least_squares, read_fit
+from fv_runtime.bundle import load_bundle
+from fv_runtime.contract import ArkitNames, BundleError, Names
+from fv_runtime.model import FaceModel
+
+
+def test_bounded_least_squares_matches_scipy(rng):
+    optimize = pytest.importorskip("scipy.optimize")
+    for _ in range(20):
+        k = int(rng.integers(3, 40))
+        a = rng.normal(size=(k + int(rng.integers(0, 20)), k)) @ np.diag(rng.uniform(0.05, 3, k))
+        b = rng.normal(size=len(a)) * rng.uniform(0.5, 4)
+        want = optimize.lsq_linear(a, b, bounds=(0, 1), method="bvls", tol=1e-14).x
+        got = bounded_least_squares(a.T @ a, a.T @ b)
+        assert got.min() >= 0 and got.max() <= 1
+        cost = lambda w: float(np.sum((a @ w - b) ** 2))  # noqa: E731
+        assert cost(got) <= cost(want) * (1 + 1e-9) + 1e-12
+        np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_tiny_bundle_reads_its_shapes_back(tiny_bundle_dir, rng):
+    readout = ArkitReadout(load_bundle(tiny_bundle_dir))
+    assert readout.names == ArkitNames.ALL
+    c = readout.coefficients(None)
+    present = [i for i, n in enumerate(ArkitNames.ALL) if np.abs(c[i]).max() > 0]
+    assert [ArkitNames.ALL[i] for i in present] == ["jawOpen", "mouthSmileLeft", "mouthSmileRight", "browInnerUp"]
+    for _ in range(5):  # any weights in [0, 1] of the four shapes come back
+        w = np.zeros(len(ArkitNames.ALL))
+        w[present] = rng.uniform(0, 1, len(present)) * (rng.uniform(size=len(present)) < 0.7)
+        got = readout.weights(readout.expression(w))
+        np.testing.assert_allclose(got, w, atol=1e-4)
+    # beyond the box: weights are clipped by the least squares, not after it
+    w = np.zeros(len(ArkitNames.ALL))
+    w[present[0]] = 1.6
+    got = readout.weights(readout.expression(w))
+    assert got[present[0]] == pytest.approx(1.0, abs=1e-6) and got.min() >= 0 and got.max() <= 1
+
+
+def test_read_fit_follows_the_identity(tiny_bundle_dir, rng):
+    model = FaceModel.load(tiny_bundle_dir)
+    readout = ArkitReadout(model.bundle)
+    shape = rng.normal(size=model.dims["shape"]).astype(np.float32)
+    exp = rng.normal(size=model.dims["exp"]).astype(np.float32)
+    face = model.evaluate(shape=shape, exp=exp, engine="numpy")
+    fit = read_fit(model.bundle, face.vertices, exp)
+    neutral = model.evaluate(shape=shape, engine="numpy").vertices
+    np.testing.assert_allclose(fit.neutral, neutral, atol=1e-4)
+    assert fit.weights.shape == (52,) and fit.weights.min() >= 0 and fit.weights.max() <= 1
+    # the read-out targets are the shapes moved onto this identity and projected
+    from fv_runtime.deformation_transfer import deformation_jacobians, transfer_offsets
+
+    jac = deformation_jacobians(model.bundle.array(Names.MEAN_SHAPE), neutral, model.triangles)
+    moved = transfer_offsets(jac, readout.shapes.astype(np.float64)).reshape(52, -1)
+    basis = model.bundle.array(Names.EXP_BASIS).astype(np.float64)
+    projected = moved @ basis.T @ basis  # the tiny basis has orthonormal rows
+    np.testing.assert_allclose(fit.targets().reshape(52, -1), projected, atol=1e-3 * np.abs(projected).max())
+
+
+def test_a_bundle_without_a_readout(tmp_path):
+    from fv_export.bundle_writer import write_base_bundle
+    from synthetic import tiny_model
+
+    bundle = load_bundle(write_base_bundle(tiny_model(), tmp_path / "bundle"))
+    assert not ArkitReadout.available(bundle) and read_fit(bundle, np.zeros((40, 3)), np.zeros(4)) is None
+    with pytest.raises(BundleError, match="no ARKit readout"):
+        ArkitReadout(bundle)
+
+
+def test_default_bundle_reads_each_ict_shape_as_itself():
+    """Every ICT shape that has an ARKit name, at weight 1 on the mean face, put into the model's
+    expression space, reads back as that name with weight near 1 and the others near 0."""
+    bundle = load_bundle(None)
+    if not ArkitReadout.available(bundle):
+        pytest.skip("the default bundle has no ARKit readout yet")
+    readout = ArkitReadout(bundle)
+    shapes = readout.shapes.astype(np.float64).reshape(52, -1)
+    basis, std = bundle.array(Names.EXP_BASIS).astype(np.float64), bundle.array(Names.EXP_STD)
+    for k, name in enumerate(readout.names):
+        if not shapes[k].any():
+            assert name == "tongueOut"
+            continue
+        exp = np.linalg.lstsq(basis.T, shapes[k], rcond=None)[0] / std
+        w = readout.weights(exp)
+        assert w[k] > 0.98, name
+        assert np.delete(w, k).max() < 0.02, (name, readout.names[int(np.argmax(np.delete(w, k)))])
