@@ -12,6 +12,7 @@ so they promise nothing about a power failure.
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import re
@@ -27,12 +28,12 @@ _BINARY = getattr(os, "O_BINARY", 0)  # Windows: no newline translation
 _TRIES = 100
 
 
-def _create_unique(path: Path, create: Callable[[Path], object]) -> tuple[Path, object]:
+def _create_unique(path: Path, create: Callable[[Path], object], tag: str = "") -> tuple[Path, object]:
     """Call ``create`` (which must fail with :class:`FileExistsError` on an existing name) on a
-    new hidden name ``.NAME.<random hex>`` beside ``path`` until it succeeds; returns the name and
-    what ``create`` returned."""
+    new hidden name ``.NAME.<tag><random hex>`` beside ``path`` until it succeeds; returns the
+    name and what ``create`` returned."""
     for _ in range(_TRIES):
-        name = path.with_name(f".{path.name}.{uuid.uuid4().hex[:12]}")
+        name = path.with_name(f".{path.name}.{tag}{uuid.uuid4().hex[:12]}")
         try:
             return name, create(name)
         except FileExistsError:
@@ -100,6 +101,41 @@ def _leftovers(final: Path) -> list[Path]:
     return sorted(final.parent / n for n in names if pattern.fullmatch(n))
 
 
+def _stage_tag() -> str:
+    """The start of this process's staging-folder names: ``tmp-<pid>-``."""
+    return f"tmp-{os.getpid()}-"
+
+
+def _process_gone(pid: int) -> bool:
+    """Whether no process ``pid`` runs on this machine (POSIX; elsewhere: never known)."""
+    if os.name != "posix" or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return True
+    except OSError:  # it exists, owned by another user
+        return False
+    return False
+
+
+def _remove_stale_stages(final: Path) -> None:
+    """Remove the staging folders ``.NAME.tmp-<pid>-<hex>`` beside ``final`` whose process no
+    longer runs: a writer killed (SIGKILL, a power cut) before it could clean up. Folders of
+    running processes -- a concurrent writer of the same output -- are left alone."""
+    pattern = re.compile(re.escape(f".{final.name}.tmp-") + r"(\d+)-[0-9a-f]+")
+    try:
+        names = os.listdir(final.parent)
+    except OSError:
+        return
+    for name in names:
+        m = pattern.fullmatch(name)
+        if m and _process_gone(int(m.group(1))):
+            log.info("removing %s, the unfinished output of process %s, which ended without cleaning up",
+                     final.parent / name, m.group(1))
+            shutil.rmtree(final.parent / name, ignore_errors=True)
+
+
 def _remove(path: Path) -> None:
     """Remove the folder (or file, or link) ``path``."""
     if path.is_dir() and not path.is_symlink():
@@ -108,28 +144,58 @@ def _remove(path: Path) -> None:
         os.unlink(path)
 
 
+#: what ``rename(tmp, final)`` fails with when another process put its folder at ``final`` first
+_TAKEN = {errno.EEXIST, errno.ENOTEMPTY, errno.ENOTDIR}
+
+
 def _swap_in(tmp: Path, final: Path) -> None:
     """Move the complete folder ``tmp`` to ``final``, replacing what is there.
+
+    Another process may replace ``final`` at the same time (two ``fit`` runs into one folder):
+    each rename is atomic, and a rename that finds ``final`` taken again (or already moved away)
+    is retried, so the last complete version wins and ``final`` is never a mix.
 
     Raises only when the new version did not take ``final``'s place: the old version is then
     moved back to ``final`` (should that fail too, it stays at its hidden name, logged as an
     error). Once the new version is at ``final``, a failure to remove the old one is logged,
     not raised.
     """
-    if not os.path.lexists(final):
-        os.rename(tmp, final)
-        return
-    old = _free_name(final, "old-")
-    os.rename(final, old)
+    moved: list[Path] = []  # the versions this call moved aside, oldest first
     try:
-        os.rename(tmp, final)
+        for _ in range(_TRIES):
+            if os.path.lexists(final):
+                old = _free_name(final, "old-")
+                try:
+                    os.rename(final, old)
+                except FileNotFoundError:  # another process moved it away meanwhile
+                    continue
+                moved.append(old)
+            try:
+                os.rename(tmp, final)
+                break
+            except OSError as exc:
+                if exc.errno not in _TAKEN:
+                    raise
+                log.debug("%s was taken by another writer meanwhile; replacing it again", final)
+        else:
+            raise FileExistsError(f"{final} was replaced by other writers {_TRIES} times while this one tried")
     except BaseException:
-        try:
-            os.rename(old, final)
-        except OSError as exc:
-            log.error("%s could not be put back after a failed replace (%s); its earlier version is "
-                      "kept at %s (rename it to %s to restore it)", final, exc, old, final.name)
+        if moved and not os.path.lexists(final):
+            last = moved.pop()  # the newest earlier version goes back (or stays, if that fails)
+            try:
+                os.rename(last, final)
+            except OSError as exc:
+                log.error("%s could not be put back after a failed replace (%s); its earlier version is "
+                          "kept at %s (rename it to %s to restore it)", final, exc, last, final.name)
+        for old in moved:  # versions that another writer's complete folder had already replaced
+            _remove_quietly(final, old)
         raise
+    for old in moved:
+        _remove_quietly(final, old)
+
+
+def _remove_quietly(final: Path, old: Path) -> None:
+    """Remove the earlier version ``old`` of ``final``; a failure is logged, not raised."""
     try:
         _remove(old)
     except OSError as exc:
@@ -151,6 +217,12 @@ def staged_directory(final: Path) -> Iterator[Path]:
       even that fail, it stays at its hidden name, which is logged as an error);
     - if removing the replaced old folder fails, the new content is in place and only a warning
       is logged: the old folder stays at its hidden name;
+    - the staging folder is ``.NAME.tmp-<pid>-<hex>``: hidden, so never taken for an output (a
+      folder listing, ``fit``'s inputs and ``ls`` skip it). A process killed outright (SIGKILL)
+      leaves it behind; the next ``staged_directory`` of the same ``final`` removes those whose
+      process no longer runs (POSIX; on other systems they stay, to be deleted by hand);
+    - two processes staging the same ``final`` at once end with one of their complete folders
+      at ``final`` (the last to finish), never a mix (:func:`_swap_in`);
     - a ``.NAME.old`` or ``.NAME.old-<hex>`` left by an earlier process (one that died between
       its two renames, when it may be the only copy of that version) is never deleted. When
       ``final`` is missing and such a folder is there, a warning names it. It is not moved back
@@ -165,7 +237,8 @@ def staged_directory(final: Path) -> Iterator[Path]:
             log.warning("%s does not exist, but %s holds an earlier version that an interrupted replace "
                         "moved aside; it is kept (rename it to %s to restore it, or delete it)",
                         final, left, final.name)
-    tmp, _ = _create_unique(final, lambda p: os.mkdir(p, 0o777))
+    _remove_stale_stages(final)
+    tmp, _ = _create_unique(final, lambda p: os.mkdir(p, 0o777), _stage_tag())
     try:
         yield tmp
         _swap_in(tmp, final)

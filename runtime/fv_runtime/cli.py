@@ -221,7 +221,8 @@ COMMANDS = {"fit": _cmd_fit, "info": _cmd_info, "sample": _cmd_sample, "transfer
 
 
 def main(argv: list[str] | None = None) -> int:
-    """Entry point; returns the exit status (0 ok, 1 a user-caused failure, 2 bad usage)."""
+    """Entry point; returns the exit status (0 ok, 1 a user-caused failure, 2 bad usage, 130
+    interrupted by Ctrl-C / SIGINT: the output being written is discarded, earlier ones stay)."""
     args = build_parser().parse_args(argv)
     setup_logging(args.verbose, args.quiet)
     try:
@@ -237,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         log.error("fv-runtime %s: error: %s", args.command, exc)
         return 1
+    except KeyboardInterrupt:
+        log.error("fv-runtime %s: interrupted; the unfinished output was discarded", args.command)
+        return 130
 
 
 if __name__ == "__main__":
