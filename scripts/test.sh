@@ -7,5 +7,5 @@ source scripts/venv.sh
 make_venv .venv
 install_egl
 install_gltf_validator .venv/npm
-.venv/bin/pip install -q -e ".[test]"
+.venv/bin/pip install -q -e ".[test,ray]"
 exec .venv/bin/python -m pytest -q "$@"

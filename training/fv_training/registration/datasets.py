@@ -83,7 +83,9 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
     if ray_address is not None:
         from ..ray_pool import ray_imap
 
-        pool, results = None, ray_imap(_register_one, jobs, ray_address, _worker_init, (bundle_obj.root, config))
+        # the default bundle: each node's own install (a path of this machine may not exist there)
+        root = None if bundle is None else bundle_obj.root
+        pool, results = None, ray_imap(_register_one, jobs, ray_address, _worker_init, (root, config))
     elif workers > 1:
         pool = mp.get_context("fork").Pool(workers, _worker_init, (bundle_obj.root, config))
         results = pool.imap(_register_one, jobs)

@@ -1,0 +1,169 @@
+"""Faces per second of batch fitting: the local ``fit`` loop against ``fit --ray`` with 1 and 2
+actors on this machine, in one run, and what Ray adds per face (docs/ray.md).
+
+    python benchmarks/batch_fit.py [--photos 8] [--stages base] [--bundle DIR] [--repeats 1]
+
+Photos: ``examples/face.jpg`` and mirrored and rescaled copies, written to a temporary folder.
+Every row fits all of them with the same options (the bundle's defaults but ``--stages``) into a
+fresh output folder and writes every output, and is timed by its wall clock:
+
+- ``local fit loop``: ``fv-runtime fit`` (in this process: bundle, Fitter, then the photos);
+- ``local loop, 1 thread``: the same loop with one onnxruntime thread a session (what an actor
+  of one CPU runs), for the overhead column;
+- ``ray, k actor(s)``: ``fv-runtime fit --ray --actors k`` on a local Ray instance of all the
+  machine's CPUs, started once before (its start is reported apart): the resume check, actor
+  start (bundle, sessions), scheduling and results;
+- ``ray, resume only``: the same command again, every folder complete: what skipping costs.
+
+There is no local process pool for fitting: ``--ray`` without ADDRESS is that pool. Also
+measured: the round trip of an empty actor call (the scheduler's share per photo) and the bytes
+written per face (what shared storage must take). Not a test: the numbers depend on the machine
+and on what else runs on it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import platform
+import shutil
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+import ray
+
+import fv_runtime
+from fv_runtime.bundle import load_bundle
+from fv_runtime.cli import main as fv_main
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fit_job import fit_photo
+from fv_runtime.fitting import Fitter
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "face.jpg"
+
+
+def make_photos(folder: Path, n: int) -> list[Path]:
+    """``n`` variants of the example: mirrored or not, scaled by 1, 0.9, 0.8, 0.7"""
+    img = cv2.imread(str(EXAMPLE))
+    paths = []
+    for k in range(n):
+        scale = 1.0 - 0.1 * (k // 2 % 4)
+        v = img[:, ::-1] if k % 2 else img
+        if scale != 1.0:
+            v = cv2.resize(v, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        paths.append(folder / f"face{k:02d}.jpg")
+        cv2.imwrite(str(paths[-1]), v, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return paths
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+class _Echo:
+    def call(self, x):
+        return x
+
+
+def call_overhead(n: int = 200) -> tuple[float, float]:
+    """Seconds per empty actor call: one at a time (round trip), and 2 in flight (pipelined)."""
+    actor = ray.remote(num_cpus=1)(_Echo).remote()
+    ray.get(actor.call.remote(0))
+    t0 = time.perf_counter()
+    for k in range(n):
+        ray.get(actor.call.remote(k))
+    serial = (time.perf_counter() - t0) / n
+    t0 = time.perf_counter()
+    ray.get([actor.call.remote(k) for k in range(n)])
+    piped = (time.perf_counter() - t0) / n
+    ray.kill(actor)
+    return serial, piped
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--photos", type=int, default=8)
+    parser.add_argument("--stages", default="base")
+    parser.add_argument("--bundle", default=None)
+    parser.add_argument("--repeats", type=int, default=1, help="best of this many runs per row")
+    args = parser.parse_args()
+    logging.basicConfig(level=logging.WARNING)
+    load_before = os.getloadavg()[0]
+    root = Path(tempfile.mkdtemp(prefix="fv_batch_bench_"))
+    try:
+        (root / "photos").mkdir()
+        photos = make_photos(root / "photos", args.photos)
+        common = ["-q", "fit", *map(str, photos), "--stages", args.stages]
+        if args.bundle:
+            common += ["--bundle", args.bundle]
+        n = len(photos)
+        rows: list[tuple[str, float]] = []
+
+        def best(label, fn):
+            times = []
+            for r in range(args.repeats):
+                times.append(timed(lambda: fn(root / f"out_{len(rows)}_{r}")))
+            rows.append((label, min(times)))
+
+        def local(out):
+            assert fv_main([*common, "-o", str(out)]) == 0
+
+        def local_1thread(out):
+            bundle = load_bundle(args.bundle)
+            bundle.threads = 1
+            fitter = Fitter(bundle, FitConfig(stages=args.stages))
+            for p in photos:
+                fit_photo(fitter, p, out / p.stem, ("obj", "glb"))
+
+        best("local fit loop", local)
+        best("local loop, 1 thread", local_1thread)
+        t_init = timed(lambda: ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False,
+                                        configure_logging=False))
+        serial, piped = call_overhead()
+        for k in (1, 2):
+            def on_ray(out, k=k):
+                assert fv_main([*common, "-o", str(out), "--ray", "--actors", str(k)]) == 0
+                on_ray.last = out
+            best(f"ray, {k} actor{'s' if k > 1 else ''}", on_ray)
+        last = on_ray.last
+        t_resume = timed(lambda: fv_main([*common, "-o", str(last), "--ray"]))
+        ray.shutdown()
+        per_face_bytes = sum(f.stat().st_size for f in last.rglob("*") if f.is_file()) / n
+        files_per_face = sum(1 for f in last.rglob("*") if f.is_file()) / n
+
+        print(f"machine   {platform.machine()} {platform.processor() or ''} {os.cpu_count()} cores, "
+              f"{platform.system()} {platform.release()}")
+        print(f"versions  python {platform.python_version()}, fv {fv_runtime.__version__}, numpy {np.__version__}, "
+              f"onnxruntime {ort.__version__}, ray {ray.__version__}")
+        print(f"load      1-minute load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after "
+              f"(others' work on the same cores slows every row)")
+        print(f"workload  {n} photos ({EXAMPLE.name}, mirrored and rescaled), --stages {args.stages}, the bundle's "
+              f"default iterations, every output written; best of {args.repeats}")
+        print()
+        base = rows[0][1]
+        print(f"| {'run':<22} | {'seconds':>7} | {'faces/s':>7} | {'s/face':>6} | {'vs local loop':>13} |")
+        print(f"|{'-' * 24}|{'-' * 9}:|{'-' * 9}:|{'-' * 8}:|{'-' * 15}:|")
+        for label, t in rows:
+            print(f"| {label:<22} | {t:7.2f} | {n / t:7.2f} | {t / n:6.3f} | {base / t:12.2f}x |")
+        print(f"| {'ray, resume only':<22} | {t_resume:7.2f} | {'':>7} | {t_resume / n:6.3f} | {'':>13} |")
+        print("| local process pool     |       - |       - |      - | none for fit: --ray without ADDRESS is it |")
+        one_thread, ray1 = rows[1][1], rows[2][1]
+        print()
+        print(f"ray.init (local instance, {os.cpu_count()} CPUs): {t_init:.2f} s, once per run")
+        print(f"Ray's overhead per face (ray 1 actor - local loop 1 thread, / {n}): {(ray1 - one_thread) / n * 1000:.0f} ms "
+              f"(actor start and the resume check included)")
+        print(f"empty actor call: {serial * 1000:.2f} ms round trip, {piped * 1000:.2f} ms pipelined")
+        print(f"written per face: {per_face_bytes / 1e6:.2f} MB in {files_per_face:.0f} files")
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    main()
