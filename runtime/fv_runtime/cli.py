@@ -1,4 +1,4 @@
-"""The ``fv-runtime`` command line: ``fit``, ``info``, ``sample`` and ``transfer``."""
+"""The ``fv-runtime`` command line: ``fit``, ``track``, ``info``, ``sample`` and ``transfer``."""
 
 from __future__ import annotations
 
@@ -16,10 +16,11 @@ from .fit_config import IMPLS, STAGES, FitConfig
 from .image_io import ImageError
 from .logs import setup_logging
 from .model import FaceModel, ParameterError
+from .video_io import VideoError
 
 log = logging.getLogger("fv_runtime")
 
-USER_ERRORS = (BundleError, ConfigError, ParameterError, ImageError, NoFaceError)
+USER_ERRORS = (BundleError, ConfigError, ParameterError, ImageError, NoFaceError, VideoError)
 #: failures of one photo reported by their message alone: a bad photo, or its outputs could not be written
 PHOTO_ERRORS = (ImageError, NoFaceError, ParameterError, OSError)
 #: fit options on the command line: FitConfig field -> (type, metavar, help)
@@ -34,6 +35,16 @@ FIT_OPTIONS = {
     "detail_iterations": (int, "N", "Adam steps of phase 2 (G_detail's z and noise; 0 skips it)"),
     "exp_iterations": (int, "N", "Adam steps of phase 3 (G_exp's z and noise; 0 skips it)"),
 }
+
+
+#: track options: (flag, type, metavar, help); the TrackConfig field is the flag's name
+TRACK_OPTIONS = (
+    ("--detect-every", int, "N", "also run the face detector every N frames while tracking (default 0: only when lost)"),
+    ("--keyframes", int, "K", "frames the identity is fitted on, spread over yaw and pitch (default 5)"),
+    ("--keyframe-window", int, "N", "pick the keyframes among the first N frames with a face (default 60)"),
+    ("--frame-iterations", int, "N", "Adam steps of each frame's expression and pose fit (default 10)"),
+    ("--fps", float, "F", "frames per second (default: the video's; a folder of frames: 30)"),
+)
 
 
 def _add_bundle(p: argparse.ArgumentParser) -> None:
@@ -73,11 +84,28 @@ def build_parser() -> argparse.ArgumentParser:
                    help="with --ray: CPUs (onnxruntime threads) per actor (default 1)")
     p.add_argument("--ray-cpus", type=int, default=None, metavar="N",
                    help="with --ray and no ADDRESS: CPUs of the local Ray instance (default: all)")
+    p.add_argument("--same-person", action="store_true",
+                   help="the photos show one person: fit one identity to all of them (OUT/identity/; docs/multi_view.md)")
+    p.add_argument("--joint-iterations", type=int, default=None, metavar="N",
+                   help="with --same-person: Adam steps of the joint stage (default 40)")
     defaults = FitConfig()
     for name, (kind, metavar, text) in FIT_OPTIONS.items():
         default = getattr(defaults, name)
         p.add_argument(f"--{name.replace('_', '-')}", type=kind, default=None, metavar=metavar,
                        help=f"{text} (default {default})" if default is not None else text)
+
+    p = sub.add_parser("track", help="track a face through a video: per-frame pose, expression, ARKit weights, overlay")
+    p.add_argument("source", metavar="VIDEO", help="a video file (anything OpenCV reads) or a folder of frames")
+    p.add_argument("-o", "--out", metavar="DIR", required=True, help="output folder (docs/tracking.md)")
+    _add_bundle(p)
+    for flag, kind, metavar, text in TRACK_OPTIONS:
+        p.add_argument(flag, type=kind, default=None, metavar=metavar, help=text)
+    p.add_argument("--no-smooth", dest="smooth", action="store_false", default=None,
+                   help="write the per-frame fits as they are, without the One-Euro filter")
+    p.add_argument("--no-overlay", dest="overlay", action="store_false", default=None, help="do not write overlay.mp4")
+    p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
+                   help="track MediaPipe's landmarks as they are, without the bundle's landmark refiner")
+    p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
 
     p = sub.add_parser("info", help="print a bundle's dimensions, provenance and sizes")
     _add_bundle(p)
@@ -185,6 +213,10 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         from .batch import run_batch
 
         return run_batch(args, config, formats)
+    if args.same_person:
+        from .multi_view_outputs import run_same_person
+
+        return run_same_person(args, config, formats)
     paths = expand_inputs(args.images)
     fitter = Fitter(args.bundle, config)
     out_root = Path(args.out)
@@ -217,7 +249,28 @@ def _cmd_fit(args: argparse.Namespace) -> int:
     return 1 if failures else 0
 
 
-COMMANDS = {"fit": _cmd_fit, "info": _cmd_info, "sample": _cmd_sample, "transfer": _cmd_transfer}
+def _cmd_track(args: argparse.Namespace) -> int:
+    from .fitting import Fitter
+    from .progress import TrackProgress
+    from .track import Tracker
+    from .track_config import TrackConfig
+    from .video_io import open_frames
+
+    config = TrackConfig.from_options(smooth=args.smooth, overlay=args.overlay,
+                                      **{f[2:].replace("-", "_"): getattr(args, f[2:].replace("-", "_"))
+                                         for f, *_ in TRACK_OPTIONS})
+    fitter = Fitter(args.bundle, FitConfig.from_options(stages="base", impl=args.impl,
+                                                        refine_landmarks=args.refine_landmarks))
+    source = open_frames(args.source, config.fps)
+    progress = TrackProgress(source.name, enabled=not args.quiet)
+    try:
+        Tracker(fitter, config, progress).run(source, args.out)
+    finally:
+        progress.close()
+    return 0
+
+
+COMMANDS = {"fit": _cmd_fit, "track": _cmd_track, "info": _cmd_info, "sample": _cmd_sample, "transfer": _cmd_transfer}
 
 
 def main(argv: list[str] | None = None) -> int:

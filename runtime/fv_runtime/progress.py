@@ -111,3 +111,43 @@ class BatchProgress:
             self.stream.write("\n")
             self.stream.flush()
             self._drawn = False
+
+
+class TrackProgress:
+    """Progress of ``fv-runtime track``: a callback ``(pass_name, frames_done, fps)``. On a
+    terminal it redraws one line (``clip.mp4  track  120 frames  14.2 frames/s``); elsewhere it
+    logs an INFO line at most every ``every_s`` seconds.
+
+    Args:
+        label: the video's name; stream, enabled: as for :class:`FitProgress`.
+    """
+
+    def __init__(self, label: str, stream=None, enabled: bool = True, every_s: float = 10.0):
+        self.label = label
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.every_s = every_s
+        self._last = time.monotonic()
+        self._drawn = False
+
+    def __call__(self, name: str, frames: int, fps: float) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        text = f"{self.label}  {name:<9} {frames:>6} frames  {fps:6.1f} frames/s"
+        if self.tty:
+            if now - self._last > 0.1:
+                self.stream.write(f"\r{text}   ")
+                self.stream.flush()
+                self._last, self._drawn = now, True
+        elif now - self._last >= self.every_s:
+            log.info("%s", text)
+            self._last = now
+
+    def close(self) -> None:
+        """End the line."""
+        if self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = False

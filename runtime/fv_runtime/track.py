@@ -1,0 +1,275 @@
+"""Video tracking (``fv-runtime track``; docs/tracking.md): per-frame head pose and expression of
+one face, with one identity for the whole video.
+
+Two passes over the frames:
+
+1. **identity**: the landmarks are tracked (:class:`~fv_runtime.face_tracking.LandmarkTracker`)
+   over the first ``keyframe_window`` frames with a face; each gets a rough head pose
+   (``solvePnP`` on the mean face) and :class:`~fv_runtime.face_tracking.KeyframePicker` keeps
+   ``keyframes`` of them spread over yaw and pitch; the identity (shape, albedo) is fitted on
+   them (:func:`fit_identity`) and then held for the whole video: the expression coefficients of
+   every frame are then offsets of one face, ``identity/`` is the face every frame's expression
+   applies to, and nothing pops when a new view arrives. (Updating it as views arrive would
+   change the meaning of the frames already written.)
+2. **frames**: the landmarks are tracked again from the first frame; each frame with a face
+   fits expression and pose (:func:`fit_frame`: ``frame_iterations`` landmark steps, the
+   identity held, warm-started from the previous frame's expression, the pose from ``solvePnP``
+   on the current model), smoothed by a One-Euro filter (:mod:`fv_runtime.one_euro`) whose
+   memory is cleared when the face is lost, and written (:mod:`fv_runtime.track_outputs`).
+
+Everything is written into a staged folder (:func:`~fv_runtime.atomic.staged_directory`): an
+interrupted or failed track leaves no partial output folder.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .arkit import readout_of
+from .atomic import staged_directory
+from .camera import model_to_screen
+from .contract import Names
+from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker
+from .fit_outputs import write_fit_outputs
+from .fit_result import FitResult, StageReport
+from .fitting import Fitter, initial_pose, run_stage
+from .image_io import as_rgb_image
+from .one_euro import OneEuroFilter
+from .quality import assess_quality
+from .track_config import TrackConfig
+from .track_outputs import IDENTITY_DIR, TrackFiles, frame_record, overlay_frame
+from .video_io import FrameSource, VideoError
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Identity:
+    """The face a video's frames are fitted with.
+
+    Attributes:
+        shape: ``[n_shape] float32``; tex: ``[n_tex] float32``; light ``[27]`` (of the fit).
+        neutral: ``[n_vertices, 3] float32`` the neutral face (model frame).
+        result: the fit it came from, with the expression removed (``identity/`` is written from
+            it); image: ``[H, W, 3] uint8`` that fit's frame.
+        keyframes: indices of the frames it was fitted on; method: how (``"single keyframe"``).
+    """
+
+    shape: np.ndarray
+    tex: np.ndarray
+    light: np.ndarray
+    neutral: np.ndarray
+    result: FitResult
+    image: np.ndarray
+    keyframes: tuple[int, ...]
+    method: str
+
+
+@dataclass(frozen=True)
+class TrackSummary:
+    """What a track did: frames read, frames with a face, detector runs (second pass), the
+    identity's keyframes, seconds of each pass and frames per second of the second."""
+
+    frames: int
+    faces: int
+    detector_runs: int
+    keyframes: tuple[int, ...]
+    identity_s: float
+    frames_s: float
+
+    @property
+    def fps(self) -> float:
+        return self.frames / max(self.frames_s, 1e-9)
+
+
+def fit_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
+    """The identity of a video from its keyframes (most frontal first).
+
+    For now the single-photo base fit of the most frontal keyframe (shape and albedo free, its
+    expression removed). The joint fit over all keyframes, :func:`fv_runtime.multi_view.fit_same_person`
+    (issue 18 item 1), replaces it here when it lands: the one switch."""
+    return _single_keyframe_identity(fitter, keyframes)
+
+
+def _single_keyframe_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
+    key = keyframes[0]
+    image = as_rgb_image(key.rgb, f"frame {key.index}")
+    fitted = fitter.fit_face(image, key.face)
+    params = {**fitted.params, "exp": np.zeros_like(fitted.params["exp"])}
+    neutral = fitter.model.evaluate(params["shape"], None, params["tex"])
+    result = dataclasses.replace(fitted, params=params, vertices=neutral.vertices, colours=neutral.colours)
+    return Identity(params["shape"], params["tex"], params["light"], neutral.vertices, result, key.rgb,
+                    (key.index,), "single keyframe")
+
+
+def _landmark_points(fitter: Fitter, vertices: np.ndarray) -> np.ndarray:
+    return (vertices[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
+
+
+def rough_pose(fitter: Fitter, rgb: np.ndarray, face) -> tuple[float, float]:
+    """``(yaw, pitch)`` degrees of a face from ``solvePnP`` on the mean face's landmarks (the fit's
+    starting pose): what keyframes are picked by."""
+    view = fitter.prepare_view(rgb, face)
+    use = fitter.lm_weight >= np.median(fitter.lm_weight)
+    points = _landmark_points(fitter, fitter.model.evaluate().vertices)
+    pose = initial_pose(points[use], view.target[use], view.camera)
+    return float(np.degrees(pose[1])), float(np.degrees(pose[0]))
+
+
+def fit_frame(fitter: Fitter, rgb: np.ndarray, face, shape: np.ndarray, exp: np.ndarray, iterations: int
+              ) -> tuple[dict[str, np.ndarray], StageReport, object]:
+    """Expression and pose of one frame's ``face`` with the identity ``shape`` held.
+
+    The pose starts from ``solvePnP`` between the current model's landmarks (``shape`` with the
+    starting expression ``exp``, the previous frame's) and the frame's, so fast head motion does
+    not have to be caught up by the optimiser; then ``iterations`` Adam steps of the landmark
+    stage move expression and pose. Returns the parameters (``shape``, ``exp``, ``pose``), the
+    stage's report and the frame's :class:`~fv_runtime.fitting.PhotoView`."""
+    view = fitter.prepare_view(rgb, face)
+    use = fitter.lm_weight >= np.median(fitter.lm_weight)
+    points = _landmark_points(fitter, fitter.model.evaluate(shape, exp).vertices)
+    params = {"shape": np.array(shape, np.float32), "exp": np.array(exp, np.float32),
+              "pose": initial_pose(points[use], view.target[use], view.camera)}
+    feeds = fitter.landmark_feeds(view.target, view.depth, view.camera)
+
+    def step(p, it):
+        loss, grads, _ = fitter.landmark_gradient(feeds, p)
+        return loss, grads, ()
+
+    report, _ = run_stage(Names.FIT_LANDMARKS, step, params, fitter._lr(("shape", "exp", "pose")), iterations,
+                          fitter.config.divergence_factor, lambda it: ("shape",))
+    return params, report, view
+
+
+class Tracker:
+    """Tracks one face through a :class:`~fv_runtime.video_io.FrameSource`.
+
+    Args:
+        fitter: the :class:`~fv_runtime.fitting.Fitter` (its config fits the identity; phases 2
+            and 3 are never run).
+        config: a :class:`~fv_runtime.track_config.TrackConfig`.
+        progress: ``progress(pass_name, frames_done, fps)`` after each frame, or ``None``.
+    """
+
+    def __init__(self, fitter: Fitter, config: TrackConfig | None = None, progress=None):
+        self.fitter = fitter
+        self.config = config or TrackConfig()
+        self.progress = progress
+        self.readout = readout_of(fitter.bundle)
+        if self.readout is None:
+            log.warning("bundle %s has no ARKit readout: arkit.csv gets the head rotation only "
+                        "(fv-export arkit adds one)", fitter.bundle.root)
+
+    def _tick(self, name: str, done: int, t0: float) -> None:
+        if self.progress:
+            self.progress(name, done, done / max(time.perf_counter() - t0, 1e-9))
+
+    def pick_keyframes(self, source: FrameSource) -> list[Keyframe]:
+        """The first pass: keyframes among the first ``keyframe_window`` frames with a face.
+
+        Raises:
+            VideoError: no frame has a face."""
+        c = self.config
+        tracker = LandmarkTracker(self.fitter, c.detect_every, c.presence_threshold)
+        picker = KeyframePicker(c.keyframes)
+        seen = 0
+        t0 = time.perf_counter()
+        for index, rgb in source:
+            face, _ = tracker(rgb, f"frame {index}")
+            if face is not None:
+                yaw, pitch = rough_pose(self.fitter, rgb, face)
+                picker.offer(Keyframe(index, rgb, face, yaw, pitch))
+                seen += 1
+            self._tick("keyframes", index + 1, t0)
+            if seen >= c.keyframe_window:
+                break
+        if not picker.kept:
+            raise VideoError(f"no face found in any frame of {source.path}")
+        frames = picker.frames()
+        log.info("%s: keyframes %s (yaw/pitch %s degrees) from %d frame(s) with a face", source.name,
+                 [f.index for f in frames], [(round(f.yaw), round(f.pitch)) for f in frames], seen)
+        return frames
+
+    def run(self, source: FrameSource, out: Path | str, formats=("obj", "glb")) -> TrackSummary:
+        """Track ``source`` and write ``out`` (replacing it only once complete).
+
+        Raises:
+            VideoError: unreadable frames, or no face in any frame (nothing is written)."""
+        fitter, c = self.fitter, self.config
+        t0 = time.perf_counter()
+        identity = fit_identity(fitter, self.pick_keyframes(source))
+        identity_s = time.perf_counter() - t0
+        coefficients = None if self.readout is None else self.readout.coefficients(identity.neutral)
+        pose_filter = OneEuroFilter(c.min_cutoff, [c.beta_angle] * 3 + [c.beta_translation] * 3, c.d_cutoff)
+        exp_filter = OneEuroFilter(c.min_cutoff, c.beta_exp, c.d_cutoff)
+        tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
+        zero_exp = np.zeros(fitter.model.dims["exp"], np.float32)
+        camera = fitter.camera(*source.size)
+        frames = faces = 0
+        with staged_directory(Path(out)) as stage:
+            quality = assess_quality(identity.result, identity.image)
+            write_fit_outputs(stage / IDENTITY_DIR, identity.result, identity.image, fitter.model, fitter.config.impl,
+                              fitter.config.texture_size, formats, quality)
+            t1 = time.perf_counter()
+            with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
+                exp = zero_exp
+                for index, rgb in source:
+                    seconds = index / source.fps
+                    face, how = tracker(rgb, f"frame {index}")
+                    frames += 1
+                    if face is None:
+                        pose_filter.reset()
+                        exp_filter.reset()
+                        exp = zero_exp
+                        files.write(frame_record(index, seconds, how), rgb if c.overlay else None)
+                        self._tick("track", frames, t1)
+                        continue
+                    faces += 1
+                    params, report, _ = fit_frame(fitter, rgb, face, identity.shape, exp, c.frame_iterations)
+                    exp = params["exp"].copy()
+                    pose, exp_out = params["pose"], params["exp"]
+                    if c.smooth:
+                        pose = pose_filter(pose, seconds).astype(np.float32)
+                        exp_out = exp_filter(exp_out, seconds).astype(np.float32)
+                    vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
+                    result = self._frame_result(face, identity, params, pose, exp_out, vertices, camera,
+                                                report, index, source.size)
+                    arkit = None if coefficients is None else self.readout.as_dict(
+                        self.readout.weights(exp_out, coefficients=coefficients))
+                    record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
+                                          result.landmark_error(), report.loss_end)
+                    overlay = (overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl)
+                               if c.overlay else None)
+                    files.write(record, overlay)
+                    self._tick("track", frames, t1)
+            frames_s = time.perf_counter() - t1
+        summary = TrackSummary(frames, faces, tracker.detector_runs, identity.keyframes, identity_s, frames_s)
+        log.info("%s: %d frame(s), %d with a face, detector on %d; %.1f frames/s; wrote %s", source.name, frames,
+                 faces, tracker.detector_runs, summary.fps, out)
+        return summary
+
+    def _frame_result(self, face, identity, params, pose, exp, vertices, camera, report, index, size):
+        """The :class:`FitResult` of one frame (smoothed parameters) for its quality block."""
+        fitter = self.fitter
+        lm2d = model_to_screen_points(fitter, vertices, pose, camera)
+        return FitResult(
+            image_name=f"frame {index}", image_size=tuple(size),
+            params={"shape": identity.shape, "exp": exp, "tex": identity.tex, "pose": pose, "light": identity.light},
+            camera=camera, vertices=vertices, colours=identity.result.colours,
+            landmarks_mediapipe=(face.landmarks[:, :2] + np.float32(0.5)).astype(np.float32),
+            landmarks_refined=None if face.refined is None else (face.refined[:, :2] + np.float32(0.5)).astype(np.float32),
+            landmarks_fitted=lm2d, landmark_weight=np.asarray(fitter.lm_weight, np.float32),
+            detection_score=float(face.detection.score), presence=float(face.presence), stages=(report,),
+            config=fitter.resolved_config(), bundle_sha256=fitter.bundle.sha256)
+
+
+def model_to_screen_points(fitter: Fitter, vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray) -> np.ndarray:
+    """``[468, 2] float32`` the model's landmarks of ``vertices`` projected with ``pose`` and the
+    frame's ``camera`` (continuous image pixels)."""
+    return model_to_screen(_landmark_points(fitter, vertices), pose, camera)[:, :2].astype(np.float32)

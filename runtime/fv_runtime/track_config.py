@@ -1,0 +1,87 @@
+"""The validated options of ``fv-runtime track`` (docs/tracking.md): :class:`TrackConfig`.
+
+The identity fit on the keyframes uses the command's :class:`~fv_runtime.fit_config.FitConfig`
+(its landmark and photometric steps); the per-frame fits use ``frame_iterations`` landmark steps
+with the identity held. Smoothing: a One-Euro filter (:mod:`fv_runtime.one_euro`) per group of
+parameters, ``beta`` in Hz per (unit / s) of that group (radians, model units, unit-variance
+coefficients).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
+
+from .config import ConfigError
+
+
+@dataclass(frozen=True)
+class TrackConfig:
+    """Options of a track.
+
+    Attributes:
+        detect_every: run the face detector on every N-th frame since it last ran even while
+            the landmarks are tracked (0: only when the track is lost).
+        presence_threshold: landmark-model face presence under which the track is lost.
+        keyframes: frames the identity is fitted on (spread over yaw and pitch).
+        keyframe_window: the keyframes are picked among the first this many frames with a face.
+        frame_iterations: Adam steps of each frame's expression-and-pose fit.
+        smooth: smooth pose and expression with the One-Euro filter.
+        min_cutoff: Hz, the filter's cutoff on a still face.
+        beta_angle, beta_translation, beta_exp: the filter's speed coefficients of the head
+            angles, the head translation and the expression coefficients.
+        d_cutoff: Hz, the cutoff of the filter's speed estimate.
+        fps: frames per second (``None``: the video's; a folder of frames: 30).
+        overlay: write ``overlay.mp4``.
+    """
+
+    detect_every: int = 0
+    presence_threshold: float = 0.5
+    keyframes: int = 5
+    keyframe_window: int = 60
+    frame_iterations: int = 10
+    smooth: bool = True
+    min_cutoff: float = 1.0
+    beta_angle: float = 5.0
+    beta_translation: float = 0.5
+    beta_exp: float = 1.0
+    d_cutoff: float = 1.0
+    fps: float | None = None
+    overlay: bool = True
+
+    def __post_init__(self) -> None:
+        ints = {"detect_every": (0, 10**6), "keyframes": (1, 64), "keyframe_window": (1, 10**6),
+                "frame_iterations": (1, 10000)}
+        for name, (lo, hi) in ints.items():
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ConfigError(f"{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {v!r}")
+        positive = ("min_cutoff", "d_cutoff")
+        for name in ("presence_threshold", "min_cutoff", "beta_angle", "beta_translation", "beta_exp", "d_cutoff"):
+            v = getattr(self, name)
+            if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0
+                    or (name in positive and v == 0)):
+                need = "a positive number" if name in positive else "a non-negative number"
+                raise ConfigError(f"{name.replace('_', '-')} must be {need}, got {v!r}")
+        if not self.presence_threshold <= 1:
+            raise ConfigError(f"presence-threshold must be in [0, 1], got {self.presence_threshold!r}")
+        if self.fps is not None and (not isinstance(self.fps, (int, float)) or isinstance(self.fps, bool)
+                                     or not math.isfinite(self.fps) or not 0 < self.fps <= 1000):
+            raise ConfigError(f"fps must be a number in (0, 1000], got {self.fps!r}")
+        for name in ("smooth", "overlay"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
+
+    @staticmethod
+    def from_options(**options: Any) -> TrackConfig:
+        """Build from CLI options (``None`` = not given = the default); unknown names raise
+        :class:`ConfigError`."""
+        known = {f.name for f in fields(TrackConfig)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ConfigError(f"unknown track option(s): {', '.join(unknown)}")
+        return TrackConfig(**{k: v for k, v in options.items() if v is not None})
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)

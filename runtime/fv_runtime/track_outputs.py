@@ -1,0 +1,125 @@
+"""The files ``fv-runtime track`` writes into its (staged) output folder (docs/tracking.md):
+
+- ``params.jsonl``: one JSON object per frame (:func:`frame_record`);
+- ``arkit.csv``: Live Link Face's CSV layout (:data:`LIVE_LINK_COLUMNS`): ``Timecode``,
+  ``BlendShapeCount`` (61), ARKit's 52 blendshapes in that app's order and capitalisation, then
+  ``HeadYaw, HeadPitch, HeadRoll`` and the six eye angles, one row per frame;
+- ``overlay.mp4``: each frame with the fitted mesh shaded grey over it (:func:`overlay_frame`).
+
+The identity (``identity/``) is written by :func:`fv_runtime.fit_outputs.write_fit_outputs`.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import numpy as np
+
+from .camera import euler_to_matrix, model_to_screen
+from .contract import ArkitNames
+from .render import render_colours, vertex_normals
+from .video_io import OverlayWriter
+
+PARAMS_JSONL, ARKIT_CSV, OVERLAY_MP4, IDENTITY_DIR = "params.jsonl", "arkit.csv", "overlay.mp4", "identity"
+#: Live Link Face's column names after ``Timecode,BlendShapeCount``: ARKit's blendshapes
+#: (:data:`~fv_runtime.contract.ArkitNames.ALL`, capitalised) and the head and eye rotations
+LIVE_LINK_COLUMNS = tuple(n[0].upper() + n[1:] for n in ArkitNames.ALL) + (
+    "HeadYaw", "HeadPitch", "HeadRoll", "LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll",
+    "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+LIVE_LINK_HEADER = ("Timecode", "BlendShapeCount") + LIVE_LINK_COLUMNS
+OVERLAY_OPACITY = 0.6
+
+
+def timecode(seconds: float, fps: float) -> str:
+    """Live Link Face's ``HH:MM:SS:FF.mmm`` (hours, minutes, seconds, frame within the second at
+    ``fps``, and the frame's fraction in thousandths) of a time in seconds from the start."""
+    whole = int(np.floor(seconds + 1e-9))
+    frames = (seconds - whole) * fps
+    ff = int(np.floor(frames + 1e-6))
+    fraction = int(round((frames - ff) * 1000)) % 1000
+    h, rest = divmod(whole, 3600)
+    m, s = divmod(rest, 60)
+    return f"{h:02d}:{m:02d}:{s:02d}:{ff:02d}.{fraction:03d}"
+
+
+def csv_row(record: dict, fps: float) -> list[str]:
+    """The ``arkit.csv`` row of a :func:`frame_record`: blendshape cells empty where the bundle has
+    no ARKit readout; every value cell empty on a frame without a face; eye angles 0 (no gaze is
+    fitted); head angles in radians (``HeadYaw`` = ry, ``HeadPitch`` = rx, ``HeadRoll`` = rz of
+    the fitted pose, docs/fitting.md's conventions)."""
+    row = [timecode(record["time"], fps), str(len(LIVE_LINK_COLUMNS))]
+    if not record["face"]:
+        return row + [""] * len(LIVE_LINK_COLUMNS)
+    arkit = record.get("arkit")
+    row += [f"{arkit[n]:.5f}" for n in ArkitNames.ALL] if arkit else [""] * len(ArkitNames.ALL)
+    rx, ry, rz = record["pose"][:3]
+    return row + [f"{ry:.6f}", f"{rx:.6f}", f"{rz:.6f}"] + ["0"] * 6
+
+
+def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray,
+                  triangles: np.ndarray, impl: str = "egl") -> np.ndarray:
+    """``rgb [H, W, 3] uint8`` with the mesh (``vertices [n, 3]`` model frame, ``pose [6]``,
+    ``camera (f, cx, cy)`` of the frame) shaded grey at :data:`OVERLAY_OPACITY` over it."""
+    h, w = rgb.shape[:2]
+    screen = model_to_screen(vertices, pose, camera)
+    normals = (vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
+    grey = render_colours(screen, triangles, w, h, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+    out = rgb.copy()
+    on = grey[..., 3] > 0
+    out[on] = np.round(OVERLAY_OPACITY * grey[on, :3] + (1 - OVERLAY_OPACITY) * rgb[on]).astype(np.uint8)
+    return out
+
+
+def _floats(values, digits: int = 6) -> list:
+    return [round(float(v), digits) for v in np.asarray(values).reshape(-1)]
+
+
+def frame_record(index: int, time: float, how: str, pose=None, exp=None, arkit=None, quality=None,
+                 landmark_error_px=None, loss=None) -> dict:
+    """One line of ``params.jsonl``: ``frame``, ``time`` (s), ``face`` (whether one was
+    found), ``landmarks`` (``"detector"``, ``"tracked"`` or ``"none"``), and for a frame with a
+    face the smoothed ``pose`` ``[6]`` (also ``euler_deg``), ``exp`` ``[n_exp]``, ``arkit``
+    (``{name: weight}`` or ``null`` without a readout), ``quality``
+    (:func:`~fv_runtime.quality.assess_quality`), ``landmark_error_px`` and ``loss`` of the
+    unsmoothed fit."""
+    record = {"frame": int(index), "time": round(float(time), 6), "face": pose is not None, "landmarks": how}
+    if pose is not None:
+        record.update({"pose": _floats(pose), "euler_deg": _floats(np.degrees(np.asarray(pose)[:3]), 3),
+                       "exp": _floats(exp, 5), "arkit": arkit, "quality": quality,
+                       "landmark_error_px": round(float(landmark_error_px), 3), "loss": float(f"{loss:.6g}")})
+    return record
+
+
+class TrackFiles:
+    """``params.jsonl``, ``arkit.csv`` and (with ``overlay``) ``overlay.mp4`` in ``folder``,
+    written frame by frame; a context manager (the files are closed on exit)."""
+
+    def __init__(self, folder: Path, fps: float, size: tuple[int, int], overlay: bool = True):
+        folder = Path(folder)
+        self.fps = fps
+        self._jsonl = open(folder / PARAMS_JSONL, "w", encoding="utf-8", newline="\n")
+        self._csv_file = open(folder / ARKIT_CSV, "w", encoding="utf-8", newline="")
+        self._csv = csv.writer(self._csv_file, lineterminator="\n")
+        self._csv.writerow(LIVE_LINK_HEADER)
+        self._video = OverlayWriter(folder / OVERLAY_MP4, fps, size) if overlay else None
+
+    def write(self, record: dict, overlay: np.ndarray | None = None) -> None:
+        """Write one frame's record (and its overlay image, ``[H, W, 3] uint8``)."""
+        self._jsonl.write(json.dumps(record) + "\n")
+        self._csv.writerow(csv_row(record, self.fps))
+        if self._video is not None:
+            self._video.write(overlay)
+
+    def close(self) -> None:
+        for f in (self._jsonl, self._csv_file):
+            f.close()
+        if self._video is not None:
+            self._video.close()
+
+    def __enter__(self) -> TrackFiles:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
