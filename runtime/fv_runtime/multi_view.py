@@ -1,0 +1,336 @@
+"""One identity from many photos of one person (issue 18; method and numbers: docs/multi_view.md).
+
+:func:`fit_same_person` fits one ``shape`` and one ``tex`` to every photo, with an expression,
+pose and light per photo:
+
+1. phase 1 on each photo alone (:meth:`Fitter.fit_base`, as ``fit`` does);
+2. a joint stage: Adam over ``[shape, tex, exp_k, pose_k, light_k]`` on the summed loss of all
+   views. Each step calls the bundle's single-view graph per photo (``fit_photo``, or
+   ``fit_landmarks`` with ``photometric=False``) and sums the gradients of the shared parameters.
+   The graphs add ``w_shape |shape|^2`` (and ``w_tex |tex|^2``) to every view's loss, so each view
+   is fed ``w_shape / N`` (``w_tex / N``): the summed loss counts each regulariser once;
+3. phases 2 and 3 per photo where the config and the bundle have them (:meth:`Fitter.finish_fit`).
+
+The joint stage starts from the mean of the per-photo coefficients. Averaging alone does not
+help much (the detector's error is largely the same in every photo of one person); the joint
+stage adds the photometric term of every view, whose covered pixels and shading change with each
+view's pose. A photo that cannot be read or has no face is reported and left out.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from .config import ConfigError
+from .detect import FaceLandmarks, NoFaceError
+from .fit_result import FitResult, StageReport
+from .fitting import Fitter, PhotoView, Progress, run_stage
+from .image_io import ImageError, LoadedImage, load_image
+
+log = logging.getLogger(__name__)
+
+JOINT_STAGE = "fit_same_person"
+
+
+class SamePersonError(NoFaceError):
+    """No photo of the person could be used (none given, none readable, no face in any)."""
+
+
+@dataclass(frozen=True)
+class JointConfig:
+    """Options of the joint stage (the per-photo stages take the :class:`FitConfig`'s).
+
+    Attributes:
+        iterations: Adam steps of the joint stage (0: the identity is the mean of the per-photo
+            coefficients).
+        photometric: the photometric term of every view (``fit_photo``); ``False`` fits the
+            landmarks alone (``fit_landmarks``; ``tex`` and the lights stay at their phase-1 values).
+        w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
+            takes the fit config's.
+        lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
+    """
+
+    iterations: int = 40
+    photometric: bool = True
+    w_shape: float | None = None
+    w_tex: float | None = None
+    lr_scale: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100000:
+            raise ConfigError(f"joint iterations must be an integer in [0, 100000], got {self.iterations!r}")
+        if not isinstance(self.photometric, bool):
+            raise ConfigError(f"joint photometric must be true or false, got {self.photometric!r}")
+        for name in ("w_shape", "w_tex", "lr_scale"):
+            v = getattr(self, name)
+            if v is None and name != "lr_scale":
+                continue
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0 or (
+                    name == "lr_scale" and v == 0):
+                raise ConfigError(f"joint {name.replace('_', '-')} must be a {'positive' if name == 'lr_scale' else 'non-negative'}"
+                                  f" number, got {v!r}")
+
+    def to_dict(self) -> dict:
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True)
+class PhotoFailure:
+    """A photo left out of the joint fit: its name and why (the error's message)."""
+
+    image_name: str
+    message: str
+
+
+@dataclass(frozen=True)
+class SamePersonReport:
+    """What the joint fit did.
+
+    Attributes:
+        used, left_out: names of the photos fitted and of those left out.
+        base_stages: per used photo, its phase-1 :class:`StageReport` s.
+        base_params: per used photo, its phase-1 parameters (name -> float32 array), the fit
+            of that photo alone.
+        joint: the joint stage's :class:`StageReport` (its losses are summed over the views).
+        view_losses: ``[n_used]`` each view's loss at the joint stage's start and end (its
+            share of the regularisers included).
+        config: the :class:`JointConfig` as a dict; timings: seconds by step (``phase1``,
+            ``joint``, ``finish``, ``total``).
+    """
+
+    used: tuple[str, ...]
+    left_out: tuple[str, ...]
+    base_stages: tuple[tuple[StageReport, ...], ...]
+    base_params: tuple[dict, ...]
+    joint: StageReport
+    view_losses: dict[str, list[float]]
+    config: dict
+    timings: dict[str, float] = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """JSON-ready (``identity/params.json``)."""
+        return {"used": list(self.used), "left_out": list(self.left_out), "joint": self.joint.to_dict(),
+                "joint_history": [float(v) for v in self.joint.history], "view_losses": self.view_losses,
+                "base_stages": [[s.to_dict() for s in stages] for stages in self.base_stages],
+                "config": self.config, "timings": {k: round(v, 4) for k, v in self.timings.items()}}
+
+
+@dataclass(frozen=True)
+class SamePersonResult:
+    """One identity fitted to several photos of one person.
+
+    Attributes:
+        shape: ``[n_shape] float32`` the joint identity; tex: ``[n_tex] float32`` the joint albedo.
+        per_photo: one entry per input photo, in order: a :class:`FitResult` (with the joint
+            ``shape`` and ``tex``, its own ``exp``, ``pose``, ``light``; its stages end with the
+            joint stage) or a :class:`PhotoFailure`.
+        images: the loaded photos, aligned with ``per_photo`` (``None`` where it failed).
+        identity_vertices: ``[n, 3] float32`` the neutral identity (``exp = 0``), model frame.
+        identity_colours: ``[n, 3] float32`` its albedo.
+        report: :class:`SamePersonReport`.
+    """
+
+    shape: np.ndarray
+    tex: np.ndarray
+    per_photo: list
+    images: list
+    identity_vertices: np.ndarray
+    identity_colours: np.ndarray
+    report: SamePersonReport
+
+    @property
+    def fitted(self) -> list[FitResult]:
+        """The photos' fits (the failures left out), in input order."""
+        return [r for r in self.per_photo if isinstance(r, FitResult)]
+
+    @property
+    def failures(self) -> list[PhotoFailure]:
+        return [r for r in self.per_photo if isinstance(r, PhotoFailure)]
+
+
+def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str, np.ndarray],
+                   per_view: Sequence[dict[str, np.ndarray]], rngs: Sequence[np.random.Generator] | None = None,
+                   photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None
+                   ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
+    """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
+
+    Args:
+        fitter: whose bundle and config (weights, pixel budget) the graphs run with.
+        views: the photos' :class:`PhotoView` s.
+        shared: ``shape [n_shape]`` and, with ``photometric``, ``tex [n_tex]`` (float32).
+        per_view: per view, ``exp [n_exp]``, ``pose [6]`` and, with ``photometric``, ``light [27]``.
+        rngs: per view, the generator of its pixel sampling (used where more pixels are covered
+            than ``max_pixels``); default generators seeded from the config's seed.
+        photometric: ``fit_photo`` (landmarks + photometric) or ``fit_landmarks`` (landmarks).
+        w_shape, w_tex: the regularisers' weights for the whole sum (default the config's); each
+            view is fed a ``1 / len(views)`` share.
+
+    Returns:
+        ``(loss, shared gradients, per-view gradients, per-view losses)``; the shared gradients
+        are the sums over the views.
+    """
+    cfg = fitter.config
+    n = len(views)
+    ws = (cfg.w_shape if w_shape is None else w_shape) / n
+    wt = (cfg.w_tex if w_tex is None else w_tex) / n
+    if rngs is None:
+        rngs = [np.random.default_rng(cfg.seed + k) for k in range(n)]
+    total, losses = 0.0, []
+    g_shared = {k: np.zeros_like(v, dtype=np.float32) for k, v in shared.items()}
+    g_views = []
+    for k, (view, own) in enumerate(zip(views, per_view)):
+        p = {**shared, **own}
+        if photometric:
+            const = fitter.photo_feeds(view.target, view.depth, view.camera, w_shape=ws, w_tex=wt)
+            loss, grads, _ = fitter.photo_gradient(const, view.crop, view.face_mask, p, rngs[k],
+                                                   what=f"the mesh in {view.image.name}")
+        else:
+            loss, grads, _ = fitter.landmark_gradient(
+                fitter.landmark_feeds(view.target, view.depth, view.camera, w_shape=ws), p)
+        total += loss
+        losses.append(loss)
+        for name in g_shared:
+            g_shared[name] += grads[name]
+        g_views.append({name: grads[name] for name in own})
+    return total, g_shared, g_views, losses
+
+
+def _default_name(image, k: int) -> str:
+    """A photo's name: its file name, a LoadedImage's own name, ``image<k+1>`` for an array."""
+    if isinstance(image, LoadedImage):
+        return image.name
+    if isinstance(image, (str, os.PathLike)):
+        return Path(image).name
+    return f"image{k + 1}"
+
+
+def _gather(fitter: Fitter, images, names, faces) -> tuple[list, list, list[tuple[int, LoadedImage, FaceLandmarks]]]:
+    """Load each photo and find its face: ``(per_photo failures or None, loaded images, usable)``."""
+    per_photo, loaded, usable = [], [], []
+    for k, image in enumerate(images):
+        name = names[k] if names is not None else _default_name(image, k)
+        try:
+            img = load_image(image, name)
+            face = faces[k] if faces is not None and faces[k] is not None else fitter.find_faces(img)[0]
+        except (ImageError, NoFaceError) as exc:
+            log.warning("%s: left out of the same-person fit: %s", name, exc)
+            per_photo.append(PhotoFailure(name, str(exc)))
+            loaded.append(None)
+            continue
+        for note in img.notes:
+            log.warning("%s: %s", img.name, note)
+        per_photo.append(None)
+        loaded.append(img)
+        usable.append((k, img, face))
+    return per_photo, loaded, usable
+
+
+def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | None = None,
+                    config: JointConfig | None = None, faces: Sequence[FaceLandmarks | None] | None = None,
+                    progress: Progress | None = None) -> SamePersonResult:
+    """Fit one identity (``shape``, ``tex``) to photos of one person (see the module docstring).
+
+    Args:
+        fitter: the :class:`Fitter` (its bundle and :class:`FitConfig` run every stage).
+        images: the photos: file paths, ``[H, W, C]`` arrays or :class:`LoadedImage` s.
+        names: their names (default: the file names; ``image1``, ``image2``, ... for arrays).
+        config: :class:`JointConfig` (defaults when ``None``).
+        faces: per photo, the face to fit (:class:`FaceLandmarks`, for example tracked ones) or
+            ``None`` to detect it (the best face); default: detect every one.
+        progress: ``progress(stage, step, steps, loss)`` after each step of every stage.
+
+    Returns:
+        :class:`SamePersonResult`.
+
+    Raises:
+        SamePersonError: no usable photo (the message names each photo's failure).
+        ConfigError: ``names`` or ``faces`` do not match ``images``.
+    """
+    config = config or JointConfig()
+    images = list(images)
+    for what, given in (("names", names), ("faces", faces)):
+        if given is not None and len(given) != len(images):
+            raise ConfigError(f"{what}: {len(given)} given for {len(images)} photos")
+    t_start = time.perf_counter()
+    per_photo, loaded, usable = _gather(fitter, images, names, faces)
+    if not usable:
+        why = "; ".join(f"{f.image_name}: {f.message}" for f in per_photo) or "no photos given"
+        raise SamePersonError(f"no usable photo of the person ({why})")
+
+    # phase 1: every photo alone
+    t0 = time.perf_counter()
+    views, bases, base_stages = [], [], []
+    for k, img, face in usable:
+        view = fitter.prepare_view(img, face)
+        params, stages = fitter.fit_base(view, progress)
+        views.append(view)
+        bases.append({name: v.copy() for name, v in params.items()})
+        base_stages.append(tuple(stages))
+    t_phase1 = time.perf_counter() - t0
+
+    # the joint stage, from the mean of the per-photo coefficients
+    t0 = time.perf_counter()
+    photometric = config.photometric
+    shared_names = ("shape", "tex") if photometric else ("shape",)
+    own_names = ("exp", "pose", "light") if photometric else ("exp", "pose")
+    params = {name: np.mean([b[name] for b in bases], 0).astype(np.float32) for name in ("shape", "tex")}
+    for k, b in enumerate(bases):
+        for name in ("exp", "pose", "light"):
+            params[f"{name}/{k}"] = b[name].copy()
+    lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
+    keys = list(shared_names) + [f"{name}/{k}" for k in range(len(views)) for name in own_names]
+    lr = {key: np.asarray(lr_table[key.split("/")[0]], np.float64) * config.lr_scale for key in keys}
+    rngs = [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))]
+    view_losses: dict[str, list[float]] = {}
+
+    def step(p, it):
+        shared = {name: p[name] for name in shared_names}
+        own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
+        loss, g_shared, g_views, losses = joint_gradient(fitter, views, shared, own, rngs, photometric,
+                                                         config.w_shape, config.w_tex)
+        grads = dict(g_shared)
+        for k, g in enumerate(g_views):
+            grads.update({f"{name}/{k}": v for name, v in g.items()})
+        view_losses.setdefault("start", losses)
+        return loss, grads, (losses,)
+
+    sub = {key: params[key] for key in keys}
+    if config.iterations:
+        joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
+                               progress=progress)
+        view_losses["end"] = list(aux[0]) if aux else []
+    else:
+        joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)
+    t_joint = time.perf_counter() - t0
+
+    # phases 2-3 per photo, and the results
+    t0 = time.perf_counter()
+    for k, ((index, img, face), view) in enumerate(zip(usable, views)):
+        own = {"shape": params["shape"].copy(), "exp": params[f"exp/{k}"], "tex": params["tex"].copy(),
+               "pose": params[f"pose/{k}"], "light": params[f"light/{k}"]}
+        view.timings[JOINT_STAGE] = joint.seconds
+        per_photo[index] = fitter.finish_fit(view, own, list(base_stages[k]) + [joint], progress)
+    t_finish = time.perf_counter() - t0
+    identity = fitter.model.evaluate(params["shape"], None, params["tex"])
+    used = tuple(img.name for _, img, _ in usable)
+    report = SamePersonReport(
+        used=used, left_out=tuple(f.image_name for f in per_photo if isinstance(f, PhotoFailure)),
+        base_stages=tuple(base_stages), base_params=tuple(bases), joint=joint, view_losses=view_losses, config=config.to_dict(),
+        timings={"phase1": t_phase1, "joint": t_joint, "finish": t_finish, "total": time.perf_counter() - t_start})
+    log.info("same person: %d photo(s) used, %d left out; joint %s %.4g -> %.4g in %d steps (%.1f s)",
+             len(used), len(report.left_out), "landmarks + photometric" if photometric else "landmarks",
+             joint.loss_start, joint.loss_end, joint.iterations, t_joint)
+    return SamePersonResult(shape=params["shape"].copy(), tex=params["tex"].copy(), per_photo=per_photo,
+                            images=loaded, identity_vertices=identity.vertices, identity_colours=identity.colours,
+                            report=report)
+
+
+__all__ = ["JOINT_STAGE", "JointConfig", "PhotoFailure", "SamePersonError", "SamePersonReport", "SamePersonResult",
+           "fit_same_person", "joint_gradient"]

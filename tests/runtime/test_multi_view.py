@@ -1,0 +1,200 @@
+"""One identity from many photos (fv_runtime.multi_view, multi_view_outputs): the joint gradient
+against torch autograd, the joint fit, left-out photos and errors, and ``fit --same-person``."""
+
+import json
+import logging
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from fv_export.grad_graphs import GEOMETRY_ARRAYS, LANDMARK_ARRAYS, TEXTURE_ARRAYS, landmarks_loss, photometric_loss
+from fv_runtime.cli import main
+from fv_runtime.config import ConfigError
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fit_result import FitResult
+from fv_runtime.fitting import Fitter, OnnxBackend
+from fv_runtime.image_io import as_rgb_image
+from fv_runtime.multi_view import (JOINT_STAGE, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
+                                   joint_gradient)
+from fv_training.models.landmark_embedding import render_view
+
+CONFIG = FitConfig(stages="base", landmark_iterations=30, rigid_iterations=10, photo_iterations=4, render_size=64)
+POSES = ((-25, 0), (0, -8), (25, 5))  # yaw, pitch in degrees
+
+
+@pytest.fixture(scope="module")
+def fitter():
+    return Fitter(None, CONFIG)
+
+
+@pytest.fixture(scope="module")
+def person(fitter):
+    """One random face of the default model (neutral) rendered from :data:`POSES` (256 px)."""
+    m = fitter.model
+    c = m.random_coefficients(np.random.default_rng(11), 0.8)
+    face = m.evaluate(c["shape"], None, c["tex"])
+    return [as_rgb_image(render_view(face.vertices, face.colours, m.triangles, yaw, pitch, size=256, focal=512)[0],
+                         f"yaw{yaw}.png") for yaw, pitch in POSES]
+
+
+@pytest.fixture(scope="module")
+def views(fitter, person):
+    return [fitter.prepare_view(img, fitter.find_faces(img)[0]) for img in person]
+
+
+class Recorder:
+    """Runs the bundle's graphs and keeps each call's graph name and feeds."""
+
+    def __init__(self, bundle):
+        self.inner, self.calls = OnnxBackend(bundle), []
+
+    def __call__(self, name, feeds):
+        self.calls.append((name, {k: np.array(v) for k, v in feeds.items()}))
+        return self.inner(name, feeds)
+
+
+def _random_point(fitter, views, rng):
+    """Fresh random parameters around each view's starting pose."""
+    d = fitter.model.dims
+    shared = {"shape": rng.normal(0, 0.5, d["shape"]).astype(np.float32),
+              "tex": rng.normal(0, 0.5, d["tex"]).astype(np.float32)}
+    per_view = []
+    for view in views:
+        light = np.zeros(27, np.float32)
+        light[[0, 9, 18]] = rng.uniform(1.5, 2.5)
+        light += rng.normal(0, 0.05, 27).astype(np.float32)
+        pose = fitter._initial_pose(view.target, view.camera) + np.r_[rng.normal(0, 0.02, 3), rng.normal(0, 0.2, 3)]
+        per_view.append({"exp": rng.normal(0, 0.3, d["exp"]).astype(np.float32), "pose": pose.astype(np.float32),
+                         "light": light})
+    return shared, per_view
+
+
+@pytest.mark.parametrize("photometric", [True, False])
+def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser_once(fitter, views, rng,
+                                                                                      photometric):
+    shared, per_view = _random_point(fitter, views, rng)
+    if not photometric:
+        del shared["tex"]
+        per_view = [{k: v for k, v in p.items() if k != "light"} for p in per_view]
+    recorder = Recorder(fitter.bundle)
+    fitter.backend, inner = recorder, fitter.backend
+    try:
+        loss, g_shared, g_views, losses = joint_gradient(fitter, views, shared, per_view, photometric=photometric)
+    finally:
+        fitter.backend = inner
+    assert len(recorder.calls) == len(views) and np.isclose(loss, sum(losses))
+
+    # the reference: each view's data terms without regularisers, the regularisers added once
+    cfg, b = fitter.config, fitter.bundle
+    names = GEOMETRY_ARRAYS + LANDMARK_ARRAYS + (TEXTURE_ARRAYS + ("triangles",) if photometric else ())
+    arrays = {k: torch.from_numpy(np.array(b.array(k))) for k in names}  # as the graphs hold them
+    t = {k: torch.tensor(v, requires_grad=True) for k, v in shared.items()}
+    own = [{k: torch.tensor(v, requires_grad=True) for k, v in p.items()} for p in per_view]
+    total = cfg.w_shape * (t["shape"] ** 2).sum() + (cfg.w_tex * (t["tex"] ** 2).sum() if photometric else 0)
+    for (graph, feeds), p in zip(recorder.calls, own):
+        assert graph == ("fit_photo" if photometric else "fit_landmarks")
+        assert np.isclose(feeds["w_shape"], cfg.w_shape / len(views))  # the graph's share
+        data = {k: torch.from_numpy(np.asarray(v)) for k, v in feeds.items() if k not in shared and k not in p}
+        data["w_shape"] = data["w_shape"] * 0
+        if photometric:
+            data["w_tex"] = data["w_tex"] * 0
+            view_loss, _ = photometric_loss(t["shape"], p["exp"], t["tex"], p["pose"], p["light"], **data, **arrays)
+        else:
+            view_loss, _ = landmarks_loss(t["shape"], p["exp"], p["pose"], **data, **arrays)
+        total = total + view_loss
+    total.backward()
+    assert np.isclose(loss, total.item(), rtol=1e-4)
+    for name, g in g_shared.items():
+        want = t[name].grad.numpy()
+        np.testing.assert_allclose(g, want, rtol=2e-3, atol=2e-3 * np.abs(want).max(), err_msg=name)
+    for got, p in zip(g_views, own):
+        for name, g in got.items():
+            want = p[name].grad.numpy()
+            np.testing.assert_allclose(g, want, rtol=2e-3, atol=2e-3 * np.abs(want).max(), err_msg=name)
+
+
+def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_face(fitter, person, views):
+    blank = np.full((200, 200, 3), 128, np.uint8)
+    result = fit_same_person(fitter, [person[0], blank, *person[1:]], config=JointConfig(iterations=12))
+    assert [type(r) for r in result.per_photo] == [FitResult, PhotoFailure, FitResult, FitResult]
+    failure = result.per_photo[1]
+    assert failure.image_name == "image2" and "no face found" in failure.message
+    assert result.failures == [failure] and result.report.left_out == ("image2",) and result.images[1] is None
+    assert result.report.used == ("yaw-25.png", "yaw0.png", "yaw25.png")
+    # the shared identity: the same shape and tex in every photo's fit, the neutral mesh of it
+    for fit in result.fitted:
+        np.testing.assert_array_equal(fit.params["shape"], result.shape)
+        np.testing.assert_array_equal(fit.params["tex"], result.tex)
+        assert fit.stages[-1].name == JOINT_STAGE
+    np.testing.assert_allclose(result.identity_vertices, fitter.model.evaluate(result.shape).vertices, atol=1e-5)
+    # the summed loss, evaluated afresh: the per-photo fits with a shared (their mean) identity
+    # against the joint fit's
+    bases = result.report.base_params
+    start_shared = {k: np.mean([b[k] for b in bases], 0).astype(np.float32) for k in ("shape", "tex")}
+    start = joint_gradient(fitter, views, start_shared, [{k: b[k] for k in ("exp", "pose", "light")} for b in bases])[0]
+    end = joint_gradient(fitter, views, {"shape": result.shape, "tex": result.tex},
+                         [{k: f.params[k] for k in ("exp", "pose", "light")} for f in result.fitted])[0]
+    assert np.isclose(start, result.report.joint.loss_start, rtol=1e-4)
+    assert end < 0.9 * start, (start, end)
+    assert np.isclose(end, result.report.joint.loss_end, rtol=1e-4)
+
+
+def test_no_usable_photo_is_an_error(fitter):
+    blank = np.full((120, 120, 3), 200, np.uint8)
+    with pytest.raises(SamePersonError, match=r"no usable photo of the person \(grey: no face found"):
+        fit_same_person(fitter, [blank], names=["grey"])
+    with pytest.raises(SamePersonError, match="no photos given"):
+        fit_same_person(fitter, [])
+    with pytest.raises(ConfigError, match="names: 2 given for 1 photos"):
+        fit_same_person(fitter, [blank], names=["a", "b"])
+    with pytest.raises(ConfigError, match="joint iterations must be"):
+        JointConfig(iterations=-1)
+
+
+FAST_CLI = ["--stages", "base", "--landmark-iterations", "20", "--photo-iterations", "2", "--render-size", "64",
+            "--texture-size", "64", "--joint-iterations", "3"]
+
+
+def test_cli_same_person_writes_the_identity_and_each_photo(tmp_path, fitter, person, capsys, caplog):
+    for img in person:
+        cv2.imwrite(str(tmp_path / img.name), img.rgb[..., ::-1])
+    cv2.imwrite(str(tmp_path / "identity.png"), np.full((100, 100, 3), 90, np.uint8))  # no face, a clashing name
+    out = tmp_path / "out"
+    photos = [str(tmp_path / img.name) for img in person] + [str(tmp_path / "identity.png")]
+    caplog.set_level(logging.INFO, logger="fv_runtime")
+    assert main(["fit", "--same-person", *photos, "-o", str(out), *FAST_CLI]) == 1  # one photo left out
+    err = capsys.readouterr().err + caplog.text
+    assert "identity.png: left out: no face found" in err and "Traceback" not in err
+    assert sorted(p.name for p in out.iterdir()) == ["identity", "yaw-25", "yaw0", "yaw25"]
+    identity = out / "identity"
+    assert {"mesh.obj", "mesh.mtl", "mesh.glb", "texture.png", "params.json"} <= {p.name for p in identity.iterdir()}
+    params = json.loads((identity / "params.json").read_text())
+    assert [p["image"] for p in params["photos"]] == ["yaw-25.png", "yaw0.png", "yaw25.png"]
+    assert params["left_out"][0]["image"] == "identity.png" and "no face" in params["left_out"][0]["error"]
+    assert params["same_person"]["joint"]["iterations"] == 3
+    assert cv2.imread(str(identity / "texture.png")).shape == (64, 64, 3)
+    n_v = sum(1 for line in (identity / "mesh.obj").read_text().splitlines() if line.startswith("v "))
+    assert n_v == len(fitter.model.evaluate().vertices)
+    for stem in ("yaw-25", "yaw0", "yaw25"):
+        photo = json.loads((out / stem / "params.json").read_text())
+        np.testing.assert_allclose(photo["params"]["shape"], params["shape"], rtol=1e-6)
+        assert photo["stages"][-1]["name"] == JOINT_STAGE and (out / stem / "preview.png").is_file()
+
+
+def test_cli_same_person_user_mistakes_give_one_line_errors(tmp_path, capsys, caplog):
+    grey = tmp_path / "grey.png"
+    cv2.imwrite(str(grey), np.full((100, 100, 3), 90, np.uint8))
+    out = tmp_path / "out"
+    caplog.set_level(logging.INFO, logger="fv_runtime")
+    assert main(["fit", "--same-person", str(grey), "-o", str(out), *FAST_CLI]) == 1
+    err = capsys.readouterr().err + caplog.text
+    assert "no usable photo of the person (grey.png: no face found" in err and "Traceback" not in err
+    assert not out.exists()
+    for bad, message in ((["--joint-iterations", "-2"], "joint iterations must be"),
+                         (["--all-faces"], "--all-faces does not apply")):
+        caplog.clear()
+        assert main(["fit", "--same-person", str(grey), "-o", str(out), *bad]) == 1
+        err = capsys.readouterr().err + caplog.text
+        assert message in err and "Traceback" not in err and not out.exists()
