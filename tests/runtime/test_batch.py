@@ -72,12 +72,16 @@ def test_faceless_photo_is_recorded_the_others_complete_and_a_rerun_resumes(phot
     import shutil
 
     shutil.rmtree(out / "b")
+    stage = out / ".b.0123456789ab"  # what a killed actor leaves: a hidden, partial staging folder
+    stage.mkdir()
+    (stage / "mesh.obj").write_text("half a mesh")
     before = _mtimes(out / "a")
     caplog.clear()
     with caplog.at_level(logging.INFO, logger="fv_runtime"):
         assert main(["-q", "fit", str(photos / "a.jpg"), str(photos / "b.png"), "-o", str(out), *FAST, "--ray"]) == 0
     assert _mtimes(out / "a") == before  # skipped, not fitted again
     assert sorted(os.listdir(out / "b")) == OUTPUTS
+    assert (stage / "mesh.obj").read_text() == "half a mesh"  # never taken for b, and left alone
     assert not (out / FAILURES_JSON).exists()  # none failed this time: the stale list is gone
 
     # other options: a is not complete for them and is fitted again
