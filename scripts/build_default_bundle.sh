@@ -14,6 +14,7 @@ fv-train base --prior "$PRIOR" --seed "$SEED" -o build/base_model.npz
 fv-train embed build/base_model.npz --mediapipe "$MEDIAPIPE"
 BUNDLE=runtime/fv_runtime/data/default_bundle
 fv-export base build/base_model.npz -o "$BUNDLE" --seed "$SEED" --mediapipe "$MEDIAPIPE"
+fv-export arkit --bundle "$BUNDLE" --prior "$PRIOR"
 fv-train refiner -o build/refiner --prior "$PRIOR" --bundle "$BUNDLE" ${REFINER_OPTIONS:-}
 fv-export refiner build/refiner/refiner.pt --bundle "$BUNDLE"
 fv-runtime info

@@ -3,7 +3,9 @@
 - ``mesh.obj``, ``mesh.mtl``, ``texture.png``: the fitted mesh (model frame and units) with a UV
   texture: the photo unwrapped where the surface is seen, the fitted albedo elsewhere;
 - ``mesh.glb``: the same mesh as binary glTF 2.0 (metres, normals, the texture embedded;
-  :mod:`fv_runtime.gltf_io`); ``formats`` chooses OBJ, glTF or both;
+  :mod:`fv_runtime.gltf_io`); with a bundle's ARKit readout it is the fitted identity's neutral
+  face with the 52 ARKit blendshapes as morph targets at the fitted weights (docs/arkit.md);
+  ``formats`` chooses OBJ, glTF or both;
 - ``params.json``: every parameter, the camera, the conventions, stages, timings, versions;
 - ``landmarks.json``: MediaPipe's, refined (where the bundle refines them) and fitted 468 landmarks in
   image pixels, and their weights;
@@ -24,6 +26,7 @@ import cv2
 import numpy as np
 
 from . import raster
+from .arkit import read_fit
 from .atomic import staged_directory, write_bytes_atomic, write_text_atomic
 from .camera import camera_to_screen, euler_to_matrix, model_to_camera
 from .crop import crop_box
@@ -242,12 +245,14 @@ def _metres_per_unit(units: str, formats) -> float:
 
 
 def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
-               texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm") -> Path:
+               texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm", arkit=None) -> Path:
     """Write ``texture.png`` (``texture [S, S, 3] uint8`` RGB) and, per ``formats``, ``mesh.obj``
     (``v`` = ``result.vertices`` in model units, ``vt``, 1-based ``f v/vt`` faces in the given
     counter-clockwise winding, ``mtllib mesh.mtl``, ``usemtl face``) with ``mesh.mtl`` (``map_Kd
     texture.png``), and ``mesh.glb`` (the same mesh in metres, from the bundle's ``units``, with
-    vertex normals and the texture embedded) into ``directory``. Returns the first mesh's path."""
+    vertex normals and the texture embedded) into ``directory``; with ``arkit`` (the fit's
+    :class:`~fv_runtime.arkit.ArkitFit`) ``mesh.glb`` is its neutral face with the read-out ARKit
+    blendshapes as morph targets at their weights. Returns the first mesh's path."""
     from .gltf_io import write_glb
 
     directory, formats = Path(directory), check_formats(formats)
@@ -261,8 +266,14 @@ def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np
         write_text_atomic(directory / MESH_MTL, f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
                                                 f"d 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n")
     if "glb" in formats:
-        write_glb(directory / MESH_GLB, result.vertices, triangles, uv, tri_uv,
-                  vertex_normals(result.vertices, triangles), png, _metres_per_unit(units, formats), name=MATERIAL)
+        base, morphs = result.vertices, None
+        if arkit is not None:
+            from .gltf_io import MorphTargets
+
+            base = arkit.neutral
+            morphs = MorphTargets(arkit.targets(), arkit.names, arkit.weights)
+        write_glb(directory / MESH_GLB, base, triangles, uv, tri_uv, vertex_normals(base, triangles), png,
+                  _metres_per_unit(units, formats), name=MATERIAL, morphs=morphs)
     return directory / (MESH_OBJ if "obj" in formats else MESH_GLB)
 
 
@@ -331,6 +342,7 @@ def params_dict(result: FitResult, units: str = "?") -> dict:
         "timings": {k: _floats([v])[0] for k, v in result.timings.items()},
         "config": result.config,
         "bundle_sha256": result.bundle_sha256,
+        "arkit": getattr(result, "arkit", None),
         "versions": {"fv_runtime": __version__, "numpy": np.__version__, "onnxruntime": _version("onnxruntime", "onnxruntime-gpu"),
                      "opencv": cv2.__version__, "python": platform.python_version()},
     }
@@ -468,7 +480,8 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
     with staged_directory(out_dir) as tmp:
         texture, visibility = unwrap_texture(result, image_rgb, triangles, uv, tri_uv, size=texture_size,
                                              impl=impl)
-        write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units)
+        arkit = read_fit(model.bundle, result.vertices, result.params["exp"]) if "glb" in formats else None
+        write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units, arkit=arkit)
         params = params_dict(result, units=units)
         params["quality"] = quality if quality is not None else assess_quality(result, image_rgb)
         if getattr(result, "detail", None) is not None:

@@ -4,10 +4,17 @@ glTF's conventions: metres, +Y up, the asset's front towards +Z (the model frame
 are those: y up, z towards the viewer), counter-clockwise front faces, texture coordinates with
 v down from the image's top row (OBJ's v is up: ``v_gltf = 1 - v``), one UV per vertex (a vertex
 with several UVs, at a seam of the UV layout, is split into one vertex per UV).
+
+Morph targets (:class:`MorphTargets`, the ARKit blendshapes of a fit: docs/arkit.md) are stored as
+sparse accessors: per target only the vertices it moves by more than :data:`MORPH_EPSILON_M`
+(a target that moves none is an accessor of zeros, no data), float32 offsets in metres and
+uint16 indices (uint32 for meshes of 65,536 vertices or more); the mesh's default ``weights`` are the fitted ones and ``extras.targetNames``
+names them (read by three.js and Blender's importer). Normals have no morph targets.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +23,26 @@ from .atomic import write_bytes_atomic
 
 #: metres per unit of the bundle's ``model["units"]``
 METRES_PER_UNIT = {"m": 1.0, "cm": 0.01, "mm": 0.001}
+
+
+#: a morph target keeps the vertices it moves by more than this (metres, at weight 1): 0.2 mm, which
+#: keeps a third of the default model's vertex offsets (2.7 MB for 52 targets; all of them: 6 MB)
+MORPH_EPSILON_M = 2e-4
+
+
+@dataclass(frozen=True)
+class MorphTargets:
+    """Named vertex offsets for a mesh's morph targets.
+
+    Attributes:
+        offsets: ``[k, n_vertices, 3]`` offsets at weight 1, model frame and bundle units.
+        names: ``k`` target names (``extras.targetNames``).
+        weights: ``[k]`` the mesh's default weights.
+    """
+
+    offsets: np.ndarray
+    names: tuple[str, ...]
+    weights: np.ndarray
 
 
 def split_seams(triangles: np.ndarray, tri_uv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -28,7 +55,8 @@ def split_seams(triangles: np.ndarray, tri_uv: np.ndarray) -> tuple[np.ndarray, 
 
 
 def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
-              normals: np.ndarray, texture_png: bytes, metres_per_unit: float = 0.01, name: str = "face") -> bytes:
+              normals: np.ndarray, texture_png: bytes, metres_per_unit: float = 0.01, name: str = "face",
+              morphs: MorphTargets | None = None) -> bytes:
     """A ``.glb`` of a textured triangle mesh.
 
     Args:
@@ -39,6 +67,8 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_u
         normals: ``[n, 3]`` unit vertex normals.
         texture_png: the base colour texture as PNG bytes (embedded).
         metres_per_unit: the bundle unit in metres (:data:`METRES_PER_UNIT`).
+        morphs: morph targets of the mesh (``vertices`` is then their base: the mesh a reader
+            without morph targets shows), or ``None``.
     """
     import pygltflib as g
 
@@ -66,13 +96,17 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_u
     view = add(faces.reshape(-1).tobytes(), g.ELEMENT_ARRAY_BUFFER)
     accessors.append(g.Accessor(bufferView=view, componentType=g.UNSIGNED_INT, count=faces.size, type=g.SCALAR))
     image_view = add(bytes(texture_png), None)
+    targets = [] if morphs is None else _sparse_targets(g, morphs, vertex, metres_per_unit, add, accessors)
     blob.extend(b"\0" * (-len(blob) % 4))
 
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="fv"),
         scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name=name)],
         meshes=[g.Mesh(name=name, primitives=[g.Primitive(
-            attributes=g.Attributes(POSITION=0, NORMAL=1, TEXCOORD_0=2), indices=3, material=0, mode=g.TRIANGLES)])],
+            attributes=g.Attributes(POSITION=0, NORMAL=1, TEXCOORD_0=2), indices=3, material=0, mode=g.TRIANGLES,
+            targets=targets)],
+            **({} if morphs is None else {"weights": [float(w) for w in morphs.weights],
+                                          "extras": {"targetNames": list(morphs.names)}}))],
         materials=[g.Material(name=name, doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
             baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))],
         textures=[g.Texture(source=0, sampler=0)],
@@ -83,6 +117,34 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_u
     )
     gltf.set_binary_blob(bytes(blob))
     return b"".join(gltf.save_to_bytes())
+
+
+def _sparse_targets(g, morphs: MorphTargets, vertex: np.ndarray, metres_per_unit: float, add, accessors: list) -> list:
+    """One sparse POSITION accessor per morph target (appended to ``accessors``, data through
+    ``add``); returns the primitive's ``targets``."""
+    offsets = np.asarray(morphs.offsets, np.float64)
+    if offsets.ndim != 3 or offsets.shape[2] != 3 or not len(offsets) == len(morphs.names) == len(morphs.weights):
+        raise ValueError(f"morph targets: offsets {list(offsets.shape)} for {len(morphs.names)} names and "
+                         f"{len(morphs.weights)} weights")
+    targets = []
+    short = len(vertex) < 65536
+    index_dtype, index_type = (np.uint16, g.UNSIGNED_SHORT) if short else (np.uint32, g.UNSIGNED_INT)
+    for target in offsets:
+        moved = (target[vertex] * metres_per_unit).astype(np.float32)
+        keep = np.flatnonzero(np.linalg.norm(moved, axis=1) > MORPH_EPSILON_M).astype(index_dtype)
+        lo = moved[keep].min(0).tolist() if len(keep) else [0.0, 0.0, 0.0]
+        hi = moved[keep].max(0).tolist() if len(keep) else [0.0, 0.0, 0.0]
+        lo, hi = [min(v, 0.0) for v in lo], [max(v, 0.0) for v in hi]  # the vertices left out are at 0
+        sparse = None
+        if len(keep):
+            sparse = g.Sparse(count=len(keep),
+                              indices=g.AccessorSparseIndices(bufferView=add(keep.tobytes(), None),
+                                                              componentType=index_type),
+                              values=g.AccessorSparseValues(bufferView=add(moved[keep].tobytes(), None)))
+        accessors.append(g.Accessor(byteOffset=None, componentType=g.FLOAT, count=len(moved), type=g.VEC3, sparse=sparse,
+                                    min=lo, max=hi))
+        targets.append(g.Attributes(POSITION=len(accessors) - 1))
+    return targets
 
 
 def write_glb(path: Path | str, *args, **kwargs) -> Path:

@@ -71,7 +71,15 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
 
     (glb,) = trimesh.load(out / "face0" / "mesh.glb", process=False).geometry.values()
     obj = read_obj(out / "face0" / "mesh.obj")
-    np.testing.assert_allclose(glb.vertices[glb.faces], obj["vertices"][obj["triangles"]] * 0.01, atol=1e-6)
+    expression = np.zeros_like(obj["vertices"])
+    if params["arkit"] is not None:  # the glb's base is the neutral face; its morph targets the ARKit shapes
+        m = FaceModel.load()
+        exp = np.asarray(params["params"]["exp"], np.float32)
+        expression = ((exp * m.bundle.array("exp_std")) @ m.bundle.array("exp_basis").astype(np.float32)).reshape(-1, 3)
+        assert len(params["arkit"]) == 52 and all(0 <= w <= 1 for w in params["arkit"].values())
+        assert summary["arkit"] == params["arkit"]
+    np.testing.assert_allclose(glb.vertices[glb.faces], (obj["vertices"] - expression)[obj["triangles"]] * 0.01,
+                               atol=2e-6)
     texture = cv2.imread(str(out / "face0" / "texture.png"))[..., ::-1]
     np.testing.assert_array_equal(np.asarray(glb.visual.material.baseColorTexture.convert("RGB")), texture)
     (detail_glb,) = trimesh.load(out / "face0" / "mesh_detail.glb", process=False).geometry.values()

@@ -352,7 +352,7 @@ def test_preview_dots_sit_at_the_landmarks(rng):
 
 def stand_in_model(vertices, triangles, uv, tri_uv):
     """What write_fit_outputs uses of a FaceModel."""
-    manifest = SimpleNamespace(model={"units": "cm"})
+    manifest = SimpleNamespace(model={"units": "cm"}, arrays={})  # no ARKit readout
     return SimpleNamespace(triangles=triangles, uv=uv, tri_uv=tri_uv, bundle=SimpleNamespace(manifest=manifest))
 
 
