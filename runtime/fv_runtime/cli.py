@@ -233,8 +233,8 @@ def _cmd_fit(args: argparse.Namespace) -> int:
         except Exception as exc:  # this photo failed (KeyboardInterrupt still stops the run)
             failures += 1
             message = _photo_error(exc)
-            if isinstance(exc, PHOTO_ERRORS):
-                log.error("fv-runtime fit: %s: %s", path, message)
+            if isinstance(exc, PHOTO_ERRORS):  # their messages mostly name the file already
+                log.error("fv-runtime fit: %s", message if str(path) in message else f"{path}: {message}")
             else:  # a bug or an unforeseen failure: the traceback only with -v
                 verbose = log.isEnabledFor(logging.DEBUG)
                 log.error("fv-runtime fit: %s: %s%s", path, message, "" if verbose else " (-v logs the traceback)")

@@ -56,7 +56,8 @@ def test_fit_of_damaged_photos(bad_photos, tmp_path, caplog):
     assert main(["fit", *bad_photos, "-o", str(out), *FAST]) == 1
     for path, message in bad_photos.items():
         [line] = [r.getMessage() for r in caplog.records if r.levelname == "ERROR" and path in r.getMessage()]
-        assert line.startswith(f"fv-runtime fit: {path}: ") and message.lower() in line.lower(), line
+        assert line.startswith(f"fv-runtime fit: {path}") and message.lower() in line.lower(), line
+        assert line.count(path) == 1, line  # named once
     assert f"{len(bad_photos)} of {len(bad_photos)} image(s) failed" in caplog.text
     _no_traceback(caplog)
     assert not out.exists() or os.listdir(out) == []

@@ -242,9 +242,9 @@ def test_an_interrupt_or_a_bundle_error_stops_the_whole_run(photos, tmp_path, mo
     monkeypatch.setattr(Fitter, "fit_image", fit_image)
     out = tmp_path / "out"
     argv = ["-q", "fit", str(photos / "face0.png"), str(photos / "face1.png"), "-o", str(out), *FAST]
-    if isinstance(exc, KeyboardInterrupt):
-        with pytest.raises(KeyboardInterrupt):
-            main(argv)
+    if isinstance(exc, KeyboardInterrupt):  # Ctrl-C: status 130 and a message, no traceback
+        assert main(argv) == 130
+        assert _errors(caplog, "") == ["fv-runtime fit: interrupted; the unfinished output was discarded"]
     else:
         assert main(argv) == 1
         assert _errors(caplog, "") == ["fv-runtime fit: error: bundle X has no face detection graphs"]
