@@ -80,6 +80,24 @@ def test_synth_and_register_on_ray_write_the_local_files(tmp_path):
         assert sa["splits"]["train"][key] == sb["splits"]["train"][key]
 
 
+@needs_ict
+def test_detailed_synth_on_ray_resumes_and_writes_the_local_files(tmp_path):
+    import shutil
+
+    synth = ["synth", "detailed", "--prior", str(ICT), "--n-train", "1", "--n-test", "0", "--grid-width", "40",
+             "--grid-height", "48", "--texture-size", "32", "--pore-resolution", "64"]
+    assert main([*synth, "-o", str(tmp_path / "local")]) == 0
+    local = _files(tmp_path / "local")
+    assert len(local) == 1 + 21
+    # interrupted after 4 of the person's 21 scans: the other 17 are one job of one actor
+    (tmp_path / "ray" / "samples").mkdir(parents=True)
+    shutil.copy(tmp_path / "local" / "manifest.json", tmp_path / "ray")
+    for name in sorted(local)[1:5]:
+        shutil.copy(tmp_path / "local" / name, tmp_path / "ray" / name)
+    assert main([*synth, "-o", str(tmp_path / "ray"), "--ray"]) == 0
+    assert _files(tmp_path / "ray") == local  # byte for byte
+
+
 def test_ray_refuses_scan_files_and_a_swallowed_input(tmp_path, caplog):
     scan = tmp_path / "scan.ply"
     scan.write_text("ply\n")

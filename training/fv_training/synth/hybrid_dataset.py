@@ -334,13 +334,14 @@ class DatasetWriter:
         return path
 
 
-def _make_job(make, job):
-    """``make(*job)``: one sample of :func:`build_samples` on a Ray actor."""
-    return make(*job)
+def _make_group(make, jobs):
+    """``[make(index, name) for (index, name) in jobs]``: one person's samples of
+    :func:`build_samples` on a Ray actor."""
+    return [make(*job) for job in jobs]
 
 
 def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "samples",
-                  log_every_s: float = 10.0, seen=None, ray_address: str | None = None) -> dict:
+                  log_every_s: float = 10.0, seen=None, ray_address: str | None = None, person=None) -> dict:
     """Make and write every sample of ``names`` not yet in the folder, logging progress and ETA.
 
     Args:
@@ -352,7 +353,9 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
         label: what is being built, for the log.
         seen: ``seen(sample)`` called here for each new sample before it is written (statistics).
         ray_address: make the samples on Ray actors (``""``: a local instance;
-            :func:`fv_training.ray_pool.ray_imap`); this process still writes them, in order.
+            :func:`fv_training.ray_pool.ray_imap`), one person's missing samples a job (so that
+            an actor's per-person cache serves them); this process still writes them, in order.
+        person: ``person(index) -> key`` of the person a sample shows (default: one person a sample).
 
     Returns:
         ``{"total", "skipped", "written", "seconds"}``.
@@ -368,10 +371,13 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
         samples = (make(i, name) for i, name in todo)
     else:
         from functools import partial
+        from itertools import groupby
 
         from ..ray_pool import ray_imap
 
-        samples = ray_imap(partial(_make_job, make), todo, ray_address)
+        key = person or (lambda index: index)
+        jobs = [list(g) for _, g in groupby(todo, key=lambda job: key(job[0]))]
+        samples = (s for batch in ray_imap(partial(_make_group, make), jobs, ray_address) for s in batch)
     for done, sample in enumerate(samples, 1):
         if seen is not None:
             seen(sample)
