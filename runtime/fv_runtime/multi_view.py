@@ -53,15 +53,17 @@ class JointConfig:
         photometric: the photometric term of every view (``fit_photo``); ``False`` fits the
             landmarks alone (``fit_landmarks``; ``tex`` and the lights stay at their phase-1 values).
         w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
-            takes the fit config's.
+            takes the fit config's. The default ``w_shape`` (0.003, against the single-photo
+            fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, which
+            benchmarks/multi_view.py does not score (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
     """
 
-    iterations: int = 40
+    iterations: int = 60
     photometric: bool = True
-    w_shape: float | None = None
+    w_shape: float | None = 0.003
     w_tex: float | None = None
-    lr_scale: float = 0.5
+    lr_scale: float = 1.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100000:
