@@ -44,8 +44,12 @@ def test_manifest_records_licences_and_storage(tiny_bundle_dir):
 
 
 def test_export_is_deterministic(tmp_path, tiny_bundle_dir):
+    from fv_export.arkit_bundle import add_arkit_mapping
+    from synthetic import tiny_arkit_shapes
+
     again = write_base_bundle(tiny_model(), tmp_path / "again")
-    for f in ("manifest.json", "base_forward.onnx", "arrays/tex_basis.npy"):
+    add_arkit_mapping(again, *tiny_arkit_shapes(tiny_model()))  # as the fixture's
+    for f in ("manifest.json", "base_forward.onnx", "arrays/tex_basis.npy", "arrays/arkit_shapes.npy"):
         assert (again / f).read_bytes() == (tiny_bundle_dir / f).read_bytes(), f
 
 
