@@ -168,13 +168,16 @@ def _add_detail_parsers(sub) -> None:
     """``detail-data``, ``detail`` and ``exp``: the detail model's data and its two generators."""
     from .detail.config import PRESETS, TrainConfig
     from .detail.data import DetailDataConfig
+    from .detail.registration_data import RegistrationSourceConfig
 
-    p = sub.add_parser("detail-data", help="UV maps of base fits and detailed faces for the detail model (resumable)")
+    p = sub.add_parser("detail-data", help="UV maps of base fits and detailed faces for the detail model (resumable); "
+                       "--source registration builds them from fv-train register's output")
     p.add_argument("-o", "--out", type=Path, required=True, help="data folder")
     p.add_argument("--prior", type=Path, default=DEFAULT_PRIOR,
                    help=f"ICT FaceKit Light directory (default {DEFAULT_PRIOR})")
     p.add_argument("--bundle", type=Path, default=None, help="bundle whose model and UVs the maps use (default: embedded)")
     add_dataclass_options(p, DetailDataConfig)
+    add_dataclass_options(p, RegistrationSourceConfig)
     for name, what in (("detail", "train G_detail (base maps -> detailed geometry and texture)"),
                        ("exp", "train G_exp (detailed neutral + base expression -> refined expression geometry)")):
         q = sub.add_parser(name, help=what + "; resumable")
@@ -189,15 +192,23 @@ def _add_detail_parsers(sub) -> None:
 def _cmd_detail_data(args: argparse.Namespace) -> int:
     from fv_runtime.bundle import load_bundle
 
-    from .detail.data import DetailDataConfig, build_detail_data
+    from .detail.data import DetailDataConfig, DetailDataError, build_detail_data
+    from .detail.registration_data import RegistrationSourceConfig, build_registration_data
 
     config = DetailDataConfig(**{k: v for k, v in _options(args, DetailDataConfig).items() if v is not None})
+    source = RegistrationSourceConfig(**{k: v for k, v in _options(args, RegistrationSourceConfig).items()
+                                         if v is not None})
     t0 = time.perf_counter()
 
     def progress(what, done, total):
         log.info("detail data: %d / %d %s (%.0f s)", done, total, what, time.perf_counter() - t0)
 
-    out = build_detail_data(args.out, load_face_prior(args.prior), load_bundle(args.bundle), config, progress)
+    if config.source == "registration":
+        out = build_registration_data(args.out, load_bundle(args.bundle), config, source, progress)
+    elif source.given():
+        raise DetailDataError(f"{', '.join(source.given())} go(es) with --source registration")
+    else:
+        out = build_detail_data(args.out, load_face_prior(args.prior), load_bundle(args.bundle), config, progress)
     log.info("wrote %s in %.1f s", out, time.perf_counter() - t0)
     return 0
 

@@ -1,9 +1,10 @@
 """Training data of the detail model (paper §4.2): UV maps of base-model fits and of the
 detailed faces they should become.
 
-Source ``"synthesis"`` (the only one built so far; ``"registration"``, from the registered and
-up-sampled scans of the hybrid dataset, is planned): the detailed set's ground truth, without
-scanning and registering it. For each detailed person (:mod:`fv_training.synth.detailed_scan`,
+Two sources of the same pairs. ``"registration"`` (:mod:`.registration_data`): the registered
+and up-sampled scans of the hybrid dataset, as the paper builds them. ``"synthesis"`` (this
+module; the faster one, minutes instead of the registration's hours on 2 cores): the detailed
+set's ground truth, without scanning and registering it. For each detailed person (:mod:`fv_training.synth.detailed_scan`,
 the same seeds, identities and expressions as ``fv-train synth detailed``) and each of the 21
 expressions, at the texels of the bundle's UV layout (:mod:`fv_runtime.uv_maps`, resolution
 ``R``):
@@ -54,7 +55,7 @@ from ..synth.scan_detail import sample_map, wrinkle_activations
 
 log = logging.getLogger(__name__)
 
-SOURCES = ("synthesis",)
+SOURCES = ("synthesis", "registration")
 DATA_FORMAT = "fv-detail-data/2"  # 2: base_geometry at expression 0, E_base relative to it
 MANIFEST = "manifest.json"
 RIDGE = 1e-3  # ridge weight of the base fits (unit-variance coefficients)
@@ -70,12 +71,14 @@ class DetailDataConfig:
 
     Attributes:
         resolution: ``R``, the side of the UV maps.
-        n_train, n_test: detailed identities of each split (the detailed set's).
-        n_coarse: conditions without targets (random base-model faces).
+        n_train, n_test: detailed identities of each split (the detailed set's; source
+            ``registration``: at most that many of each split of the registered set).
+        n_coarse: conditions without targets (random base-model faces; source ``registration``:
+            at most that many coarse registrations).
         seed: the detailed set's master seed (and the coarse faces').
         source: where the targets come from (:data:`SOURCES`).
         texture_size, pore_resolution, pore_depth_mm, wrinkle_depth_mm, expression_jitter: as in
-            :class:`~fv_training.synth.detailed_scan.DetailedConfig`.
+            :class:`~fv_training.synth.detailed_scan.DetailedConfig` (source ``synthesis`` only).
     """
 
     resolution: int = 256
@@ -127,7 +130,16 @@ class BaseFitter:
     expression alone with the shape held) and albedo, on per-vertex targets of its topology."""
 
     def __init__(self, bundle: Bundle):
-        a = bundle.array
+        self._set(bundle.array)
+
+    @classmethod
+    def of_model(cls, model) -> BaseFitter:
+        """The fitter of a base-model file's arrays (:class:`fv_export.base_model_file.BaseModelArrays`)."""
+        fitter = cls.__new__(cls)
+        fitter._set(lambda name: getattr(model, name))
+        return fitter
+
+    def _set(self, a) -> None:
         self.mean = a(Names.MEAN_SHAPE).astype(np.float64).reshape(-1)
         self.mean_tex = a(Names.MEAN_TEX).astype(np.float64).reshape(-1)
         self.shape = (a(Names.SHAPE_BASIS).astype(np.float64) * a(Names.SHAPE_STD)[:, None]).T  # [3n, k]
@@ -139,22 +151,33 @@ class BaseFitter:
         k = basis.shape[1]
         return np.linalg.solve(basis.T @ basis + RIDGE * np.eye(k), basis.T @ target)
 
-    def fit_geometry(self, vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(shape offset, expression offset), each ``[n, 3]``, of the fit to ``vertices [n, 3]``."""
+    def fit_geometry(self, vertices: np.ndarray, rows: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(shape offset, expression offset), each ``[n, 3]``, of the fit to ``vertices [n, 3]``
+        (to the ``rows [n] bool`` vertices only when given)."""
         basis = np.concatenate([self.shape, self.exp], 1)
-        c = self._ridge(basis, np.asarray(vertices, np.float64).reshape(-1) - self.mean)
+        r = _rows(rows)
+        c = self._ridge(basis[r], (np.asarray(vertices, np.float64).reshape(-1) - self.mean)[r])
         ks = self.shape.shape[1]
         return (self.shape @ c[:ks]).reshape(-1, 3), (self.exp @ c[ks:]).reshape(-1, 3)
 
-    def fit_expression(self, vertices: np.ndarray, shape_offset: np.ndarray) -> np.ndarray:
+    def fit_expression(self, vertices: np.ndarray, shape_offset: np.ndarray, rows: np.ndarray | None = None
+                       ) -> np.ndarray:
         """The expression offset ``[n, 3]`` of the fit to ``vertices`` with the shape held."""
         target = np.asarray(vertices, np.float64).reshape(-1) - self.mean - shape_offset.reshape(-1)
-        return (self.exp @ self._ridge(self.exp, target)).reshape(-1, 3)
+        r = _rows(rows)
+        return (self.exp @ self._ridge(self.exp[r], target[r])).reshape(-1, 3)
 
-    def fit_albedo(self, colours: np.ndarray) -> np.ndarray:
-        """The fitted per-vertex albedo ``[n, 3]`` for ``colours [n, 3]``."""
+    def fit_albedo(self, colours: np.ndarray, rows: np.ndarray | None = None) -> np.ndarray:
+        """The fitted per-vertex albedo ``[n, 3]`` for ``colours [n, 3]`` (fitted on the
+        ``rows [n] bool`` vertices only when given: the observed ones)."""
         target = np.asarray(colours, np.float64).reshape(-1) - self.mean_tex
-        return (self.mean_tex + self.tex @ self._ridge(self.tex, target)).reshape(-1, 3)
+        r = _rows(rows)
+        return (self.mean_tex + self.tex @ self._ridge(self.tex[r], target[r])).reshape(-1, 3)
+
+
+def _rows(vertices: np.ndarray | None):
+    """``[n] bool`` vertices -> the ``[3n]`` rows of their coordinates (all for ``None``)."""
+    return slice(None) if vertices is None else np.repeat(np.asarray(vertices, bool), 3)
 
 
 def _maps(layout: UVLayout, texel_values: np.ndarray) -> np.ndarray:
@@ -235,6 +258,26 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> bytes:
     return buf.getvalue()
 
 
+def prepare_folder(out: Path, manifest: dict, layout: UVLayout, mean_shape: np.ndarray) -> None:
+    """Start the data folder ``out`` (its manifest, ``mean_geometry.npy`` of ``mean_shape [n, 3]``
+    and ``mask.npy``) or check that the one there has this ``manifest`` (a resumed build).
+
+    Raises:
+        DetailDataError: the folder holds data of other settings, another bundle or source.
+    """
+    (out / "identities").mkdir(parents=True, exist_ok=True)
+    if (out / MANIFEST).is_file():
+        old = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
+        if old != manifest:
+            raise DetailDataError(f"{out} holds detail data of other settings, another bundle or another source; "
+                                  "use another folder")
+        return
+    write_bytes_atomic(out / "mean_geometry.npy", _npy_bytes(np.moveaxis(layout.unwrap(mean_shape), -1, 0)
+                                                              .astype(np.float32)))
+    write_bytes_atomic(out / "mask.npy", _npy_bytes(layout.mask))
+    write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+
+
 def build_detail_data(out_dir: Path | str, prior: FacePrior, bundle: Bundle, config: DetailDataConfig,
                       progress=None) -> Path:
     """Write (or complete) the data folder of the module docstring; returns it.
@@ -244,22 +287,16 @@ def build_detail_data(out_dir: Path | str, prior: FacePrior, bundle: Bundle, con
             prior's topology is not the bundle's.
     """
     out = Path(out_dir)
+    if config.source != "synthesis":
+        raise DetailDataError(f"build_detail_data builds the synthesis source; source {config.source!r} is "
+                              "fv_training.detail.registration_data.build_registration_data")
     if prior.n_vertices != bundle.manifest.dims["n_vertices"]:
         raise DetailDataError(f"the prior has {prior.n_vertices} vertices, the bundle {bundle.manifest.dims['n_vertices']}:"
                               " the detail data need the bundle's topology")
     layout = bundle_layout(bundle, config.resolution)
     manifest = {"format": DATA_FORMAT, "config": config.to_dict(), "bundle_sha256": bundle.sha256,
                 "texels": layout.n_texels}
-    (out / "identities").mkdir(parents=True, exist_ok=True)
-    if (out / MANIFEST).is_file():
-        old = json.loads((out / MANIFEST).read_text(encoding="utf-8"))
-        if old != manifest:
-            raise DetailDataError(f"{out} holds detail data of other settings or another bundle; use another folder")
-    else:
-        write_bytes_atomic(out / "mean_geometry.npy", _npy_bytes(np.moveaxis(
-            layout.unwrap(bundle.array(Names.MEAN_SHAPE)), -1, 0).astype(np.float32)))
-        write_bytes_atomic(out / "mask.npy", _npy_bytes(layout.mask))
-        write_text_atomic(out / MANIFEST, json.dumps(manifest, indent=2) + "\n")
+    prepare_folder(out, manifest, layout, bundle.array(Names.MEAN_SHAPE))
     fitter = BaseFitter(bundle)
     names = config.identity_names()
     for k, (name, split) in enumerate(names):
