@@ -117,7 +117,8 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
 
 def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_face(fitter, person, views):
     blank = np.full((200, 200, 3), 128, np.uint8)
-    result = fit_same_person(fitter, [person[0], blank, *person[1:]], config=JointConfig(iterations=12))
+    joint = JointConfig(iterations=12)
+    result = fit_same_person(fitter, [person[0], blank, *person[1:]], config=joint)
     assert [type(r) for r in result.per_photo] == [FitResult, PhotoFailure, FitResult, FitResult]
     failure = result.per_photo[1]
     assert failure.image_name == "image2" and "no face found" in failure.message
@@ -133,9 +134,11 @@ def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_f
     # against the joint fit's
     bases = result.report.base_params
     start_shared = {k: np.mean([b[k] for b in bases], 0).astype(np.float32) for k in ("shape", "tex")}
-    start = joint_gradient(fitter, views, start_shared, [{k: b[k] for k in ("exp", "pose", "light")} for b in bases])[0]
+    start = joint_gradient(fitter, views, start_shared, [{k: b[k] for k in ("exp", "pose", "light")} for b in bases],
+                           w_shape=joint.w_shape)[0]
     end = joint_gradient(fitter, views, {"shape": result.shape, "tex": result.tex},
-                         [{k: f.params[k] for k in ("exp", "pose", "light")} for f in result.fitted])[0]
+                         [{k: f.params[k] for k in ("exp", "pose", "light")} for f in result.fitted],
+                         w_shape=joint.w_shape)[0]
     assert np.isclose(start, result.report.joint.loss_start, rtol=1e-4)
     assert end < 0.9 * start, (start, end)
     assert np.isclose(end, result.report.joint.loss_end, rtol=1e-4)
