@@ -89,12 +89,27 @@ class TrackSummary:
 
 
 def fit_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
-    """The identity of a video from its keyframes (most frontal first).
+    """The identity of a video from its keyframes (most frontal first): one shape and albedo fitted
+    jointly to all of them (:func:`fv_runtime.multi_view.fit_same_person`, with each keyframe's
+    tracked landmarks), the single keyframe's own fit when there is one keyframe. It is held for
+    the whole video (docs/tracking.md says why)."""
+    if len(keyframes) == 1:
+        return _single_keyframe_identity(fitter, keyframes)
+    return _joint_keyframe_identity(fitter, keyframes)
 
-    For now the single-photo base fit of the most frontal keyframe (shape and albedo free, its
-    expression removed). The joint fit over all keyframes, :func:`fv_runtime.multi_view.fit_same_person`
-    (issue 18 item 1), replaces it here when it lands: the one switch."""
-    return _single_keyframe_identity(fitter, keyframes)
+
+def _joint_keyframe_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
+    from .multi_view import fit_same_person
+
+    joint = fit_same_person(fitter, [k.rgb for k in keyframes], names=[f"frame {k.index}" for k in keyframes],
+                            faces=[k.face for k in keyframes])
+    used = [(k, r) for k, r in zip(keyframes, joint.per_photo) if isinstance(r, FitResult)]
+    key, fitted = used[0]  # the most frontal keyframe that fitted: identity/ is written over its frame
+    params = {**fitted.params, "exp": np.zeros_like(fitted.params["exp"])}
+    result = dataclasses.replace(fitted, params=params, vertices=joint.identity_vertices,
+                                 colours=joint.identity_colours)
+    return Identity(joint.shape, joint.tex, params["light"], joint.identity_vertices, result, key.rgb,
+                    tuple(k.index for k, _ in used), f"joint fit of {len(used)} keyframes")
 
 
 def _single_keyframe_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:

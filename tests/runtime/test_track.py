@@ -116,7 +116,8 @@ def test_a_folder_of_frames_with_a_detection_schedule(fitter, video, tmp_path):
     detected = [r["frame"] for r in records if r["landmarks"] != "tracked"]
     assert detected == [0, 7, 14, 18, 19, 20, 21]  # every 7 frames, and every frame while lost
     assert summary.detector_runs == len(detected) and summary.frames == 24 and summary.faces == 21
-    assert len(summary.keyframes) == 1 and not (tmp_path / "out" / "overlay.mp4").exists()
+    # the identity is fitted jointly on the 3 keyframes
+    assert len(summary.keyframes) == 3 and not (tmp_path / "out" / "overlay.mp4").exists()
     assert records[1]["time"] == pytest.approx(1 / 25, abs=1e-6)
 
 
