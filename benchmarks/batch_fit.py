@@ -1,7 +1,7 @@
 """Faces per second of batch fitting: the local ``fit`` loop against ``fit --ray`` with 1 and 2
 actors on this machine, in one run, and what Ray adds per face (docs/ray.md).
 
-    python benchmarks/batch_fit.py [--photos 8] [--stages base] [--bundle DIR] [--repeats 1]
+    python benchmarks/batch_fit.py [--photos 8] [--stages base] [--bundle DIR] [--repeats 3]
 
 Photos: ``examples/face.jpg`` and mirrored and rescaled copies, written to a temporary folder.
 Every row fits all of them with the same options (the bundle's defaults but ``--stages``) into a
@@ -9,15 +9,17 @@ fresh output folder and writes every output, and is timed by its wall clock:
 
 - ``local fit loop``: ``fv-runtime fit`` (in this process: bundle, Fitter, then the photos);
 - ``local loop, 1 thread``: the same loop with one onnxruntime thread a session (what an actor
-  of one CPU runs), for the overhead column;
-- ``ray, k actor(s)``: ``fv-runtime fit --ray --actors k`` on a local Ray instance of all the
-  machine's CPUs, started once before (its start is reported apart): the resume check, actor
-  start (bundle, sessions), scheduling and results;
+  of one CPU runs);
+- ``ray, k actor(s) of c CPU(s)``: ``fv-runtime fit --ray --actors k --actor-cpus c`` on a local
+  Ray instance of all the machine's CPUs, started once before (its start is reported apart): the
+  resume check, actor start (bundle, sessions), scheduling and results;
 - ``ray, resume only``: the same command again, every folder complete: what skipping costs.
 
-There is no local process pool for fitting: ``--ray`` without ADDRESS is that pool. Also
-measured: the round trip of an empty actor call (the scheduler's share per photo) and the bytes
-written per face (what shared storage must take). Not a test: the numbers depend on the machine
+Rows are timed interleaved (run r of every row, then run r + 1) and the best run is kept. There
+is no local process pool for fitting: ``--ray`` without ADDRESS is that pool. Also measured: Ray's
+overhead per face (one actor fits the photos one at a time: the driver's wall time of each call
+less the actor's own time for it), an actor's start, the round trip of an empty actor call (the
+scheduler's share per photo) and the bytes written per face (what shared storage must take). Not a test: the numbers depend on the machine
 and on what else runs on it.
 """
 
@@ -38,6 +40,7 @@ import onnxruntime as ort
 import ray
 
 import fv_runtime
+from fv_runtime.batch import FitWorker
 from fv_runtime.bundle import load_bundle
 from fv_runtime.cli import main as fv_main
 from fv_runtime.fit_config import FitConfig
@@ -45,6 +48,7 @@ from fv_runtime.fit_job import fit_photo
 from fv_runtime.fitting import Fitter
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "face.jpg"
+FORMATS = ("obj", "glb")  # fit's default
 
 
 def make_photos(folder: Path, n: int) -> list[Path]:
@@ -87,12 +91,31 @@ def call_overhead(n: int = 200) -> tuple[float, float]:
     return serial, piped
 
 
+def fit_call_overhead(photos: list[Path], out: Path, args) -> tuple[float, list[float]]:
+    """One :class:`~fv_runtime.batch.FitWorker` actor of 1 CPU: its start (seconds), and per photo
+    (fitted one at a time, twice over) the driver's wall time of the call less the actor's own."""
+    bundle = load_bundle(args.bundle)
+    config = FitConfig(stages=args.stages)
+    t0 = time.perf_counter()
+    actor = ray.remote(num_cpus=1)(FitWorker).remote(args.bundle, bundle.sha256, config, FORMATS, False, 1)
+    ray.get(actor.ready.remote())
+    start = time.perf_counter() - t0
+    overheads = []
+    for k in range(2):
+        for p in photos:
+            t0 = time.perf_counter()
+            reply = ray.get(actor.fit.remote(str(p), str(out / f"{p.stem}_{k}")))
+            overheads.append(time.perf_counter() - t0 - reply["seconds"])
+    ray.kill(actor)
+    return start, overheads
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--photos", type=int, default=8)
     parser.add_argument("--stages", default="base")
     parser.add_argument("--bundle", default=None)
-    parser.add_argument("--repeats", type=int, default=1, help="best of this many runs per row")
+    parser.add_argument("--repeats", type=int, default=3, help="best of this many runs per row")
     args = parser.parse_args()
     logging.basicConfig(level=logging.WARNING)
     load_before = os.getloadavg()[0]
@@ -104,13 +127,7 @@ def main() -> None:
         if args.bundle:
             common += ["--bundle", args.bundle]
         n = len(photos)
-        rows: list[tuple[str, float]] = []
-
-        def best(label, fn):
-            times = []
-            for r in range(args.repeats):
-                times.append(timed(lambda: fn(root / f"out_{len(rows)}_{r}")))
-            rows.append((label, min(times)))
+        runs = []  # (label, fn(out)), timed interleaved: run r of every row, then run r + 1
 
         def local(out):
             assert fv_main([*common, "-o", str(out)]) == 0
@@ -120,20 +137,24 @@ def main() -> None:
             bundle.threads = 1
             fitter = Fitter(bundle, FitConfig(stages=args.stages))
             for p in photos:
-                fit_photo(fitter, p, out / p.stem, ("obj", "glb"))
+                fit_photo(fitter, p, out / p.stem, FORMATS)
 
-        best("local fit loop", local)
-        best("local loop, 1 thread", local_1thread)
+        runs += [("local fit loop", local), ("local loop, 1 thread", local_1thread)]
+        for k, c in ((1, 1), (2, 1), (1, 2)):
+            def on_ray(out, k=k, c=c):
+                assert fv_main([*common, "-o", str(out), "--ray", "--actors", str(k), "--actor-cpus", str(c)]) == 0
+            runs.append((f"ray, {k} actor{'s' if k > 1 else ''} of {c} CPU{'s' if c > 1 else ''}", on_ray))
         t_init = timed(lambda: ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False,
                                         configure_logging=False))
-        serial, piped = call_overhead()
-        for k in (1, 2):
-            def on_ray(out, k=k):
-                assert fv_main([*common, "-o", str(out), "--ray", "--actors", str(k)]) == 0
-                on_ray.last = out
-            best(f"ray, {k} actor{'s' if k > 1 else ''}", on_ray)
-        last = on_ray.last
+        times: dict[str, list[float]] = {label: [] for label, _ in runs}
+        for r in range(args.repeats):
+            for j, (label, fn) in enumerate(runs):
+                times[label].append(timed(lambda: fn(root / f"out_{j}_{r}")))
+        rows = [(label, min(t)) for label, t in times.items()]
+        last = root / f"out_{len(runs) - 1}_{args.repeats - 1}"
         t_resume = timed(lambda: fv_main([*common, "-o", str(last), "--ray"]))
+        serial, piped = call_overhead()
+        start_s, overheads = fit_call_overhead(photos, root / "direct", args)
         ray.shutdown()
         per_face_bytes = sum(f.stat().st_size for f in last.rglob("*") if f.is_file()) / n
         files_per_face = sum(1 for f in last.rglob("*") if f.is_file()) / n
@@ -145,20 +166,20 @@ def main() -> None:
         print(f"load      1-minute load average {load_before:.2f} before, {os.getloadavg()[0]:.2f} after "
               f"(others' work on the same cores slows every row)")
         print(f"workload  {n} photos ({EXAMPLE.name}, mirrored and rescaled), --stages {args.stages}, the bundle's "
-              f"default iterations, every output written; best of {args.repeats}")
+              f"default iterations, every output written; best of {args.repeats} interleaved runs")
         print()
         base = rows[0][1]
-        print(f"| {'run':<22} | {'seconds':>7} | {'faces/s':>7} | {'s/face':>6} | {'vs local loop':>13} |")
-        print(f"|{'-' * 24}|{'-' * 9}:|{'-' * 9}:|{'-' * 8}:|{'-' * 15}:|")
+        print(f"| {'run':<25} | {'seconds':>7} | {'faces/s':>7} | {'s/face':>6} | {'vs local loop':>13} |")
+        print(f"|{'-' * 27}|{'-' * 9}:|{'-' * 9}:|{'-' * 8}:|{'-' * 15}:|")
         for label, t in rows:
-            print(f"| {label:<22} | {t:7.2f} | {n / t:7.2f} | {t / n:6.3f} | {base / t:12.2f}x |")
-        print(f"| {'ray, resume only':<22} | {t_resume:7.2f} | {'':>7} | {t_resume / n:6.3f} | {'':>13} |")
-        print("| local process pool     |       - |       - |      - | none for fit: --ray without ADDRESS is it |")
-        one_thread, ray1 = rows[1][1], rows[2][1]
+            print(f"| {label:<25} | {t:7.2f} | {n / t:7.2f} | {t / n:6.3f} | {base / t:12.2f}x |")
+        print(f"| {'ray, resume only':<25} | {t_resume:7.2f} | {'':>7} | {t_resume / n:6.3f} | {'':>13} |")
+        print("| local process pool        |       - |       - |      - | none for fit: --ray without ADDRESS is it |")
         print()
-        print(f"ray.init (local instance, {os.cpu_count()} CPUs): {t_init:.2f} s, once per run")
-        print(f"Ray's overhead per face (ray 1 actor - local loop 1 thread, / {n}): {(ray1 - one_thread) / n * 1000:.0f} ms "
-              f"(actor start and the resume check included)")
+        print(f"ray.init (local instance, {os.cpu_count()} CPUs): {t_init:.2f} s, once per run; an actor's start "
+              f"(bundle, Fitter): {start_s:.2f} s, once per actor")
+        print(f"Ray's overhead per face: {np.median(overheads) * 1000:.1f} ms median, {max(overheads) * 1000:.1f} ms "
+              f"max over {len(overheads)} calls (a fit's wall time at the driver less the actor's own time for it)")
         print(f"empty actor call: {serial * 1000:.2f} ms round trip, {piped * 1000:.2f} ms pipelined")
         print(f"written per face: {per_face_bytes / 1e6:.2f} MB in {files_per_face:.0f} files")
     finally:

@@ -23,6 +23,8 @@ import csv
 import json
 import logging
 import os
+import platform
+import time
 from collections import deque
 from pathlib import Path
 
@@ -100,29 +102,32 @@ class FitWorker:
         logging.getLogger("fv_runtime").setLevel(logging.WARNING)
         b = load_bundle(bundle)
         if b.sha256 != sha256:
-            raise BundleError(f"the bundle {b.root} on node {os.uname().nodename} is {b.sha256[:12]}, "
+            raise BundleError(f"the bundle {b.root} on node {platform.node()} is {b.sha256[:12]}, "
                               f"the driver's is {sha256[:12]}: install the same fv (or pass --bundle on shared storage)")
         b.threads = threads
         self.fitter = Fitter(b, config)
         self.formats, self.all_faces = formats, all_faces
 
     def ready(self) -> str:
-        return os.uname().nodename
+        return platform.node()
 
     def fit(self, path: str, out: str) -> dict:
-        """Fit one photo into ``out``: ``{"image", "faces": [summary...], "warnings"}`` or, when
-        the photo failed, ``{"image", "error"}`` (a bundle or configuration error is raised)."""
+        """Fit one photo into ``out``: ``{"image", "faces": [summary...], "warnings", "seconds"}``
+        or, when the photo failed, ``{"image", "error", "seconds"}`` (``seconds``: the actor's wall
+        time for it; a bundle or configuration error is raised)."""
         from .cli import _photo_error, face_summary
         from .fit_job import fit_photo
 
+        t0 = time.perf_counter()
         try:
             faces, notes = fit_photo(self.fitter, Path(path), Path(out), self.formats, self.all_faces)
         except (BundleError, ConfigError):
             raise
         except Exception as exc:  # this photo failed; the actor goes on with the next
-            return {"image": path, "error": _photo_error(exc)}
+            return {"image": path, "error": _photo_error(exc), "seconds": time.perf_counter() - t0}
         warnings = list(notes) + [w for f in faces for w in f.quality["warnings"]]
-        return {"image": path, "faces": [face_summary(f) for f in faces], "warnings": warnings}
+        return {"image": path, "faces": [face_summary(f) for f in faces], "warnings": warnings,
+                "seconds": time.perf_counter() - t0}
 
 
 def check_address(address: str) -> None:
