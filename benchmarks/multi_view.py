@@ -80,6 +80,18 @@ def score(person: dict, prior, model, region, vertices: np.ndarray, same_topolog
                                correspondence=same_topology)["mean_mm"])
 
 
+def machine_info() -> dict:
+    """The machine and the versions a table was measured with."""
+    return {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count(),
+            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": ort.__version__,
+            "fv": fv_runtime.__version__}
+
+
+def machine_line(info: dict) -> str:
+    return (f"machine: {info['platform']} ({info['machine']}), {info['cpu_count']} CPUs; python {info['python']}, "
+            f"numpy {info['numpy']}, onnxruntime {info['onnxruntime']}, fv {info['fv']}")
+
+
 def time_view_step(fitter: Fitter, result, repeats: int = 5) -> dict:
     """Seconds of one view's joint step: the whole (rasterize, sample, graph) and the
     ``fit_photo`` call alone, at the joint solution of ``result``'s first photo."""
@@ -180,11 +192,8 @@ def main() -> None:
     ratios = {name: summary[name] / summary["mean face"] for name in ROWS}
     seconds = {name: float(np.median([r[f"{name} seconds"]["joint"] for r in ok])) if ok else float("nan")
                for name in configs}
-    info = {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count(),
-            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": ort.__version__,
-            "fv": fv_runtime.__version__}
-    print(f"\nmachine: {info['platform']} ({info['machine']}), {info['cpu_count']} CPUs; python {info['python']}, "
-          f"numpy {info['numpy']}, onnxruntime {info['onnxruntime']}, fv {info['fv']}")
+    info = machine_info()
+    print("\n" + machine_line(info))
     print(f"{len(records)} people x {args.photos} photos (seeds {args.seed}..{args.seed + len(records) - 1}), "
           f"{args.size} px, bundle {args.bundle or 'default'}, joint {configs['joint, landmarks + photometric']}\n")
     print("| neutral identity from | mean mm | / mean face |")

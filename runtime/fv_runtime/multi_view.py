@@ -23,7 +23,7 @@ import logging
 import os
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -31,8 +31,11 @@ import numpy as np
 from .config import ConfigError
 from .detect import FaceLandmarks, NoFaceError
 from .fit_result import FitResult, StageReport
+from .camera import euler_to_matrix
+from .detect import FACE_OVAL
 from .fitting import Fitter, PhotoView, Progress, run_stage
 from .image_io import ImageError, LoadedImage, load_image
+from .render import vertex_normals
 
 log = logging.getLogger(__name__)
 
@@ -57,6 +60,18 @@ class JointConfig:
             fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, which
             benchmarks/multi_view.py does not score (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
+        lms_scale: the landmark terms' weights (2-D and depth) of every view are multiplied by
+            this in the joint stage (their error is largely shared by the views of one person).
+        oval_falloff: the face-oval landmarks of a turned view are weighted by ``(c / c0) **
+            oval_falloff`` (clipped to [0, 1]), ``c`` the cosine between the surface normal at the
+            landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
+            the unrotated face (MediaPipe puts them on the visible outline, which at large yaw is
+            not the surface point they stand for); 0 keeps the embedding's weights.
+        robust_views: weight each view's data terms by ``min(1, median / loss)`` of the views'
+            phase-1 losses (a badly fitted photo counts less).
+        render_size, max_pixels: the photometric joint stage's crop side and pixel budget
+            (``None``: the fit config's); the landmark weights are scaled by the square of the
+            fit's crop side over this one (landmark errors are in crop pixels).
     """
 
     iterations: int = 60
@@ -64,15 +79,25 @@ class JointConfig:
     w_shape: float | None = 0.003
     w_tex: float | None = None
     lr_scale: float = 1.0
+    lms_scale: float = 1.0
+    oval_falloff: float = 0.0
+    robust_views: bool = False
+    render_size: int | None = None
+    max_pixels: int | None = None
 
     def __post_init__(self) -> None:
         if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100000:
             raise ConfigError(f"joint iterations must be an integer in [0, 100000], got {self.iterations!r}")
-        if not isinstance(self.photometric, bool):
-            raise ConfigError(f"joint photometric must be true or false, got {self.photometric!r}")
-        for name in ("w_shape", "w_tex", "lr_scale"):
+        for name in ("photometric", "robust_views"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"joint {name.replace('_', '-')} must be true or false, got {getattr(self, name)!r}")
+        for name, low, high in (("render_size", 32, 2048), ("max_pixels", 100, 10**7)):
             v = getattr(self, name)
-            if v is None and name != "lr_scale":
+            if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
+                raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
+        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff"):
+            v = getattr(self, name)
+            if v is None and name in ("w_shape", "w_tex"):
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0 or (
                     name == "lr_scale" and v == 0):
@@ -159,7 +184,9 @@ class SamePersonResult:
 
 def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str, np.ndarray],
                    per_view: Sequence[dict[str, np.ndarray]], rngs: Sequence[np.random.Generator] | None = None,
-                   photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None
+                   photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None,
+                   lm_weights: Sequence[np.ndarray] | None = None, lms_scale: float = 1.0,
+                   data_weights: Sequence[float] | None = None
                    ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
     """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
 
@@ -173,6 +200,9 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
         photometric: ``fit_photo`` (landmarks + photometric) or ``fit_landmarks`` (landmarks).
         w_shape, w_tex: the regularisers' weights for the whole sum (default the config's); each
             view is fed a ``1 / len(views)`` share.
+        lm_weights: per view, ``[468] float32`` landmark weights (default the embedding's).
+        lms_scale: multiplies the landmark terms' weights (2-D and depth) of every view.
+        data_weights: per view, a factor on its data terms (landmarks and photometric; default 1).
 
     Returns:
         ``(loss, shared gradients, per-view gradients, per-view losses)``; the shared gradients
@@ -190,18 +220,54 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
     for k, (view, own) in enumerate(zip(views, per_view)):
         p = {**shared, **own}
         if photometric:
-            const = fitter.photo_feeds(view.target, view.depth, view.camera, w_shape=ws, w_tex=wt)
-            loss, grads, _ = fitter.photo_gradient(const, view.crop, view.face_mask, p, rngs[k],
+            feeds = fitter.photo_feeds(view.target, view.depth, view.camera, w_shape=ws, w_tex=wt)
+        else:
+            feeds = fitter.landmark_feeds(view.target, view.depth, view.camera, w_shape=ws)
+        scale = 1.0 if data_weights is None else float(data_weights[k])
+        for name in ("w_lms", "w_depth"):
+            feeds[name] = np.asarray(feeds[name] * (lms_scale * scale), np.float32)
+        if photometric:
+            feeds["w_photo"] = np.asarray(feeds["w_photo"] * scale, np.float32)
+        if lm_weights is not None:
+            feeds["lm_weight"] = np.asarray(lm_weights[k], np.float32)
+        if photometric:
+            loss, grads, _ = fitter.photo_gradient(feeds, view.crop, view.face_mask, p, rngs[k],
                                                    what=f"the mesh in {view.image.name}")
         else:
-            loss, grads, _ = fitter.landmark_gradient(
-                fitter.landmark_feeds(view.target, view.depth, view.camera, w_shape=ws), p)
+            loss, grads, _ = fitter.landmark_gradient(feeds, p)
         total += loss
         losses.append(loss)
         for name in g_shared:
             g_shared[name] += grads[name]
         g_views.append({name: grads[name] for name in own})
     return total, g_shared, g_views, losses
+
+
+def oval_weights(fitter: Fitter, shape: np.ndarray, pose: np.ndarray, falloff: float) -> np.ndarray:
+    """``[468] float32`` the embedding's landmark weights with the face-oval ones of a view at
+    ``pose [6]`` scaled by ``clip(c / c0, 0, 1) ** falloff`` (see :class:`JointConfig`), the
+    normals those of the neutral face of ``shape``."""
+    weights = np.asarray(fitter.lm_weight, np.float32).copy()
+    if falloff == 0:
+        return weights
+    verts = fitter.model.evaluate(shape).vertices
+    normals = vertex_normals(verts, fitter.model.triangles)
+    oval = np.asarray(FACE_OVAL)
+    idx, bary = fitter.lm_vertices[oval], fitter.lm_bary[oval]
+    points = (verts[idx] * bary[..., None]).sum(1)
+    nrm = (normals[idx] * bary[..., None]).sum(1)
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True) + 1e-12
+
+    def facing(angles):
+        r = euler_to_matrix(np.asarray(angles, np.float64))
+        cam = points @ r.T + pose[3:]
+        ray = -cam / (np.linalg.norm(cam, axis=1, keepdims=True) + 1e-12)
+        return ((nrm @ r.T) * ray).sum(1)
+
+    c, c0 = facing(pose[:3]), facing(np.zeros(3))
+    ratio = np.clip(c / np.maximum(c0, 1e-3), 0.0, 1.0)
+    weights[oval] *= (ratio ** falloff).astype(np.float32)
+    return weights
 
 
 def _default_name(image, k: int) -> str:
@@ -232,6 +298,89 @@ def _gather(fitter: Fitter, images, names, faces) -> tuple[list, list, list[tupl
         loaded.append(img)
         usable.append((k, img, face))
     return per_photo, loaded, usable
+
+
+def phase_one(fitter: Fitter, photos: Sequence[tuple[LoadedImage, FaceLandmarks]], progress: Progress | None = None
+              ) -> tuple[list[PhotoView], list[dict[str, np.ndarray]], list[tuple[StageReport, ...]]]:
+    """Phase 1 on every photo alone: ``(views, parameters, stage reports)``, one of each per
+    ``(image, face)`` of ``photos`` (the parameters as :meth:`Fitter.fit_base` gives them)."""
+    views, bases, base_stages = [], [], []
+    for img, face in photos:
+        view = fitter.prepare_view(img, face)
+        params, stages = fitter.fit_base(view, progress)
+        views.append(view)
+        bases.append({name: v.copy() for name, v in params.items()})
+        base_stages.append(tuple(stages))
+    return views, bases, base_stages
+
+
+def _joint_fitter(fitter: Fitter, config: JointConfig) -> Fitter:
+    """``fitter``, or one on the same bundle and backend with the joint stage's crop side and
+    pixel budget."""
+    changes = {k: getattr(config, k) for k in ("render_size", "max_pixels")
+               if getattr(config, k) is not None and getattr(config, k) != getattr(fitter.config, k)}
+    if not changes:
+        return fitter
+    return Fitter(fitter.bundle, replace(fitter.config, **changes), backend=fitter.backend)
+
+
+def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict[str, np.ndarray]],
+                config: JointConfig, progress: Progress | None = None
+                ) -> tuple[dict[str, np.ndarray], StageReport, dict[str, list[float]]]:
+    """The joint stage from the phase-1 results ``bases`` of ``views`` (:func:`phase_one`).
+
+    Returns ``(params, report, view_losses)``: ``params`` holds ``shape``, ``tex`` and per view
+    ``k`` ``exp/k``, ``pose/k``, ``light/k`` (float32); ``view_losses`` each view's loss at the
+    stage's start and end."""
+    photometric = config.photometric
+    shared_names = ("shape", "tex") if photometric else ("shape",)
+    own_names = ("exp", "pose", "light") if photometric else ("exp", "pose")
+    params = {name: np.mean([b[name] for b in bases], 0).astype(np.float32) for name in ("shape", "tex")}
+    for k, b in enumerate(bases):
+        for name in ("exp", "pose", "light"):
+            params[f"{name}/{k}"] = b[name].copy()
+    runner = _joint_fitter(fitter, config)
+    if runner is not fitter:
+        views = [runner.prepare_view(view.image, view.face) for view in views]
+    lm_weights = None
+    if config.oval_falloff:
+        lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]
+    # landmark errors are in crop pixels: keep their balance with the photometric term at another crop size
+    lms_scale = config.lms_scale * (fitter.config.render_size / runner.config.render_size) ** 2
+    rngs = [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))]
+    data_weights = None
+    if config.robust_views:  # each view's loss at the start (the mean identity, its own phase-1 rest)
+        start = joint_gradient(runner, views, {name: params[name] for name in shared_names},
+                               [{name: params[f"{name}/{k}"] for name in own_names} for k in range(len(views))],
+                               [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))],
+                               photometric, config.w_shape, config.w_tex, lm_weights, lms_scale)[3]
+        losses = np.asarray(start, np.float64)
+        data_weights = np.minimum(1.0, np.median(losses) / np.maximum(losses, 1e-12)).tolist()
+    lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
+    keys = list(shared_names) + [f"{name}/{k}" for k in range(len(views)) for name in own_names]
+    lr = {key: np.asarray(lr_table[key.split("/")[0]], np.float64) * config.lr_scale for key in keys}
+    view_losses: dict[str, list[float]] = {}
+
+    def step(p, it):
+        shared = {name: p[name] for name in shared_names}
+        own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
+        loss, g_shared, g_views, losses = joint_gradient(runner, views, shared, own, rngs, photometric,
+                                                         config.w_shape, config.w_tex, lm_weights, lms_scale,
+                                                         data_weights)
+        grads = dict(g_shared)
+        for k, g in enumerate(g_views):
+            grads.update({f"{name}/{k}": v for name, v in g.items()})
+        view_losses.setdefault("start", losses)
+        return loss, grads, (losses,)
+
+    sub = {key: params[key] for key in keys}
+    if config.iterations:
+        joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
+                               progress=progress)
+        view_losses["end"] = list(aux[0]) if aux else []
+    else:
+        joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)
+    return params, joint, view_losses
 
 
 def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | None = None,
@@ -266,50 +415,11 @@ def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | Non
         why = "; ".join(f"{f.image_name}: {f.message}" for f in per_photo) or "no photos given"
         raise SamePersonError(f"no usable photo of the person ({why})")
 
-    # phase 1: every photo alone
     t0 = time.perf_counter()
-    views, bases, base_stages = [], [], []
-    for k, img, face in usable:
-        view = fitter.prepare_view(img, face)
-        params, stages = fitter.fit_base(view, progress)
-        views.append(view)
-        bases.append({name: v.copy() for name, v in params.items()})
-        base_stages.append(tuple(stages))
+    views, bases, base_stages = phase_one(fitter, [(img, face) for _, img, face in usable], progress)
     t_phase1 = time.perf_counter() - t0
-
-    # the joint stage, from the mean of the per-photo coefficients
     t0 = time.perf_counter()
-    photometric = config.photometric
-    shared_names = ("shape", "tex") if photometric else ("shape",)
-    own_names = ("exp", "pose", "light") if photometric else ("exp", "pose")
-    params = {name: np.mean([b[name] for b in bases], 0).astype(np.float32) for name in ("shape", "tex")}
-    for k, b in enumerate(bases):
-        for name in ("exp", "pose", "light"):
-            params[f"{name}/{k}"] = b[name].copy()
-    lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
-    keys = list(shared_names) + [f"{name}/{k}" for k in range(len(views)) for name in own_names]
-    lr = {key: np.asarray(lr_table[key.split("/")[0]], np.float64) * config.lr_scale for key in keys}
-    rngs = [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))]
-    view_losses: dict[str, list[float]] = {}
-
-    def step(p, it):
-        shared = {name: p[name] for name in shared_names}
-        own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
-        loss, g_shared, g_views, losses = joint_gradient(fitter, views, shared, own, rngs, photometric,
-                                                         config.w_shape, config.w_tex)
-        grads = dict(g_shared)
-        for k, g in enumerate(g_views):
-            grads.update({f"{name}/{k}": v for name, v in g.items()})
-        view_losses.setdefault("start", losses)
-        return loss, grads, (losses,)
-
-    sub = {key: params[key] for key in keys}
-    if config.iterations:
-        joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
-                               progress=progress)
-        view_losses["end"] = list(aux[0]) if aux else []
-    else:
-        joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)
+    params, joint, view_losses = joint_stage(fitter, views, bases, config, progress)
     t_joint = time.perf_counter() - t0
 
     # phases 2-3 per photo, and the results
@@ -327,7 +437,7 @@ def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | Non
         base_stages=tuple(base_stages), base_params=tuple(bases), joint=joint, view_losses=view_losses, config=config.to_dict(),
         timings={"phase1": t_phase1, "joint": t_joint, "finish": t_finish, "total": time.perf_counter() - t_start})
     log.info("same person: %d photo(s) used, %d left out; joint %s %.4g -> %.4g in %d steps (%.1f s)",
-             len(used), len(report.left_out), "landmarks + photometric" if photometric else "landmarks",
+             len(used), len(report.left_out), "landmarks + photometric" if config.photometric else "landmarks",
              joint.loss_start, joint.loss_end, joint.iterations, t_joint)
     return SamePersonResult(shape=params["shape"].copy(), tex=params["tex"].copy(), per_photo=per_photo,
                             images=loaded, identity_vertices=identity.vertices, identity_colours=identity.colours,
@@ -335,4 +445,4 @@ def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | Non
 
 
 __all__ = ["JOINT_STAGE", "JointConfig", "PhotoFailure", "SamePersonError", "SamePersonReport", "SamePersonResult",
-           "fit_same_person", "joint_gradient"]
+           "fit_same_person", "joint_gradient", "joint_stage", "oval_weights", "phase_one"]
