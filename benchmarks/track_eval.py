@@ -1,0 +1,264 @@
+"""Accuracy and speed of ``fv-runtime track`` on held-out synthetic talking heads (issue 18).
+
+    python benchmarks/track_eval.py [--videos 2] [--frames 300] [--fit-every 10] [--out results.json]
+
+Videos: :func:`fv_training.synth.talking_video.make_talking_video`, seeds 1000, 1001, ... (the
+One-Euro tuning of ``benchmarks/track_tuning.py`` uses 2000 on): one random face of the default
+model turning its head +-40 degrees of yaw (+-10 pitch, +-5 roll), talking, smiling and blinking
+(expressions drawn as ARKit weights), then still for the last 2 s; 640 x 480, 30 frames/s, camera
+noise of 3 levels, written as MPEG-4 (``mp4v``) and read back as ``track`` reads a video.
+
+Measured, per video and over all of them:
+
+1. Speed, frames per second on this machine: ``Tracker.run`` (what ``fv-runtime track`` runs:
+   landmarks tracked, the refiner, the per-frame fit, ARKit readout, quality, writing) without and
+   with ``overlay.mp4`` (its per-frame pass, and the whole command with the keyframe pass and the
+   identity fit); the single-photo fit ``Fitter.fit_image`` (``stages="base"``: detection, 100
+   landmark and 20 photometric steps) run on every ``--fit-every``-th frame; MediaPipe alone (the
+   floor): the detector and the landmark model on every frame, and the landmark model on the
+   previous frame's crop (tracked).
+2. Expression error per frame: the mean over the model's vertices of the distance between the
+   fitted expression's vertex offsets (``(exp * exp_std) @ exp_basis``) and the truth's, mm; mean
+   and 95th percentile over frames. Both fits are compared on the single-photo fit's frames.
+3. ARKit weight error: mean absolute error over the 52 weights per frame against the weights that
+   made the frame; ``truth's readout`` is the readout of the true expression on the true identity
+   (the readout's own error: the floor of any fit's).
+4. Jitter: the mean frame-to-frame motion of the fitted vertices in the camera frame (pose
+   applied) on the still segment (its first 10 frames skipped), mm per frame; the truth's is 0.
+   Also the yaw's RMS error (degrees) on the moving frames.
+
+Not a test. Prints Markdown tables (machine and versions first); ``--out`` writes JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import os
+import platform
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import onnxruntime as ort
+
+from fv_runtime import FitConfig, Fitter
+from fv_runtime.arkit import readout_of
+from fv_runtime.camera import model_to_camera
+from fv_runtime.contract import Names
+from fv_runtime.detect import LANDMARK_SIZE, NoFaceError, detect_landmarks, find_faces, landmarks_to_crop
+from fv_runtime.track import Tracker
+from fv_runtime.track_config import TrackConfig
+from fv_runtime.video_io import open_frames
+from fv_training.synth.synthetic_video import write_video
+from fv_training.synth.talking_video import make_talking_video
+
+log = logging.getLogger("track_eval")
+EVAL_SEED, SETTLE = 1000, 10
+
+
+def machine_info() -> dict:
+    return {"machine": platform.platform(), "cpus": os.cpu_count(), "python": platform.python_version(),
+            "onnxruntime": ort.__version__, "opencv": cv2.__version__, "numpy": np.__version__}
+
+
+def records(out: Path) -> list[dict]:
+    return [json.loads(line) for line in (out / "params.jsonl").read_text().splitlines()]
+
+
+class Metrics:
+    """The error measures of fits against a :class:`~fv_training.synth.talking_video.TalkingVideo`
+    (model units are cm; every distance is reported in mm)."""
+
+    def __init__(self, fitter: Fitter, video):
+        a = fitter.bundle.array
+        self.model, self.video = fitter.model, video
+        self.std = a(Names.EXP_STD).astype(np.float32)
+        self.basis = a(Names.EXP_BASIS).astype(np.float32)
+        self.readout = readout_of(fitter.bundle)
+
+    def exp_error_mm(self, exp: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """``[k]`` per frame: mean vertex distance of ``exp [k, n_exp]``'s offsets to the truth's."""
+        d = ((np.asarray(exp, np.float32) - self.video.exps[frames]) * self.std) @ self.basis
+        return 10 * np.linalg.norm(d.reshape(len(frames), -1, 3), axis=2).mean(1)
+
+    def arkit_error(self, weights: np.ndarray, frames: np.ndarray) -> np.ndarray:
+        """``[k]`` per frame: mean absolute error of ``weights [k, 52]``."""
+        return np.abs(np.asarray(weights) - self.video.weights[frames]).mean(1)
+
+    def truth_readout_error(self) -> np.ndarray:
+        neutral = self.model.evaluate(self.video.shape).vertices
+        c = self.readout.coefficients(neutral)
+        w = np.stack([self.readout.weights(e, coefficients=c) for e in self.video.exps])
+        return self.arkit_error(w, np.arange(len(w)))
+
+    def camera_vertices(self, shape: np.ndarray, exp: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """``[k, n, 3]`` the fitted faces in the camera frame."""
+        return np.stack([model_to_camera(self.model.evaluate(shape, e.astype(np.float32)).vertices, p)
+                         for e, p in zip(exp, pose)])
+
+    def jitter_mm(self, shape, exp, pose, frames) -> float:
+        """Mean frame-to-frame vertex motion (camera frame, mm) over consecutive ``frames``."""
+        v = self.camera_vertices(shape, exp[frames], pose[frames])
+        return float(10 * np.linalg.norm(np.diff(v, axis=0), axis=2).mean())
+
+
+def still_frames(video) -> np.ndarray:
+    """The still segment's frames, its first :data:`SETTLE` skipped."""
+    return np.flatnonzero(video.still)[SETTLE:]
+
+
+def track_fits(fitter: Fitter, path: Path, out: Path, **options) -> tuple[dict, list[dict], np.ndarray]:
+    """Run the tracker; ``(speed, records, identity shape)``."""
+    t0 = time.perf_counter()
+    summary = Tracker(fitter, TrackConfig(**options)).run(open_frames(path), out)
+    total = time.perf_counter() - t0
+    shape = np.asarray(json.loads((out / "identity" / "params.json").read_text())["params"]["shape"], np.float32)
+    speed = {"frames_fps": summary.fps, "command_fps": summary.frames / total, "identity_s": summary.identity_s,
+             "detector_runs": summary.detector_runs}
+    return speed, records(out), shape
+
+
+def decoded_frames(path: Path) -> list[np.ndarray]:
+    return [rgb for _, rgb in open_frames(path)]
+
+
+def floor_speed(fitter: Fitter, frames: list[np.ndarray]) -> dict:
+    """Frames per second of MediaPipe's models alone: detector + landmark model on every frame,
+    and the landmark model on the previous frame's crop (tracked)."""
+    det, lms = fitter.bundle.session(Names.FACE_DETECTOR), fitter.bundle.session(Names.FACE_LANDMARKS)
+    find_faces(frames[0], det, lms, second_pass=False)  # warm-up
+    t0 = time.perf_counter()
+    for rgb in frames:
+        find_faces(rgb, det, lms, second_pass=False)
+    detect_fps = len(frames) / (time.perf_counter() - t0)
+    landmarks = find_faces(frames[0], det, lms)[0].landmarks
+    t0 = time.perf_counter()
+    for rgb in frames:
+        landmarks, _ = detect_landmarks(rgb, landmarks_to_crop(landmarks, LANDMARK_SIZE), lms)
+    return {"detect_fps": detect_fps, "tracked_fps": len(frames) / (time.perf_counter() - t0)}
+
+
+def per_frame_fits(fitter: Fitter, frames: list[np.ndarray], picks: np.ndarray) -> tuple[float, dict]:
+    """``Fitter.fit_image`` on ``frames[picks]``: ``(frames per second, {frame: result})``."""
+    results = {}
+    t0 = time.perf_counter()
+    for i in picks:
+        try:
+            results[int(i)] = fitter.fit_image(frames[i])[0]
+        except NoFaceError:
+            log.warning("single-photo fit: no face in frame %d", i)
+    return len(picks) / (time.perf_counter() - t0), results
+
+
+def weights_of(readout, arkit: dict) -> np.ndarray:
+    return np.array([arkit[n] for n in readout.names], np.float32)
+
+
+def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_frames: int, fit_every: int,
+                   with_overlay: bool) -> dict:
+    video = make_talking_video(fitter.model, n_frames, seed=seed)
+    path = root / f"talk{seed}.mp4"
+    write_video(video, path)
+    m = Metrics(fitter, video)
+    row = {"seed": seed, "frames": n_frames}
+    speed, recs, shape = track_fits(fitter, path, root / f"track{seed}", overlay=False)
+    row["track"] = speed
+    if with_overlay:
+        row["track_overlay"], *_ = track_fits(fitter, path, root / f"track{seed}_overlay", overlay=True)
+    ok = np.array([r["face"] for r in recs])
+    idx = np.flatnonzero(ok)
+    exp = np.array([recs[i]["exp"] for i in idx], np.float32)
+    pose = np.array([recs[i]["pose"] for i in idx], np.float64)
+    arkit = np.stack([weights_of(m.readout, recs[i]["arkit"]) for i in idx])
+    row["faces"] = int(ok.sum())
+    track_exp = dict(zip(idx.tolist(), m.exp_error_mm(exp, idx)))
+    track_arkit = dict(zip(idx.tolist(), m.arkit_error(arkit, idx)))
+    row["truth_readout_arkit"] = float(m.truth_readout_error().mean())
+    still = [i for i in still_frames(video) if ok[i]]
+    where = {f: k for k, f in enumerate(idx)}
+    full_exp, full_pose = np.zeros((n_frames, exp.shape[1]), np.float32), np.zeros((n_frames, 6))
+    full_exp[idx], full_pose[idx] = exp, pose
+    row["jitter_mm"] = m.jitter_mm(shape, full_exp, full_pose, np.array(still)) if len(still) > 1 else float("nan")
+    moving = [where[i] for i in idx if not video.still[i]]
+    row["yaw_rms_deg"] = float(np.degrees(np.sqrt(np.mean((pose[moving, 1] - video.poses[idx[moving], 1]) ** 2))))
+    frames = decoded_frames(path)
+    row["floor"] = floor_speed(fitter, frames)
+    picks = np.arange(0, n_frames, fit_every)
+    row["single_fps"], singles = per_frame_fits(single, frames, picks)
+    both = np.array([i for i in singles if i in track_exp])
+    s_exp = np.stack([singles[i].params["exp"] for i in both])
+    s_arkit = np.stack([weights_of(m.readout, singles[i].arkit) for i in both])
+    row["single_exp_mm"] = m.exp_error_mm(s_exp, both).tolist()
+    row["single_arkit"] = m.arkit_error(s_arkit, both).tolist()
+    row["track_exp_mm_on_single"] = [float(track_exp[i]) for i in both]
+    row["track_arkit_on_single"] = [float(track_arkit[i]) for i in both]
+    row["track_exp_mm"] = [float(v) for v in track_exp.values()]
+    row["track_arkit"] = [float(v) for v in track_arkit.values()]
+    s_pose = np.stack([singles[i].params["pose"] for i in both])
+    row["single_yaw_rms_deg"] = float(np.degrees(np.sqrt(np.mean((s_pose[:, 1] - video.poses[both, 1]) ** 2))))
+    log.warning("seed %d: track %.1f frames/s, exp %.3f mm (single %.3f), jitter %.3f mm", seed,
+                speed["frames_fps"], np.mean(row["track_exp_mm"]), np.mean(row["single_exp_mm"]), row["jitter_mm"])
+    return row
+
+
+def mean_p95(values) -> str:
+    v = np.asarray(values, np.float64)
+    return f"{v.mean():.3f} / {np.percentile(v, 95):.3f}"
+
+
+def print_tables(info: dict, rows: list[dict]) -> None:
+    print(f"Machine: {info['machine']}, {info['cpus']} CPUs; Python {info['python']}, onnxruntime "
+          f"{info['onnxruntime']}, OpenCV {info['opencv']}, numpy {info['numpy']}; {len(rows)} video(s) of "
+          f"{rows[0]['frames']} frames, 640 x 480 (seeds {', '.join(str(r['seed']) for r in rows)})\n")
+    mean = lambda key, sub=None: np.mean([r[key] if sub is None else r[key][sub] for r in rows if key in r])  # noqa: E731
+    print("| what runs on each frame | frames/s |")
+    print("|---|---|")
+    print(f"| MediaPipe detector + landmark model (the floor) | {mean('floor', 'detect_fps'):.1f} |")
+    print(f"| MediaPipe landmark model, tracked crop (the tracking floor) | {mean('floor', 'tracked_fps'):.1f} |")
+    print(f"| `track --no-overlay`, per-frame pass | {mean('track', 'frames_fps'):.1f} |")
+    print(f"| `track --no-overlay`, whole command (keyframes, identity) | {mean('track', 'command_fps'):.1f} |")
+    if any("track_overlay" in r for r in rows):
+        print(f"| `track` with overlay.mp4, per-frame pass | {mean('track_overlay', 'frames_fps'):.1f} |")
+        print(f"| `track` with overlay.mp4, whole command | {mean('track_overlay', 'command_fps'):.1f} |")
+    print(f"| single-photo fit (`Fitter.fit_image`, base) | {mean('single_fps'):.2f} |")
+    cat = lambda key: np.concatenate([r[key] for r in rows])  # noqa: E731
+    print("\n| fit | frames | expression error, mm (mean / p95) | ARKit weight error (mean / p95) | yaw RMS error (deg) |")
+    print("|---|---|---|---|---|")
+    print(f"| track | all {len(cat('track_exp_mm'))} | {mean_p95(cat('track_exp_mm'))} | {mean_p95(cat('track_arkit'))} | "
+          f"{mean('yaw_rms_deg'):.2f} |")
+    print(f"| track | the single fit's {len(cat('single_exp_mm'))} | {mean_p95(cat('track_exp_mm_on_single'))} | "
+          f"{mean_p95(cat('track_arkit_on_single'))} | |")
+    print(f"| single-photo fit per frame | the same {len(cat('single_exp_mm'))} | {mean_p95(cat('single_exp_mm'))} | "
+          f"{mean_p95(cat('single_arkit'))} | {mean('single_yaw_rms_deg'):.2f} |")
+    print(f"| the truth's own readout | all | 0 | {mean('truth_readout_arkit'):.3f} | |")
+    print(f"\nJitter on the still head (camera-frame vertices, mm/frame): "
+          f"{', '.join(format(r['jitter_mm'], '.3f') for r in rows)} (mean {mean('jitter_mm'):.3f})")
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--videos", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--fit-every", type=int, default=10, help="the single-photo fit runs on every N-th frame")
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
+    fitter = Fitter(config=FitConfig(stages="base"))
+    single = Fitter(fitter.bundle, FitConfig(stages="base"))
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = [evaluate_video(fitter, single, Path(tmp), EVAL_SEED + k, args.frames, args.fit_every, k == 0)
+                for k in range(args.videos)]
+    info = machine_info()
+    print_tables(info, rows)
+    if args.out:
+        args.out.write_text(json.dumps({"info": info, "videos": rows}, indent=2, default=float))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
