@@ -26,13 +26,13 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from .config import ConfigError
-from .detect import FaceLandmarks, NoFaceError
-from .fit_result import FitResult, StageReport
 from .camera import euler_to_matrix
-from .detect import FACE_OVAL
+from .config import ConfigError
+from .detect import FACE_OVAL, FaceLandmarks, NoFaceError
+from .fit_result import FitResult, StageReport
 from .fitting import Fitter, PhotoView, Progress, run_stage
 from .image_io import ImageError, LoadedImage, load_image
 from .render import vertex_normals
@@ -63,12 +63,15 @@ class JointConfig:
         lms_scale: the landmark terms' weights (2-D and depth) of every view are multiplied by
             this in the joint stage (their error is largely shared by the views of one person).
         oval_falloff: the face-oval landmarks of a turned view are weighted by ``(c / c0) **
-            oval_falloff`` (clipped to [0, 1]), ``c`` the cosine between the surface normal at the
+            oval_falloff`` (clipped to [0, 1]; 1 where ``c >= c0``), ``c`` the cosine between the surface normal at the
             landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
             the unrotated face (MediaPipe puts them on the visible outline, which at large yaw is
             not the surface point they stand for); 0 keeps the embedding's weights.
         robust_views: weight each view's data terms by ``min(1, median / loss)`` of the views'
             phase-1 losses (a badly fitted photo counts less).
+        mask_grow: the photometric joint stage's pixels lie inside the detected face outline
+            scaled by ``1 + mask_grow`` about its centre (0: the outline, as the single-photo
+            fit; more takes in the jaw line and cheeks, where the mesh's outline meets the photo's).
         render_size, max_pixels: the photometric joint stage's crop side and pixel budget
             (``None``: the fit config's); the landmark weights are scaled by the square of the
             fit's crop side over this one (landmark errors are in crop pixels).
@@ -82,6 +85,7 @@ class JointConfig:
     lms_scale: float = 1.0
     oval_falloff: float = 0.0
     robust_views: bool = False
+    mask_grow: float = 0.0
     render_size: int | None = None
     max_pixels: int | None = None
 
@@ -95,7 +99,7 @@ class JointConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
-        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff"):
+        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff", "mask_grow"):
             v = getattr(self, name)
             if v is None and name in ("w_shape", "w_tex"):
                 continue
@@ -243,9 +247,21 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
     return total, g_shared, g_views, losses
 
 
+def grown_face_mask(view: PhotoView, grow: float) -> np.ndarray:
+    """``[R, R] bool``: the crop pixels of ``view`` inside its detected face outline (the convex
+    hull of the face-oval landmarks) scaled by ``1 + grow`` about the outline's centroid, and
+    inside the photo."""
+    points = view.target[list(FACE_OVAL)].astype(np.float64) - 0.5
+    centre = points.mean(0)
+    hull = cv2.convexHull(((points - centre) * (1.0 + grow) + centre).astype(np.float32))
+    mask = np.zeros(view.face_mask.shape, np.uint8)
+    cv2.fillConvexPoly(mask, np.round(hull).astype(np.int32), 1)
+    return (mask > 0) & view.crop.valid
+
+
 def oval_weights(fitter: Fitter, shape: np.ndarray, pose: np.ndarray, falloff: float) -> np.ndarray:
     """``[468] float32`` the embedding's landmark weights with the face-oval ones of a view at
-    ``pose [6]`` scaled by ``clip(c / c0, 0, 1) ** falloff`` (see :class:`JointConfig`), the
+    ``pose [6]`` scaled by ``clip(c / c0, 0, 1) ** falloff``, 1 where ``c >= c0`` (see :class:`JointConfig`), the
     normals those of the neutral face of ``shape``."""
     weights = np.asarray(fitter.lm_weight, np.float32).copy()
     if falloff == 0:
@@ -265,7 +281,8 @@ def oval_weights(fitter: Fitter, shape: np.ndarray, pose: np.ndarray, falloff: f
         return ((nrm @ r.T) * ray).sum(1)
 
     c, c0 = facing(pose[:3]), facing(np.zeros(3))
-    ratio = np.clip(c / np.maximum(c0, 1e-3), 0.0, 1.0)
+    # no worse than unturned: 1; else the cosine's share of the unturned one (0 where that is edge-on)
+    ratio = np.where(c >= c0, 1.0, np.clip(c / np.where(c0 > 1e-3, c0, np.inf), 0.0, 1.0))
     weights[oval] *= (ratio ** falloff).astype(np.float32)
     return weights
 
@@ -342,6 +359,8 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     runner = _joint_fitter(fitter, config)
     if runner is not fitter:
         views = [runner.prepare_view(view.image, view.face) for view in views]
+    if config.mask_grow:
+        views = [replace(view, face_mask=grown_face_mask(view, config.mask_grow)) for view in views]
     lm_weights = None
     if config.oval_falloff:
         lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]
@@ -445,4 +464,5 @@ def fit_same_person(fitter: Fitter, images: Sequence, names: Sequence[str] | Non
 
 
 __all__ = ["JOINT_STAGE", "JointConfig", "PhotoFailure", "SamePersonError", "SamePersonReport", "SamePersonResult",
-           "fit_same_person", "joint_gradient", "joint_stage", "oval_weights", "phase_one"]
+           "fit_same_person", "joint_gradient", "joint_stage", "grown_face_mask", "oval_weights",
+           "phase_one"]

@@ -16,8 +16,9 @@ from fv_runtime.fit_config import FitConfig
 from fv_runtime.fit_result import FitResult
 from fv_runtime.fitting import Fitter, OnnxBackend
 from fv_runtime.image_io import as_rgb_image
+from fv_runtime.detect import FACE_OVAL
 from fv_runtime.multi_view import (JOINT_STAGE, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
-                                   joint_gradient)
+                                   grown_face_mask, joint_gradient, joint_stage, oval_weights, phase_one)
 from fv_training.models.landmark_embedding import render_view
 
 CONFIG = FitConfig(stages="base", landmark_iterations=30, rigid_iterations=10, photo_iterations=4, render_size=64)
@@ -71,20 +72,35 @@ def _random_point(fitter, views, rng):
     return shared, per_view
 
 
-@pytest.mark.parametrize("photometric", [True, False])
+@pytest.mark.parametrize("photometric,weighted", [(True, False), (False, False), (True, True), (False, True)])
 def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser_once(fitter, views, rng,
-                                                                                      photometric):
+                                                                                      photometric, weighted):
     shared, per_view = _random_point(fitter, views, rng)
     if not photometric:
         del shared["tex"]
         per_view = [{k: v for k, v in p.items() if k != "light"} for p in per_view]
+    # the joint stage's weightings: per-view landmark weights, a landmark scale, per-view data weights
+    options = {}
+    if weighted:
+        options = {"lm_weights": [rng.uniform(0, 1, len(fitter.lm_weight)).astype(np.float32) for _ in views],
+                   "lms_scale": float(rng.uniform(0.1, 2)), "data_weights": rng.uniform(0.2, 1, len(views)).tolist()}
     recorder = Recorder(fitter.bundle)
     fitter.backend, inner = recorder, fitter.backend
     try:
-        loss, g_shared, g_views, losses = joint_gradient(fitter, views, shared, per_view, photometric=photometric)
+        loss, g_shared, g_views, losses = joint_gradient(fitter, views, shared, per_view, photometric=photometric,
+                                                         **options)
     finally:
         fitter.backend = inner
     assert len(recorder.calls) == len(views) and np.isclose(loss, sum(losses))
+    cfg = fitter.config
+    for k, (_, feeds) in enumerate(recorder.calls):  # what each view's graph was fed
+        dw = options["data_weights"][k] if weighted else 1.0
+        w_lms = (cfg.w_lms_photo if photometric else cfg.w_lms) * options.get("lms_scale", 1.0) * dw
+        np.testing.assert_allclose(feeds["w_lms"], w_lms, rtol=1e-6)
+        np.testing.assert_allclose(feeds["w_depth"], w_lms * cfg.w_depth, rtol=1e-6)
+        np.testing.assert_array_equal(feeds["lm_weight"], options["lm_weights"][k] if weighted else fitter.lm_weight)
+        if photometric:
+            np.testing.assert_allclose(feeds["w_photo"], cfg.w_photo * dw, rtol=1e-6)
 
     # the reference: each view's data terms without regularisers, the regularisers added once
     cfg, b = fitter.config, fitter.bundle
@@ -201,3 +217,52 @@ def test_cli_same_person_user_mistakes_give_one_line_errors(tmp_path, capsys, ca
         assert main(["fit", "--same-person", str(grey), "-o", str(out), *bad]) == 1
         err = capsys.readouterr().err + caplog.text
         assert message in err and "Traceback" not in err and not out.exists()
+
+
+def test_oval_weights_lower_the_far_side_of_a_turned_face_only(fitter, rng):
+    shape = rng.normal(0, 0.5, fitter.model.dims["shape"]).astype(np.float32)
+    pose = np.array([0, 0, 0, 0, 0, -60], np.float32)
+    np.testing.assert_allclose(oval_weights(fitter, shape, pose, 2.0), fitter.lm_weight, rtol=1e-6)  # unturned
+    np.testing.assert_array_equal(oval_weights(fitter, shape, pose, 0.0), fitter.lm_weight)
+    yaw = float(rng.uniform(0.5, 0.8))  # radians: turned to the subject's left (+x away from the camera)
+    turned = oval_weights(fitter, shape, np.array([0, yaw, 0, 0, 0, -60], np.float32), 2.0)
+    oval = np.zeros(len(turned), bool)
+    oval[list(FACE_OVAL)] = True
+    np.testing.assert_array_equal(turned[~oval], fitter.lm_weight[~oval])  # only the oval changes
+    assert (turned <= fitter.lm_weight + 1e-7).all()
+    points = (fitter.model.evaluate(shape).vertices[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
+    ratio = turned[oval] / fitter.lm_weight[oval]
+    x = points[oval, 0]
+    # a rotation about y by +yaw turns +x away from the camera: that side loses weight
+    assert ratio[x > 4].mean() < 0.6 < 0.9 < ratio[x < -4].mean(), (ratio[x > 4], ratio[x < -4])
+
+
+def test_grown_face_mask_contains_the_outline_and_grows_with_the_factor(views):
+    view = views[1]
+    np.testing.assert_array_equal(grown_face_mask(view, 0.0), view.face_mask)
+    small, large = grown_face_mask(view, 0.1), grown_face_mask(view, 0.3)
+    assert (small >= view.face_mask).all() and (large >= small).all()
+    assert view.face_mask.sum() < small.sum() < large.sum()
+    assert not (large & ~view.crop.valid).any()
+
+
+def test_joint_stage_options_run_and_lower_the_loss(fitter, person):
+    photos = [(img, fitter.find_faces(img)[0]) for img in person]
+    views, bases, _ = phase_one(fitter, photos)
+    config = JointConfig(iterations=8, lms_scale=0.5, oval_falloff=2.0, robust_views=True, mask_grow=0.15,
+                         render_size=96, max_pixels=3000)
+    params, report, losses = joint_stage(fitter, views, bases, config)
+    assert report.iterations == 8 and not report.stopped and report.loss_end < report.loss_start
+    assert len(losses["start"]) == len(losses["end"]) == len(views)
+    assert {f"pose/{k}" for k in range(len(views))} <= set(params) and np.isfinite(params["shape"]).all()
+    assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
+
+
+@pytest.mark.parametrize("field,value,message", [
+    ("lms_scale", -1.0, "joint lms-scale must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
+    ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
+    ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
+    ("max_pixels", 10.5, "joint max-pixels must be an integer")])
+def test_joint_config_rejects_bad_options(field, value, message):
+    with pytest.raises(ConfigError, match=message):
+        JointConfig(**{field: value})
