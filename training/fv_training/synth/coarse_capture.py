@@ -299,20 +299,20 @@ def synth_coarse(out_dir: Path | str, prior: FacePrior, config: CoarseConfig, ra
     """
     writer = DatasetWriter(out_dir, "coarse", {"synthesis_version": SYNTHESIS_VERSION, **config.to_dict()})
     names = [sample_name(i, config.n) for i in range(config.n)]
-    points, worst_rot, med = [], 0.0, []
 
     def make(index: int, name: str) -> CoarseCapture:
         return make_coarse_capture(prior, index, config, name)
 
-    def seen(sample: CoarseCapture) -> None:
-        nonlocal worst_rot
-        points.append(len(sample.points))
-        worst_rot = max([worst_rot] + [e["rotation_deg"] for e in sample.meta["icp_error"]])
-        med.append(sample.meta["gt_distance_mm"]["median"])
+    def note(sample: CoarseCapture) -> tuple[int, float, float]:
+        return (len(sample.points), max([0.0] + [e["rotation_deg"] for e in sample.meta["icp_error"]]),
+                sample.meta["gt_distance_mm"]["median"])
 
-    stats = build_samples(writer, names, make, label="coarse captures", seen=seen, ray_address=ray_address)
-    if points:
-        stats.update(mean_points=float(np.mean(points)), worst_icp_rotation_deg=worst_rot,
+    stats = build_samples(writer, names, make, label="coarse captures", note=note, ray_address=ray_address)
+    notes = stats.pop("notes")
+    if notes:
+        points, rot, med = (np.asarray(v, np.float64) for v in zip(*notes))
+        worst_rot = float(rot.max())
+        stats.update(mean_points=float(points.mean()), worst_icp_rotation_deg=worst_rot,
                      median_gt_distance_mm=float(np.median(med)))
         log.info("coarse captures: %.0f points per cloud, median distance to the truth %.2f mm, worst ICP "
                  "rotation error %.2f deg", stats["mean_points"], stats["median_gt_distance_mm"], worst_rot)

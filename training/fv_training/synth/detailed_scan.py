@@ -452,4 +452,5 @@ def synth_detailed(out_dir: Path | str, prior: FacePrior, config: DetailedConfig
              config.n_identities, config.n_train, config.n_test, N_EXPRESSIONS, writer.root)
     stats = build_samples(writer, names, lambda i, _name: make_detailed_scan(prior, i, config),
                           label="detailed scans", ray_address=ray_address, person=lambda i: i // N_EXPRESSIONS)
+    stats.pop("notes")
     return {**stats, "identities": config.n_identities, "expressions": N_EXPRESSIONS}

@@ -327,21 +327,34 @@ class DatasetWriter:
 
     def write(self, sample) -> Path:
         """Write one sample atomically; returns its path."""
-        if SAMPLE_TYPES[self.info.kind] is not type(sample):
-            raise TypeError(f"a {self.info.kind} dataset takes {SAMPLE_TYPES[self.info.kind].__name__} samples")
-        path = self.info.sample_path(sample.name)
-        write_bytes_atomic(path, sample_to_bytes(sample))
+        return self.write_encoded(*encode_sample(sample, self.info.kind))
+
+    def write_encoded(self, name: str, data: bytes) -> Path:
+        """Write the sample ``name`` already encoded by :func:`encode_sample`, atomically."""
+        path = self.info.sample_path(name)
+        write_bytes_atomic(path, data)
         return path
 
 
-def _make_group(make, jobs):
-    """``[make(index, name) for (index, name) in jobs]``: one person's samples of
-    :func:`build_samples` on a Ray actor."""
-    return [make(*job) for job in jobs]
+def encode_sample(sample, kind: str) -> tuple[str, bytes]:
+    """``(name, .npz bytes)`` of a sample for a dataset of ``kind`` (TypeError for another kind)."""
+    if SAMPLE_TYPES[kind] is not type(sample):
+        raise TypeError(f"a {kind} dataset takes {SAMPLE_TYPES[kind].__name__} samples")
+    return sample.name, sample_to_bytes(sample)
+
+
+def _make_group(make, kind, note, jobs) -> list[tuple[str, bytes, object]]:
+    """One person's samples of :func:`build_samples`, made and encoded on a Ray actor:
+    ``(name, .npz bytes, note(sample))`` per ``(index, name)`` of ``jobs``."""
+    out = []
+    for job in jobs:
+        sample = make(*job)
+        out.append((*encode_sample(sample, kind), None if note is None else note(sample)))
+    return out
 
 
 def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "samples",
-                  log_every_s: float = 10.0, seen=None, ray_address: str | None = None, person=None) -> dict:
+                  log_every_s: float = 10.0, note=None, ray_address: str | None = None, person=None) -> dict:
     """Make and write every sample of ``names`` not yet in the folder, logging progress and ETA.
 
     Args:
@@ -349,16 +362,18 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
         names: every sample name of the full build, in build order.
         make: ``make(index, name) -> sample`` (index into ``names``; must be deterministic for a
             given index so that a resumed build equals an uninterrupted one; with Ray it runs in
-            other processes, so it must not rely on changing the caller's state: ``seen`` does that).
+            other processes, so it must not rely on changing the caller's state: ``note`` gives
+            what the caller wants to know of each sample).
         label: what is being built, for the log.
-        seen: ``seen(sample)`` called here for each new sample before it is written (statistics).
-        ray_address: make the samples on Ray actors (``""``: a local instance;
+        note: ``note(sample) -> small value`` (statistics), computed where the sample is made;
+            the values come back in ``"notes"``, in build order.
+        ray_address: make and encode the samples on Ray actors (``""``: a local instance;
             :func:`fv_training.ray_pool.ray_imap`), one person's missing samples a job (so that
-            an actor's per-person cache serves them); this process still writes them, in order.
+            an actor's per-person cache serves them); this process writes the bytes, in order.
         person: ``person(index) -> key`` of the person a sample shows (default: one person a sample).
 
     Returns:
-        ``{"total", "skipped", "written", "seconds"}``.
+        ``{"total", "skipped", "written", "seconds", "notes"}``.
     """
     import time
 
@@ -367,8 +382,9 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
     if skipped:
         log.info("%s: %d of %d already in %s, resuming", label, skipped, len(names), writer.root)
     t0 = last = time.monotonic()
+    kind = writer.info.kind
     if ray_address is None:
-        samples = (make(i, name) for i, name in todo)
+        encoded = (_make_group(make, kind, note, [job])[0] for job in todo)
     else:
         from functools import partial
         from itertools import groupby
@@ -377,18 +393,19 @@ def build_samples(writer: DatasetWriter, names: list[str], make, label: str = "s
 
         key = person or (lambda index: index)
         jobs = [list(g) for _, g in groupby(todo, key=lambda job: key(job[0]))]
-        samples = (s for batch in ray_imap(partial(_make_group, make), jobs, ray_address) for s in batch)
-    for done, sample in enumerate(samples, 1):
-        if seen is not None:
-            seen(sample)
-        writer.write(sample)
+        encoded = (e for batch in ray_imap(partial(_make_group, make, kind, note), jobs, ray_address) for e in batch)
+    notes = []
+    for done, (name, data, value) in enumerate(encoded, 1):
+        notes.append(value)
+        writer.write_encoded(name, data)
         now = time.monotonic()
         if now - last >= log_every_s or done == len(todo):
             rate = done / max(now - t0, 1e-9)
             log.info("%s: %d/%d (%.2f/s, %s left)", label, skipped + done, len(names), rate,
                      _duration((len(todo) - done) / rate))
             last = now
-    return {"total": len(names), "skipped": skipped, "written": len(todo), "seconds": time.monotonic() - t0}
+    return {"total": len(names), "skipped": skipped, "written": len(todo), "seconds": time.monotonic() - t0,
+            "notes": notes if note is not None else []}
 
 
 def _duration(seconds: float) -> str:
