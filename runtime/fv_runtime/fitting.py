@@ -40,11 +40,14 @@ from .arkit import fit_weights
 from .bundle import Bundle, load_bundle
 from .camera import matrix_to_euler, model_to_screen
 from .contract import BundleError, Names
-from .crop import WorkCrop, make_crop
+from .crop import WorkCrop, crop_box, make_crop
 from .detect import FACE_OVAL, LEFT_EYE_OUTER, RIGHT_EYE_OUTER, FaceLandmarks, find_faces
+from .eyes import eye_model_of
 from .fit_config import FitConfig
 from .fit_result import FitResult, StageReport
+from .gaze import fit_gaze, with_eye_look
 from .image_io import LoadedImage, load_image
+from .iris import available as iris_available
 from .model import FaceModel
 from .raster import rasterize
 from .refine import refine_landmarks
@@ -303,19 +306,31 @@ class Fitter:
         image = load_image(image)
         timings = dict(timings or {})
         h, w = image.rgb.shape[:2]
+        t0 = time.perf_counter()
+        crop = make_crop(image.rgb, face.target[:, :2].astype(np.float64) + 0.5, self.config.render_size)
+        target, depth, cam = self.landmark_targets(face, w, h, crop)
+        view = PhotoView(image=image, face=face, crop=crop, camera_image=self.camera(w, h), camera=cam,
+                         target=target, depth=depth, face_mask=self._photo_mask(crop, target), timings=timings)
+        timings["crop"] = time.perf_counter() - t0
+        return view
+
+    def landmark_targets(self, face: FaceLandmarks, width: int, height: int, crop: WorkCrop | None = None
+                         ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """What the landmark term of a ``width x height`` photo's ``face`` needs, in the fit's crop
+        (``crop``; ``None``: its geometry from the landmarks, as :func:`~fv_runtime.crop.make_crop`
+        places it, without resampling the photo: a video frame's landmark-only fit):
+        ``(target [468, 2] float32`` crop pixels (continuous), ``depth [468] float32`` crop pixels,
+        ``camera [3] float32`` the crop's ``(f, cx, cy)``)."""
         points = face.target
         given = points[:, :2].astype(np.float64) + 0.5  # OpenCV indices -> continuous
-        t0 = time.perf_counter()
-        crop = make_crop(image.rgb, given, self.config.render_size)
-        cam_img = self.camera(w, h)
+        if crop is None:
+            x0, y0, side = crop_box(given)
+            crop = WorkCrop(x0, y0, side, self.config.render_size / side, None, None)
         target = crop.image_to_crop(given).astype(np.float32)
         iod = float(np.linalg.norm(given[RIGHT_EYE_OUTER] - given[LEFT_EYE_OUTER]))
         # MediaPipe's z without its per-landmark bias (learnt with the embedding), in crop pixels
         depth = ((points[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
-        view = PhotoView(image=image, face=face, crop=crop, camera_image=cam_img, camera=crop.camera(cam_img),
-                         target=target, depth=depth, face_mask=self._photo_mask(crop, target), timings=timings)
-        timings["crop"] = time.perf_counter() - t0
-        return view
+        return target, depth, crop.camera(self.camera(width, height))
 
     def fit_base(self, view: PhotoView, progress: Progress | None = None) -> tuple[dict[str, np.ndarray], list]:
         """Phase 1 on one view: the landmark stage, then the photometric stage (where the config
@@ -354,6 +369,7 @@ class Fitter:
                 timings[report.name] = report.seconds
         fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
         lm2d = model_to_screen(self._landmark_points(fitted.vertices), params["pose"], cam_img)[:, :2]
+        gaze = self._gaze(image.rgb, face.landmarks, params, cam_img, timings)
         return FitResult(
             image_name=image.name, image_size=(w, h),
             params={k: np.asarray(v, np.float32).copy() for k, v in params.items()},
@@ -366,8 +382,19 @@ class Fitter:
             stages=tuple(stages), timings=dict(timings),
             config=self.resolved_config(), bundle_sha256=self.bundle.sha256,
             detail=detail,
-            arkit=fit_weights(self.bundle, fitted.vertices, params["exp"]),
+            arkit=with_eye_look(fit_weights(self.bundle, fitted.vertices, params["exp"]), gaze),
+            gaze=gaze,
         )
+
+    def _gaze(self, rgb, landmarks, params, cam_img, timings):
+        """The gaze (:func:`fv_runtime.gaze.fit_gaze`) where the bundle has eyes, its time in ``timings``."""
+        if not (eye_model_of(self.bundle) is not None and iris_available(self.bundle)):
+            return None
+        t0 = time.perf_counter()
+        neutral = self.model.evaluate(params["shape"]).vertices
+        gaze = fit_gaze(self.bundle, rgb, landmarks, neutral, params["pose"], cam_img)
+        timings["gaze"] = time.perf_counter() - t0
+        return gaze
 
     def _detail_fitter(self):
         """The phases-2-3 fitter (made once), or ``None`` when the config stops at the base fit or

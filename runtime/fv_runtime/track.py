@@ -123,35 +123,56 @@ def _single_keyframe_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Iden
                     (key.index,), "single keyframe")
 
 
-def _landmark_points(fitter: Fitter, vertices: np.ndarray) -> np.ndarray:
-    return (vertices[fitter.lm_vertices] * fitter.lm_bary[..., None]).sum(1)
-
-
 def rough_pose(fitter: Fitter, rgb: np.ndarray, face) -> tuple[float, float]:
     """``(yaw, pitch)`` degrees of a face from ``solvePnP`` on the mean face's landmarks (the fit's
     starting pose): what keyframes are picked by."""
-    view = fitter.prepare_view(rgb, face)
-    use = fitter.lm_weight >= np.median(fitter.lm_weight)
-    points = _landmark_points(fitter, fitter.model.evaluate().vertices)
-    pose = initial_pose(points[use], view.target[use], view.camera)
+    h, w = rgb.shape[:2]
+    target, _, camera = fitter.landmark_targets(face, w, h)
+    pose = fitter._initial_pose(target, camera)
     return float(np.degrees(pose[1])), float(np.degrees(pose[0]))
 
 
-def fit_frame(fitter: Fitter, rgb: np.ndarray, face, shape: np.ndarray, exp: np.ndarray, iterations: int
-              ) -> tuple[dict[str, np.ndarray], StageReport, object]:
-    """Expression and pose of one frame's ``face`` with the identity ``shape`` held.
+class IdentityLandmarks:
+    """The model's 468 landmark points of one identity with any expression, without evaluating
+    the whole mesh (each frame's fit needs only them): the identity's vertices under the
+    landmarks and their rows of the expression basis, taken once.
 
-    The pose starts from ``solvePnP`` between the current model's landmarks (``shape`` with the
+    Args:
+        fitter: the :class:`~fv_runtime.fitting.Fitter`; shape: ``[n_shape]`` the identity.
+    """
+
+    def __init__(self, fitter: Fitter, shape: np.ndarray):
+        self.shape = np.array(shape, np.float32)
+        used, self._index = np.unique(fitter.lm_vertices, return_inverse=True)
+        self._bary = fitter.lm_bary[..., None].astype(np.float32)
+        n_exp = fitter.model.dims["exp"]
+        a = fitter.bundle.array
+        self._neutral = fitter.model.evaluate(shape).vertices[used]
+        basis = a(Names.EXP_BASIS).reshape(n_exp, -1, 3)[:, used].astype(np.float32)
+        self._basis = (basis * a(Names.EXP_STD).astype(np.float32)[:, None, None]).reshape(n_exp, -1)
+
+    def points(self, exp: np.ndarray) -> np.ndarray:
+        """``[468, 3] float32`` the landmark points (model frame) with the expression ``exp [n_exp]``."""
+        v = self._neutral + (np.asarray(exp, np.float32) @ self._basis).reshape(-1, 3)
+        return (v[self._index] * self._bary).sum(1)
+
+
+def fit_frame(fitter: Fitter, face, size: tuple[int, int], landmarks: IdentityLandmarks, exp: np.ndarray,
+              iterations: int) -> tuple[dict[str, np.ndarray], StageReport]:
+    """Expression and pose of one ``size = (width, height)`` frame's ``face`` with the identity
+    held (``landmarks``: its :class:`IdentityLandmarks`, whose shape the parameters carry).
+
+    The pose starts from ``solvePnP`` between the current model's landmarks (the identity with the
     starting expression ``exp``, the previous frame's) and the frame's, so fast head motion does
     not have to be caught up by the optimiser; then ``iterations`` Adam steps of the landmark
-    stage move expression and pose. Returns the parameters (``shape``, ``exp``, ``pose``), the
-    stage's report and the frame's :class:`~fv_runtime.fitting.PhotoView`."""
-    view = fitter.prepare_view(rgb, face)
+    stage move expression and pose. Only the landmark term is fitted, so the frame is never
+    resampled (:meth:`~fv_runtime.fitting.Fitter.landmark_targets`). Returns the parameters
+    (``shape``, ``exp``, ``pose``) and the stage's report."""
+    target, depth, camera = fitter.landmark_targets(face, *size)
     use = fitter.lm_weight >= np.median(fitter.lm_weight)
-    points = _landmark_points(fitter, fitter.model.evaluate(shape, exp).vertices)
-    params = {"shape": np.array(shape, np.float32), "exp": np.array(exp, np.float32),
-              "pose": initial_pose(points[use], view.target[use], view.camera)}
-    feeds = fitter.landmark_feeds(view.target, view.depth, view.camera)
+    params = {"shape": landmarks.shape.copy(), "exp": np.array(exp, np.float32),
+              "pose": initial_pose(landmarks.points(exp)[use], target[use], camera)}
+    feeds = fitter.landmark_feeds(target, depth, camera)
 
     def step(p, it):
         loss, grads, _ = fitter.landmark_gradient(feeds, p)
@@ -159,7 +180,7 @@ def fit_frame(fitter: Fitter, rgb: np.ndarray, face, shape: np.ndarray, exp: np.
 
     report, _ = run_stage(Names.FIT_LANDMARKS, step, params, fitter._lr(("shape", "exp", "pose")), iterations,
                           fitter.config.divergence_factor, lambda it: ("shape",))
-    return params, report, view
+    return params, report
 
 
 class Tracker:
@@ -226,6 +247,7 @@ class Tracker:
         tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
         zero_exp = np.zeros(fitter.model.dims["exp"], np.float32)
         camera = fitter.camera(*source.size)
+        points = IdentityLandmarks(fitter, identity.shape)
         frames = faces = 0
         with staged_directory(Path(out)) as stage:
             quality = assess_quality(identity.result, identity.image)
@@ -246,21 +268,23 @@ class Tracker:
                         self._tick("track", frames, t1)
                         continue
                     faces += 1
-                    params, report, _ = fit_frame(fitter, rgb, face, identity.shape, exp, c.frame_iterations)
+                    params, report = fit_frame(fitter, face, source.size, points, exp, c.frame_iterations)
                     exp = params["exp"].copy()
                     pose, exp_out = params["pose"], params["exp"]
                     if c.smooth:
                         pose = pose_filter(pose, seconds).astype(np.float32)
                         exp_out = exp_filter(exp_out, seconds).astype(np.float32)
-                    vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
-                    result = self._frame_result(face, identity, params, pose, exp_out, vertices, camera,
-                                                report, index, source.size)
+                    lm2d = model_to_screen(points.points(exp_out), pose, camera)[:, :2].astype(np.float32)
+                    result = self._frame_result(face, identity, pose, exp_out, lm2d, camera, report, index,
+                                                source.size)
                     arkit = None if coefficients is None else self.readout.as_dict(
                         self.readout.weights(exp_out, coefficients=coefficients))
                     record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
                                           result.landmark_error(), report.loss_end)
-                    overlay = (overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl)
-                               if c.overlay else None)
+                    overlay = None
+                    if c.overlay:
+                        vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
+                        overlay = overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl)
                     files.write(record, overlay)
                     self._tick("track", frames, t1)
             frames_s = time.perf_counter() - t1
@@ -269,22 +293,17 @@ class Tracker:
                  faces, tracker.detector_runs, summary.fps, out)
         return summary
 
-    def _frame_result(self, face, identity, params, pose, exp, vertices, camera, report, index, size):
-        """The :class:`FitResult` of one frame (smoothed parameters) for its quality block."""
+    def _frame_result(self, face, identity, pose, exp, lm2d, camera, report, index, size):
+        """The :class:`FitResult` of one frame (smoothed parameters, ``lm2d [468, 2]`` their
+        projected landmarks) for its quality block and landmark error; its ``vertices`` are
+        ``None`` (the frame's mesh is evaluated only for the overlay)."""
         fitter = self.fitter
-        lm2d = model_to_screen_points(fitter, vertices, pose, camera)
         return FitResult(
             image_name=f"frame {index}", image_size=tuple(size),
             params={"shape": identity.shape, "exp": exp, "tex": identity.tex, "pose": pose, "light": identity.light},
-            camera=camera, vertices=vertices, colours=identity.result.colours,
+            camera=camera, vertices=None, colours=identity.result.colours,
             landmarks_mediapipe=(face.landmarks[:, :2] + np.float32(0.5)).astype(np.float32),
             landmarks_refined=None if face.refined is None else (face.refined[:, :2] + np.float32(0.5)).astype(np.float32),
             landmarks_fitted=lm2d, landmark_weight=np.asarray(fitter.lm_weight, np.float32),
             detection_score=float(face.detection.score), presence=float(face.presence), stages=(report,),
             config=fitter.resolved_config(), bundle_sha256=fitter.bundle.sha256)
-
-
-def model_to_screen_points(fitter: Fitter, vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray) -> np.ndarray:
-    """``[468, 2] float32`` the model's landmarks of ``vertices`` projected with ``pose`` and the
-    frame's ``camera`` (continuous image pixels)."""
-    return model_to_screen(_landmark_points(fitter, vertices), pose, camera)[:, :2].astype(np.float32)

@@ -15,6 +15,7 @@ import csv
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from .camera import euler_to_matrix, model_to_screen
@@ -30,6 +31,8 @@ LIVE_LINK_COLUMNS = tuple(n[0].upper() + n[1:] for n in ArkitNames.ALL) + (
     "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
 LIVE_LINK_HEADER = ("Timecode", "BlendShapeCount") + LIVE_LINK_COLUMNS
 OVERLAY_OPACITY = 0.6
+#: the overlay's render resolution / the frame's, and the block its render size is rounded up to
+OVERLAY_SCALE, OVERLAY_BLOCK = 0.5, 32
 
 
 def timecode(seconds: float, fps: float) -> str:
@@ -59,16 +62,39 @@ def csv_row(record: dict, fps: float) -> list[str]:
 
 
 def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray,
-                  triangles: np.ndarray, impl: str = "egl") -> np.ndarray:
+                  triangles: np.ndarray, impl: str = "egl", scale: float = OVERLAY_SCALE) -> np.ndarray:
     """``rgb [H, W, 3] uint8`` with the mesh (``vertices [n, 3]`` model frame, ``pose [6]``,
-    ``camera (f, cx, cy)`` of the frame) shaded grey at :data:`OVERLAY_OPACITY` over it."""
+    ``camera (f, cx, cy)`` of the frame) shaded grey at :data:`OVERLAY_OPACITY` over it.
+
+    Only the mesh's bounding box is rendered (its size rounded up to :data:`OVERLAY_BLOCK`
+    pixels so that the renderer's framebuffer is reused), at ``scale`` times the frame's
+    resolution and resized back (bilinear, the coverage blending the edges): the render, its
+    read-back and the blend cost a fraction of a full-frame render (docs/tracking.md)."""
+    if not 0 < scale <= 1:
+        raise ValueError(f"overlay scale must be in (0, 1], got {scale!r}")
     h, w = rgb.shape[:2]
-    screen = model_to_screen(vertices, pose, camera)
-    normals = (vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
-    grey = render_colours(screen, triangles, w, h, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+    screen = model_to_screen(vertices, pose, camera).astype(np.float32)
+    front = screen[:, 2] > 0
     out = rgb.copy()
-    on = grey[..., 3] > 0
-    out[on] = np.round(OVERLAY_OPACITY * grey[on, :3] + (1 - OVERLAY_OPACITY) * rgb[on]).astype(np.uint8)
+    if not front.any():
+        return out
+    lo = np.maximum(np.floor(screen[front, :2].min(0)).astype(int), 0)
+    hi = np.minimum(np.ceil(screen[front, :2].max(0)).astype(int), (w, h))
+    (x0, y0), (x1, y1) = lo, hi
+    if x1 <= x0 or y1 <= y0:
+        return out
+    block = OVERLAY_BLOCK
+    rw, rh = (-(-int(np.ceil(n * scale)) // block) * block for n in (x1 - x0, y1 - y0))
+    screen[:, 0] = (screen[:, 0] - x0) * scale
+    screen[:, 1] = (screen[:, 1] - y0) * scale
+    normals = (vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
+    grey = render_colours(screen, triangles, rw, rh, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+    if scale != 1:
+        grey = cv2.resize(grey, (int(round(rw / scale)), int(round(rh / scale))), interpolation=cv2.INTER_LINEAR)
+    grey = grey[:y1 - y0, :x1 - x0]
+    roi = out[y0:y1, x0:x1]
+    a = grey[..., 3:].astype(np.float32) * np.float32(OVERLAY_OPACITY / 255)
+    roi[:] = np.round(roi + a * (grey[..., :3].astype(np.float32) - roi)).astype(np.uint8)
     return out
 
 
