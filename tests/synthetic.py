@@ -222,3 +222,46 @@ def tiny_generator(kind: str, seed: int = 0, gain: float = 50.0):
             if "to_maps" in name and name.endswith("weight"):
                 p.mul_(gain)
     return g.eval()
+
+
+def tiny_eyeballs(model: BaseModelArrays, n_id: int = 6, seed: int = 0) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Eyeballs for :func:`tiny_model` (``fv_export.eye_bundle.add_eyes``'s inputs): two mirrored
+    UV spheres (radius 1.2 cm, 6 x 8 segments, UVs azimuthal about the front) with identity modes that
+    move each rigidly by an amount linear in the mean face's first vertices' offsets, so that the
+    placement is exact. Returns ``(eyeballs, eye_deltas [n_id, 2, n, 3], face_deltas [n_id,
+    n_vertices, 3])``."""
+    rng = np.random.default_rng(seed + 11)
+    rings, segs, r = 6, 8, 1.2
+    pts = [[0.0, 0.0, -r]]
+    for i in range(1, rings):
+        t = np.pi * (1 - i / rings)
+        pts += [[r * np.sin(t) * np.cos(2 * np.pi * j / segs), r * np.sin(t) * np.sin(2 * np.pi * j / segs),
+                 r * np.cos(t)] for j in range(segs)]
+    pts.append([0.0, 0.0, r])
+    pts = np.asarray(pts)
+    tris = []
+    ring = lambda i, j: 1 + (i - 1) * segs + j % segs  # noqa: E731
+    for j in range(segs):
+        tris.append([0, ring(1, j + 1), ring(1, j)])
+        tris.append([len(pts) - 1, ring(rings - 1, j), ring(rings - 1, j + 1)])
+        for i in range(1, rings - 1):
+            tris += [[ring(i, j), ring(i, j + 1), ring(i + 1, j + 1)], [ring(i, j), ring(i + 1, j + 1), ring(i + 1, j)]]
+    tris = np.asarray(tris, np.int32)
+    theta = np.arccos(np.clip(pts[:, 2] / r, -1, 1)) / np.pi  # azimuthal equidistant about +z
+    phi = np.arctan2(pts[:, 1], pts[:, 0])
+    uv = (0.5 + 0.45 * theta[:, None] * np.stack([np.cos(phi), np.sin(phi)], 1)).astype(np.float32)
+    left = pts + [3.0, 2.0, 1.0]
+    eyeballs = {"vertices": np.stack([left, left * [-1, 1, 1]]), "triangles": np.stack([tris, tris[:, ::-1]]),
+                "uv": uv, "tri_uv": tris.copy(), "ranges": [[0, len(pts) - 1], [len(pts), 2 * len(pts) - 1]]}
+    n = len(model.mean_shape)
+    face_deltas = rng.normal(0, 0.1, (n_id, n, 3))
+    # eye e moves by the mean offset of the face vertices nearest its centre and scales with their spread
+    eye_deltas = np.zeros((n_id, 2, len(pts), 3))
+    for e in range(2):
+        centre = eyeballs["vertices"][e].mean(0)
+        near = np.argsort(np.linalg.norm(model.mean_shape - centre, axis=1))[:3]
+        for i in range(n_id):
+            shift = face_deltas[i, near].mean(0)
+            grow = 0.2 * face_deltas[i, near, 0].mean()
+            eye_deltas[i, e] = shift + grow * (eyeballs["vertices"][e] - centre)
+    return eyeballs, eye_deltas.astype(np.float32), face_deltas.astype(np.float32)

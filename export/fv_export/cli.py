@@ -1,7 +1,8 @@
 """The ``fv-export`` command line. ``fv-export base MODEL.npz -o BUNDLE``,
 ``fv-export faceverse MODEL.npy -o BUNDLE``, ``fv-export refiner REFINER.pt --bundle BUNDLE``,
 ``fv-export grad-graphs --bundle BUNDLE``, ``fv-export detail --bundle BUNDLE ...``, ``fv-export arkit --bundle
-BUNDLE --prior ICT_DIR``."""
+BUNDLE --prior ICT_DIR``, ``fv-export iris --bundle BUNDLE --mediapipe DIR``, ``fv-export eyes --bundle BUNDLE
+--prior ICT_DIR``."""
 
 from __future__ import annotations
 
@@ -76,7 +77,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
     p.add_argument("--prior", type=Path, required=True, metavar="DIR",
                    help="ICT FaceKit Light folder (its ict_face_model.npz), the prior the bundle's model was built from")
+    p = sub.add_parser("iris", help="add MediaPipe's iris landmark model (converted to ONNX) to a bundle")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
+    p.add_argument("--mediapipe", type=Path, required=True, metavar="DIR", help="folder with iris_landmark.tflite")
+    p = sub.add_parser("eyes", help="add ICT FaceKit's eyeballs (placed by the identity, a procedural texture) to a bundle")
+    p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add them to (in place)")
+    p.add_argument("--prior", type=Path, required=True, metavar="DIR",
+                   help="ICT FaceKit Light folder (neutral.obj, ict_face_model.npz), the prior the bundle's model was built from")
     return parser
+
+
+def _cmd_iris(args: argparse.Namespace) -> int:
+    from .eye_bundle import add_iris_model
+
+    add_iris_model(args.bundle, args.mediapipe)  # logs what it added
+    return 0
+
+
+def _cmd_eyes(args: argparse.Namespace) -> int:
+    from .eye_bundle import add_eyes_from_prior
+
+    add_eyes_from_prior(args.bundle, args.prior)  # logs what it added
+    return 0
 
 
 def _cmd_arkit(args: argparse.Namespace) -> int:
@@ -157,7 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(args.verbose)
     try:
         return {"base": _cmd_base, "faceverse": _cmd_faceverse, "refiner": _cmd_refiner,
-                "grad-graphs": _cmd_grad_graphs, "detail": _cmd_detail, "arkit": _cmd_arkit}[args.command](args)
+                "grad-graphs": _cmd_grad_graphs, "detail": _cmd_detail, "arkit": _cmd_arkit,
+                "iris": _cmd_iris, "eyes": _cmd_eyes}[args.command](args)
     except (ModelFileError, ExportError, BundleError, OSError, NetConfigError) as exc:
         log.error("fv-export %s: error: %s", args.command, exc)
         return 1

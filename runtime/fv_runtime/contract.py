@@ -14,8 +14,10 @@ Contract history: 1.0 base model; 1.1 adds the fitting graphs (detector, landmar
 graphs with dynamic dims) and the landmark embedding arrays; 1.2 adds the detail model (graphs of
 role ``vjp``, the generators' weights, the UV mask and mean geometry map, ``model["detail"]``;
 :class:`DetailNames`); 1.3 adds the optional ARKit readout (the ``arkit_shapes`` array, dims ``n_arkit``,
-``model["arkit"]``; :class:`ArkitNames`). A runtime of 1.3 reads 1.0 to 1.2 bundles: they have no
-detail model before 1.2 and no ARKit readout before 1.3.
+``model["arkit"]``; :class:`ArkitNames`); 1.4 adds the optional eyes (the ``iris_landmarks`` graph,
+MediaPipe's iris model, and the eyeball part: ``eye_*`` arrays, ``model["eyes"]``; :class:`EyeNames`).
+A runtime of 1.4 reads 1.0 to 1.3 bundles: they have no detail model before 1.2, no ARKit readout
+before 1.3 and no eyes before 1.4.
 
 The manifest declares the arrays a bundle has; none is required by name. ``landmarks_68`` in
 particular is absent from a bundle whose source model has no 68 Multi-PIE points (a FaceVerse
@@ -30,7 +32,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
-CONTRACT_VERSION = "1.3"
+CONTRACT_VERSION = "1.4"
 MANIFEST_NAME = "manifest.json"
 #: ``forward``: maps inputs to outputs; ``grad``: returns a loss and its gradients; ``vjp``: returns
 #: outputs and the vector-Jacobian product with a given output gradient (``grad_<output>`` in)
@@ -242,6 +244,7 @@ class Manifest:
         )
         manifest.check_references()
         ArkitNames.check(manifest)
+        EyeNames.check(manifest)
         return manifest
 
     def check_references(self) -> None:
@@ -295,6 +298,7 @@ class Names:
     FIT_LANDMARKS = "fit_landmarks"  # grad graph: landmarks + regularisation
     FIT_PHOTO = "fit_photo"  # grad graph: photometric + landmarks + regularisation
     LANDMARK_REFINER = "landmark_refiner"  # optional: MediaPipe's points -> the embedding's (fv_runtime.refine)
+    IRIS_LANDMARKS = "iris_landmarks"  # optional (1.4): MediaPipe's iris model, converted (fv_runtime.iris)
     # coefficient name -> (basis, std, dims symbol)
     COEFFICIENTS = {
         "shape": ("shape_basis", "shape_std", "n_shape"),
@@ -392,3 +396,63 @@ class ArkitNames:
         if spec.dtype != "float16" or tuple(spec.shape) != (ArkitNames.DIM, "n_coords"):
             raise BundleError(f"array {ArkitNames.SHAPES} must be float16 [{ArkitNames.DIM}, n_coords], the manifest "
                               f"says {spec.dtype}{list(spec.shape)}")
+
+
+class EyeNames:
+    """Names of the eyeball part of a bundle (contract 1.4, optional; docs/eyes.md, docs/bundle.md).
+
+    Two eyeballs (index 0 the subject's left eye, +x; 1 the right), each a mesh of its own:
+    :data:`VERTICES` their neutral vertices on the mean face, :data:`TRIANGLES` / :data:`UV` /
+    :data:`TRI_UV` the shared topology and texture coordinates (the right eye's triangles are the
+    left's, wound for its mirrored geometry), :data:`TEXTURE` the eyeball texture (sRGB).
+    A fitted identity places them rigidly: :data:`PLACEMENT` row ``k`` of eye ``e`` maps the
+    identity's socket vertices (:data:`SOCKET`, offsets from the mean face, xyz interleaved, then a
+    constant 1) to ``(cx, cy, cz, s)``: the eyeball's centre and its scale about the rest centre.
+    ``model["eyes"]`` holds per eye the rest ``centre`` and ``iris`` (the iris centre, the point
+    the iris model's centre sees) and the words of the gaze convention (:mod:`fv_runtime.eyes`).
+    """
+
+    VERTICES = "eye_vertices"  # [2, n_eye_vertices, 3] float32, model units
+    TRIANGLES = "eye_triangles"  # [2, n_eye_triangles, 3] int32 (per eye: the winding differs)
+    UV = "eye_uv"  # [n_eye_uv, 2] float32, v up
+    TRI_UV = "eye_tri_uv"  # [n_eye_triangles, 3] int32
+    TEXTURE = "eye_texture"  # [eye_texture_size, eye_texture_size, 3] uint8 sRGB, row 0 at v = 1
+    SOCKET = "eye_socket"  # [n_eye_socket] int32 face vertex indices
+    PLACEMENT = "eye_placement"  # [2, 4, n_eye_features] float32
+    ARRAYS = {
+        VERTICES: ("float32", (2, "n_eye_vertices", 3)),
+        TRIANGLES: ("int32", (2, "n_eye_triangles", 3)),
+        UV: ("float32", ("n_eye_uv", 2)),
+        TRI_UV: ("int32", ("n_eye_triangles", 3)),
+        TEXTURE: ("uint8", ("eye_texture_size", "eye_texture_size", 3)),
+        SOCKET: ("int32", ("n_eye_socket",)),
+        PLACEMENT: ("float32", (2, 4, "n_eye_features")),
+    }
+
+    @staticmethod
+    def check(manifest: Manifest) -> None:
+        """Refuse an eye part that is half there or inconsistent: ``model["eyes"]`` without all
+        of :data:`ARRAYS` or the other way round, arrays of another dtype or shape, or a
+        ``model["eyes"]`` without a rest ``centre`` and ``iris`` (two 3-vectors each). A bundle
+        without either has no eyes (contract 1.3 and older)."""
+        info = manifest.model.get("eyes")
+        present = [k for k in EyeNames.ARRAYS if k in manifest.arrays]
+        if info is None and not present:
+            return
+        if info is None or len(present) != len(EyeNames.ARRAYS):
+            missing = [k for k in EyeNames.ARRAYS if k not in manifest.arrays]
+            raise BundleError("the eyes need model['eyes'] and the arrays " + ", ".join(EyeNames.ARRAYS)
+                              + (f" (missing: {', '.join(missing)})" if missing else " (model['eyes'] is missing)"))
+        for name, (dtype, shape) in EyeNames.ARRAYS.items():
+            spec = manifest.arrays[name]
+            if spec.dtype != dtype or tuple(spec.shape) != shape:
+                raise BundleError(f"array {name} must be {dtype}{list(shape)}, the manifest says "
+                                  f"{spec.dtype}{list(spec.shape)}")
+        if manifest.dims.get("n_eye_features") != 3 * manifest.dims.get("n_eye_socket", -1) + 1:
+            raise BundleError("dims n_eye_features must be 3 * n_eye_socket + 1")
+        for key in ("centre", "iris"):
+            value = info.get(key) if isinstance(info, dict) else None
+            if not (isinstance(value, list) and len(value) == 2 and all(
+                    isinstance(v, list) and len(v) == 3 and all(isinstance(x, int | float) and not isinstance(x, bool)
+                                                                for x in v) for v in value)):
+                raise BundleError(f"model['eyes']['{key}'] must be two 3-vectors (left eye, right eye)")

@@ -66,7 +66,10 @@ class FitResult:
             ``None`` (a bundle without a detail model, or ``stages="base"``).
         arkit: ARKit blendshape weights in [0, 1] by name (ARKit's order) of the fitted
             expression on the fitted identity (:func:`fv_runtime.arkit.read_fit`), or ``None``
-            for a bundle without an ARKit readout.
+            for a bundle without an ARKit readout; with the bundle's eyes the eyeLook weights come
+            from :attr:`gaze` (:func:`fv_runtime.gaze.with_eye_look`).
+        gaze: the fitted gaze (:class:`~fv_runtime.gaze.GazeFit`: two angles per eye, the iris
+            points), or ``None`` for a bundle without eyes or iris model.
     """
 
     image_name: str
@@ -87,6 +90,7 @@ class FitResult:
     bundle_sha256: str = ""
     detail: object | None = None
     arkit: dict[str, float] | None = None
+    gaze: object | None = None
 
     def screen(self) -> np.ndarray:
         """``[n_vertices, 3] float32`` vertices in image pixels (x, y) and positive depth."""
@@ -117,4 +121,5 @@ class FitResult:
             "timings": {k: round(v, 4) for k, v in self.timings.items()},
             "bundle_sha256": self.bundle_sha256,
             "arkit": self.arkit,
+            "gaze": None if self.gaze is None else self.gaze.as_dict(),
         }

@@ -13,7 +13,7 @@ from fv_export.bundle_writer import write_base_bundle
 from fv_export.cli import main
 from fv_export.onnx_graphs import ExportError
 from fv_runtime.bundle import load_bundle
-from fv_runtime.contract import MANIFEST_NAME, ArkitNames, BundleError
+from fv_runtime.contract import CONTRACT_VERSION, MANIFEST_NAME, ArkitNames, BundleError
 from synthetic import tiny_arkit_shapes, tiny_model
 
 
@@ -51,7 +51,7 @@ def test_shapes_sum_the_halves_and_project_exactly(rng):
 def test_tiny_bundle_has_the_readout(tiny_bundle_dir):
     b = load_bundle(tiny_bundle_dir)
     m = b.manifest
-    assert m.contract_version == "1.3" and m.dims["n_arkit"] == 52
+    assert m.contract_version == CONTRACT_VERSION and m.dims["n_arkit"] == 52
     assert m.model["arkit"]["names"] == list(ArkitNames.ALL)
     assert b.array("arkit_shapes").shape == (52, 3 * m.dims["n_vertices"]) and b.array("arkit_shapes").dtype == np.float16
     prov = m.provenance["arkit"]
