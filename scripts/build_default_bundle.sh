@@ -15,6 +15,8 @@ fv-train embed build/base_model.npz --mediapipe "$MEDIAPIPE"
 BUNDLE=runtime/fv_runtime/data/default_bundle
 fv-export base build/base_model.npz -o "$BUNDLE" --seed "$SEED" --mediapipe "$MEDIAPIPE"
 fv-export arkit --bundle "$BUNDLE" --prior "$PRIOR"
+fv-export iris --bundle "$BUNDLE" --mediapipe "$MEDIAPIPE"
+fv-export eyes --bundle "$BUNDLE" --prior "$PRIOR"
 fv-train refiner -o build/refiner --prior "$PRIOR" --bundle "$BUNDLE" ${REFINER_OPTIONS:-}
 fv-export refiner build/refiner/refiner.pt --bundle "$BUNDLE"
 fv-runtime info
