@@ -30,6 +30,7 @@ from .arkit import read_fit
 from .atomic import staged_directory, write_bytes_atomic, write_text_atomic
 from .camera import camera_to_screen, euler_to_matrix, model_to_camera
 from .crop import crop_box
+from .eye_outputs import EYES_PNG, GAZE_CONVENTION, eye_glb_parts, eye_meshes, eyes_mtl_text, eyes_obj_text, render_eyes
 from .fit_result import FitResult
 from .meshio import obj_text
 from .model import FaceModel
@@ -245,26 +246,33 @@ def _metres_per_unit(units: str, formats) -> float:
 
 
 def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
-               texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm", arkit=None) -> Path:
+               texture: np.ndarray, formats=MESH_FORMATS, units: str = "cm", arkit=None, eyes=None) -> Path:
     """Write ``texture.png`` (``texture [S, S, 3] uint8`` RGB) and, per ``formats``, ``mesh.obj``
     (``v`` = ``result.vertices`` in model units, ``vt``, 1-based ``f v/vt`` faces in the given
     counter-clockwise winding, ``mtllib mesh.mtl``, ``usemtl face``) with ``mesh.mtl`` (``map_Kd
     texture.png``), and ``mesh.glb`` (the same mesh in metres, from the bundle's ``units``, with
     vertex normals and the texture embedded) into ``directory``; with ``arkit`` (the fit's
     :class:`~fv_runtime.arkit.ArkitFit`) ``mesh.glb`` is its neutral face with the read-out ARKit
-    blendshapes as morph targets at their weights. Returns the first mesh's path."""
+    blendshapes as morph targets at their weights; with ``eyes`` (:func:`~fv_runtime.eye_outputs.eye_meshes`)
+    both files get the eyeballs after the face, with ``eyes.png``. Returns the first mesh's path."""
     from .gltf_io import write_glb
 
     directory, formats = Path(directory), check_formats(formats)
     png = _png(np.asarray(texture, np.uint8))
     write_bytes_atomic(directory / TEXTURE_PNG, png)
+    eyes_png = None if eyes is None else _png(np.asarray(eyes.texture, np.uint8))
+    if eyes_png is not None:
+        write_bytes_atomic(directory / EYES_PNG, eyes_png)
     if "obj" in formats:
         header = (f"fv fit of {result.image_name}\nmodel frame, units of the bundle (see params.json)\n"
                   f"bundle sha256 {result.bundle_sha256}")
-        write_text_atomic(directory / MESH_OBJ, obj_text(result.vertices, triangles, uv=uv, tri_uv=tri_uv,
-                                                         header=header, mtl=(MESH_MTL, MATERIAL)))
-        write_text_atomic(directory / MESH_MTL, f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\n"
-                                                f"d 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n")
+        text = obj_text(result.vertices, triangles, uv=uv, tri_uv=tri_uv, header=header, mtl=(MESH_MTL, MATERIAL))
+        mtl = f"# fv fit\nnewmtl {MATERIAL}\nKa 0 0 0\nKd 1 1 1\nKs 0 0 0\nd 1\nillum 1\nmap_Kd {TEXTURE_PNG}\n"
+        if eyes is not None:
+            text += eyes_obj_text(eyes, len(result.vertices), len(uv))
+            mtl += eyes_mtl_text()
+        write_text_atomic(directory / MESH_OBJ, text)
+        write_text_atomic(directory / MESH_MTL, mtl)
     if "glb" in formats:
         base, morphs = result.vertices, None
         if arkit is not None:
@@ -273,7 +281,8 @@ def write_mesh(directory: Path, result: FitResult, triangles: np.ndarray, uv: np
             base = arkit.neutral
             morphs = MorphTargets(arkit.targets(), arkit.names, arkit.weights)
         write_glb(directory / MESH_GLB, base, triangles, uv, tri_uv, vertex_normals(base, triangles), png,
-                  _metres_per_unit(units, formats), name=MATERIAL, morphs=morphs)
+                  _metres_per_unit(units, formats), name=MATERIAL, morphs=morphs,
+                  parts=None if eyes is None else eye_glb_parts(eyes, eyes_png))
     return directory / (MESH_OBJ if "obj" in formats else MESH_GLB)
 
 
@@ -343,6 +352,8 @@ def params_dict(result: FitResult, units: str = "?") -> dict:
         "config": result.config,
         "bundle_sha256": result.bundle_sha256,
         "arkit": getattr(result, "arkit", None),
+        "gaze": None if getattr(result, "gaze", None) is None else {**result.gaze.as_dict(),
+                                                                    "convention": GAZE_CONVENTION},
         "versions": {"fv_runtime": __version__, "numpy": np.__version__, "onnxruntime": _version("onnxruntime", "onnxruntime-gpu"),
                      "opencv": cv2.__version__, "python": platform.python_version()},
     }
@@ -389,7 +400,7 @@ def _dots(img: np.ndarray, points: np.ndarray, colour, radius: int) -> None:
 
 def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
                  tri_uv: np.ndarray, texture: np.ndarray, panel: int = 384, impl: str = "egl",
-                 visibility: np.ndarray | None = None, details=None) -> np.ndarray:
+                 visibility: np.ndarray | None = None, details=None, eyes=None) -> np.ndarray:
     """Four ``panel``-pixel views of one square crop around the landmarks the fit matched
     (:func:`preview_box`): (a) the photo, (b) those landmarks (green) and the fitted ones
     (red), (c) the fitted mesh shaded grey at 60 % over the photo, (d) the textured mesh
@@ -405,6 +416,8 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
         details: the bundle's :class:`~fv_runtime.detail_model.DetailModel` when the fit ran
             phases 2 and 3 (``result.detail``): a second row shows base, detailed and refined meshes
             (:func:`~fv_runtime.detail_outputs.detail_preview_row`).
+        eyes: the fitted eyeballs (:func:`~fv_runtime.eye_outputs.eye_meshes`), drawn behind the
+            face in the textured panel, or ``None``.
 
     Returns:
         ``[panel, 4 * panel, 3] uint8`` RGB (``[2 * panel, 4 * panel, 3]`` with the detail row).
@@ -447,6 +460,12 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     tex = render_texture(screen, triangles, panel, panel, texture, uv, tri_uv, impl=impl)
     textured = np.full((panel, panel, 3), PREVIEW_BACKGROUND, np.uint8)
     on = tex[..., 3] > 0
+    if eyes is not None:  # seen through the eye openings: where nearer than the face
+        eye_rgba, eye_depth = render_eyes(eyes, lambda v: camera_to_screen(model_to_camera(v, result.params["pose"]),
+                                                                           camera), panel, panel, impl)
+        eye_on = (eye_rgba[..., 3] > 0) & (eye_depth < rasterize(screen, triangles, panel, panel, impl=impl).depth)
+        textured[eye_on] = eye_rgba[eye_on, :3]
+        on &= ~eye_on
     textured[on] = np.clip(tex[on, :3] * (lit[on, :3] * (2.0 / 255.0)) + 0.5, 0, 255).astype(np.uint8)
 
     panels = [crop, marks, overlay, textured]
@@ -481,7 +500,8 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
         texture, visibility = unwrap_texture(result, image_rgb, triangles, uv, tri_uv, size=texture_size,
                                              impl=impl)
         arkit = read_fit(model.bundle, result.vertices, result.params["exp"]) if "glb" in formats else None
-        write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units, arkit=arkit)
+        eyes = eye_meshes(model.bundle, result)
+        write_mesh(tmp, result, triangles, uv, tri_uv, texture, formats, units, arkit=arkit, eyes=eyes)
         params = params_dict(result, units=units)
         params["quality"] = quality if quality is not None else assess_quality(result, image_rgb)
         if getattr(result, "detail", None) is not None:
@@ -495,6 +515,6 @@ def write_fit_outputs(out_dir: Path, result: FitResult, image_rgb: np.ndarray, m
         write_text_atomic(tmp / PARAMS_JSON, _json(params, indent=2))
         write_text_atomic(tmp / LANDMARKS_JSON, _json(landmarks_dict(result)))
         preview = make_preview(result, image_rgb, triangles, uv, tri_uv, texture, impl=impl,
-                               visibility=visibility, details=details)
+                               visibility=visibility, details=details, eyes=eyes)
         write_bytes_atomic(tmp / PREVIEW_PNG, _png(preview))
     return out_dir

@@ -56,7 +56,7 @@ def split_seams(triangles: np.ndarray, tri_uv: np.ndarray) -> tuple[np.ndarray, 
 
 def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_uv: np.ndarray,
               normals: np.ndarray, texture_png: bytes, metres_per_unit: float = 0.01, name: str = "face",
-              morphs: MorphTargets | None = None) -> bytes:
+              morphs: MorphTargets | None = None, parts: list[dict] | None = None) -> bytes:
     """A ``.glb`` of a textured triangle mesh.
 
     Args:
@@ -69,6 +69,9 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_u
         metres_per_unit: the bundle unit in metres (:data:`METRES_PER_UNIT`).
         morphs: morph targets of the mesh (``vertices`` is then their base: the mesh a reader
             without morph targets shows), or ``None``.
+        parts: more textured meshes, each a node, mesh, material and texture of its own after
+            the first (the eyes, :mod:`fv_runtime.eye_outputs`): dicts of ``name``, ``vertices``,
+            ``triangles``, ``uv``, ``tri_uv``, ``normals``, ``texture_png`` as above.
     """
     import pygltflib as g
 
@@ -97,26 +100,53 @@ def glb_bytes(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray, tri_u
     accessors.append(g.Accessor(bufferView=view, componentType=g.UNSIGNED_INT, count=faces.size, type=g.SCALAR))
     image_view = add(bytes(texture_png), None)
     targets = [] if morphs is None else _sparse_targets(g, morphs, vertex, metres_per_unit, add, accessors)
+    extra = [_part(g, part, metres_per_unit, add, accessors, k + 1) for k, part in enumerate(parts or ())]
     blob.extend(b"\0" * (-len(blob) % 4))
 
     gltf = g.GLTF2(
         asset=g.Asset(version="2.0", generator="fv"),
-        scene=0, scenes=[g.Scene(nodes=[0])], nodes=[g.Node(mesh=0, name=name)],
+        scene=0, scenes=[g.Scene(nodes=list(range(1 + len(extra))))],
+        nodes=[g.Node(mesh=0, name=name)] + [g.Node(mesh=k + 1, name=m.name) for k, (m, _, _) in enumerate(extra)],
         meshes=[g.Mesh(name=name, primitives=[g.Primitive(
             attributes=g.Attributes(POSITION=0, NORMAL=1, TEXCOORD_0=2), indices=3, material=0, mode=g.TRIANGLES,
             targets=targets)],
             **({} if morphs is None else {"weights": [float(w) for w in morphs.weights],
-                                          "extras": {"targetNames": list(morphs.names)}}))],
+                                          "extras": {"targetNames": list(morphs.names)}}))] + [m for m, _, _ in extra],
         materials=[g.Material(name=name, doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
-            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))],
-        textures=[g.Texture(source=0, sampler=0)],
+            baseColorTexture=g.TextureInfo(index=0), metallicFactor=0.0, roughnessFactor=1.0))] + [mat for _, mat, _ in extra],
+        textures=[g.Texture(source=k, sampler=0) for k in range(1 + len(extra))],
         samplers=[g.Sampler(magFilter=g.LINEAR, minFilter=g.LINEAR_MIPMAP_LINEAR, wrapS=g.CLAMP_TO_EDGE,
                             wrapT=g.CLAMP_TO_EDGE)],
-        images=[g.Image(bufferView=image_view, mimeType="image/png")],
+        images=[g.Image(bufferView=image_view, mimeType="image/png")] + [img for _, _, img in extra],
         accessors=accessors, bufferViews=views, buffers=[g.Buffer(byteLength=len(blob))],
     )
     gltf.set_binary_blob(bytes(blob))
     return b"".join(gltf.save_to_bytes())
+
+
+def _part(g, part: dict, metres_per_unit: float, add, accessors: list, index: int) -> tuple:
+    """One extra textured mesh of :func:`glb_bytes` (its data through ``add``, accessors appended):
+    ``(Mesh, Material, Image)``, the material using texture ``index``."""
+    vertex, uv_index, faces = split_seams(np.asarray(part["triangles"]), np.asarray(part["tri_uv"]))
+    positions = (np.asarray(part["vertices"], np.float64)[vertex] * metres_per_unit).astype(np.float32)
+    n = np.asarray(part["normals"], np.float64)[vertex]
+    n = (n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)).astype(np.float32)
+    tc = np.asarray(part["uv"], np.float64)[uv_index]
+    tc = np.stack([tc[:, 0], 1.0 - tc[:, 1]], 1).astype(np.float32)
+    first = len(accessors)
+    for array, kind in ((positions, g.VEC3), (n, g.VEC3), (tc, g.VEC2)):
+        accessors.append(g.Accessor(bufferView=add(array.tobytes(), g.ARRAY_BUFFER), componentType=g.FLOAT,
+                                    count=len(array), type=kind,
+                                    min=array.min(0).tolist() if array is positions else None,
+                                    max=array.max(0).tolist() if array is positions else None))
+    accessors.append(g.Accessor(bufferView=add(faces.reshape(-1).tobytes(), g.ELEMENT_ARRAY_BUFFER),
+                                componentType=g.UNSIGNED_INT, count=faces.size, type=g.SCALAR))
+    mesh = g.Mesh(name=part["name"], primitives=[g.Primitive(
+        attributes=g.Attributes(POSITION=first, NORMAL=first + 1, TEXCOORD_0=first + 2), indices=first + 3,
+        material=index, mode=g.TRIANGLES)])
+    material = g.Material(name=part["name"], doubleSided=False, pbrMetallicRoughness=g.PbrMetallicRoughness(
+        baseColorTexture=g.TextureInfo(index=index), metallicFactor=0.0, roughnessFactor=1.0))
+    return mesh, material, g.Image(bufferView=add(bytes(part["texture_png"]), None), mimeType="image/png")
 
 
 def _sparse_targets(g, morphs: MorphTargets, vertex: np.ndarray, metres_per_unit: float, add, accessors: list) -> list:

@@ -79,13 +79,17 @@ def write_obj(path: Path, vertices: np.ndarray, triangles: np.ndarray, **kwargs)
 
 def read_obj(path: Path) -> dict[str, np.ndarray]:
     """Read what :func:`write_obj` writes: ``vertices [n,3]``, ``colours [n,3]`` (if any),
-    ``uv [n_uv,2]``, ``triangles [t,3]`` and ``tri_uv [t,3]`` (0-based)."""
+    ``uv [n_uv,2]``, ``triangles [t,3]`` and ``tri_uv [t,3]`` (0-based), of the file's first
+    object: an ``o`` line after its vertices ends it (a fit's ``mesh.obj`` has the face first,
+    then the eyes, :mod:`fv_runtime.eye_outputs`)."""
     v, vt, f = [], [], []
     with open(path, encoding="utf-8") as fh:
         for line in fh:
             p = line.split()
             if not p:
                 continue
+            if p[0] == "o" and v:
+                break
             if p[0] == "v":
                 v.append([float(x) for x in p[1:]])
             elif p[0] == "vt":

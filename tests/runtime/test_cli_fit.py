@@ -23,7 +23,8 @@ from fv_runtime.model import FaceModel
 from fv_training.models.landmark_embedding import render_view
 
 FAST = ["--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128", "--stages", "base"]
-OUTPUTS = ["landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
+# the default bundle has eyes (eyes.png: their texture, docs/eyes.md)
+OUTPUTS = ["eyes.png", "landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
 # phases 2 and 3 with the shipped G_detail and G_exp, briefly
 DETAILED = [*FAST[:-2], "--detail-iterations", "3", "--exp-iterations", "2"]
 DETAIL_OUTPUTS = ["geometry_detail.png", "mesh_detail.glb", "mesh_detail.mtl", "mesh_detail.obj",
@@ -69,7 +70,7 @@ def test_fit_writes_every_output(photos, tmp_path, capsys):
     pytest.importorskip("PIL")
     from fv_runtime.meshio import read_obj
 
-    (glb,) = trimesh.load(out / "face0" / "mesh.glb", process=False).geometry.values()
+    glb = trimesh.load(out / "face0" / "mesh.glb", process=False).geometry["face"]  # then eye_left, eye_right
     obj = read_obj(out / "face0" / "mesh.obj")
     expression = np.zeros_like(obj["vertices"])
     if params["arkit"] is not None:  # the glb's base is the neutral face; its morph targets the ARKit shapes

@@ -31,7 +31,7 @@ pytestmark = pytest.mark.skipif(os.name != "posix", reason="POSIX signals")
 PHOTO = Path(__file__).parents[2] / "examples" / "face.jpg"
 FAST = ["--stages", "base", "--landmark-iterations", "30", "--photo-iterations", "3", "--texture-size", "128",
         "--impl", "numpy"]
-OUTPUTS = {"landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"}
+OUTPUTS = {"eyes.png", "landmarks.json", "mesh.glb", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"}
 
 
 def _fit(out: Path, *extra: str) -> subprocess.Popen:
