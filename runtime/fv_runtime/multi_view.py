@@ -40,6 +40,7 @@ from .render import vertex_normals
 log = logging.getLogger(__name__)
 
 JOINT_STAGE = "fit_same_person"
+CONTOUR_EVERY = 10  # steps between the contour term's matches of silhouette vertices to edges
 
 
 class SamePersonError(NoFaceError):
@@ -69,6 +70,9 @@ class JointConfig:
             not the surface point they stand for); 0 keeps the embedding's weights.
         robust_views: weight each view's data terms by ``min(1, median / loss)`` of the views'
             phase-1 losses (a badly fitted photo counts less).
+        w_contour: weight of the occluding-contour term of every view (:mod:`fv_runtime.contour`:
+            the model's silhouette vertices matched to the photo's edges, re-matched every
+            :data:`CONTOUR_EVERY` steps; crop pixels squared, as the landmarks); 0 leaves it out.
         mask_grow: the photometric joint stage's pixels lie inside the detected face outline
             scaled by ``1 + mask_grow`` about its centre (0: the outline, as the single-photo
             fit; more takes in the jaw line and cheeks, where the mesh's outline meets the photo's).
@@ -85,6 +89,7 @@ class JointConfig:
     lms_scale: float = 1.0
     oval_falloff: float = 0.0
     robust_views: bool = False
+    w_contour: float = 0.0
     mask_grow: float = 0.0
     render_size: int | None = None
     max_pixels: int | None = None
@@ -99,7 +104,7 @@ class JointConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
-        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff", "mask_grow"):
+        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff", "mask_grow", "w_contour"):
             v = getattr(self, name)
             if v is None and name in ("w_shape", "w_tex"):
                 continue
@@ -365,7 +370,8 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     if config.oval_falloff:
         lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]
     # landmark errors are in crop pixels: keep their balance with the photometric term at another crop size
-    lms_scale = config.lms_scale * (fitter.config.render_size / runner.config.render_size) ** 2
+    px_scale = (fitter.config.render_size / runner.config.render_size) ** 2
+    lms_scale = config.lms_scale * px_scale
     rngs = [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))]
     data_weights = None
     if config.robust_views:  # each view's loss at the start (the mean identity, its own phase-1 rest)
@@ -379,6 +385,11 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     keys = list(shared_names) + [f"{name}/{k}" for k in range(len(views)) for name in own_names]
     lr = {key: np.asarray(lr_table[key.split("/")[0]], np.float64) * config.lr_scale for key in keys}
     view_losses: dict[str, list[float]] = {}
+    contour, matches = None, []
+    if config.w_contour:
+        from .contour import ContourTerm
+
+        contour = ContourTerm(runner)
 
     def step(p, it):
         shared = {name: p[name] for name in shared_names}
@@ -389,6 +400,18 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         grads = dict(g_shared)
         for k, g in enumerate(g_views):
             grads.update({f"{name}/{k}": v for name, v in g.items()})
+        if contour is not None:
+            if it % CONTOUR_EVERY == 0:
+                matches[:] = [contour.match(view, p["shape"], p[f"exp/{k}"], p[f"pose/{k}"])
+                              for k, view in enumerate(views)]
+            for k, (view, match) in enumerate(zip(views, matches)):
+                c_loss, c_grads = contour.value_and_grad(match, p["shape"], p[f"exp/{k}"], p[f"pose/{k}"],
+                                                         view.camera, config.w_contour * px_scale)
+                loss += c_loss
+                losses[k] += c_loss
+                grads["shape"] = grads["shape"] + c_grads["shape"]
+                for name in ("exp", "pose"):
+                    grads[f"{name}/{k}"] = grads[f"{name}/{k}"] + c_grads[name]
         view_losses.setdefault("start", losses)
         return loss, grads, (losses,)
 

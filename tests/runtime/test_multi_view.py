@@ -249,17 +249,17 @@ def test_grown_face_mask_contains_the_outline_and_grows_with_the_factor(views):
 def test_joint_stage_options_run_and_lower_the_loss(fitter, person):
     photos = [(img, fitter.find_faces(img)[0]) for img in person]
     views, bases, _ = phase_one(fitter, photos)
-    config = JointConfig(iterations=8, lms_scale=0.5, oval_falloff=2.0, robust_views=True, mask_grow=0.15,
-                         render_size=96, max_pixels=3000)
+    config = JointConfig(iterations=12, lms_scale=0.5, oval_falloff=2.0, robust_views=True, mask_grow=0.15,
+                         render_size=96, max_pixels=3000, w_contour=0.1)
     params, report, losses = joint_stage(fitter, views, bases, config)
-    assert report.iterations == 8 and not report.stopped and report.loss_end < report.loss_start
+    assert report.iterations == 12 and not report.stopped and report.loss_end < report.loss_start
     assert len(losses["start"]) == len(losses["end"]) == len(views)
     assert {f"pose/{k}" for k in range(len(views))} <= set(params) and np.isfinite(params["shape"]).all()
     assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
 
 
 @pytest.mark.parametrize("field,value,message", [
-    ("lms_scale", -1.0, "joint lms-scale must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
+    ("lms_scale", -1.0, "joint lms-scale must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
     ("max_pixels", 10.5, "joint max-pixels must be an integer")])
