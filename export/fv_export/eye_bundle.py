@@ -116,7 +116,10 @@ def eyeball_frame(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
     """``(centre [3], axis [3], iris [3])`` of one eyeball shell ``[n, 3]`` facing +z: the axis
     points from the centre to the cornea's apex (the vertex farthest out), the centre is the sphere through
     the sclera (the vertices more than :data:`CORNEA_ANGLE_DEG` off the axis; two rounds), the
-    iris point is the apex, where the texture draws the pupil's centre."""
+    iris point is the centre of the iris disc: on the axis, in the plane of the limbus (the
+    texture's iris edge, :data:`IRIS_ANGLE_DEG` off the axis), which is what an iris detector
+    sees the iris's centre at from any side (the cornea's apex, nearer the camera, shifts
+    sideways against it when the eye is seen obliquely)."""
     v = np.asarray(vertices, np.float64)
     centre, _ = fit_sphere(v)
     for _ in range(3):
@@ -130,7 +133,11 @@ def eyeball_frame(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndar
         centre, _ = fit_sphere(v[cos < np.cos(np.radians(CORNEA_ANGLE_DEG))])
     apex = v[np.argmax((v - centre) @ axis)]
     axis = (apex - centre) / np.linalg.norm(apex - centre)
-    return centre, axis, apex
+    d = v - centre
+    angle = np.degrees(np.arccos(np.clip(d @ axis / np.linalg.norm(d, axis=1), -1, 1)))
+    rim = np.abs(angle - IRIS_ANGLE_DEG) < 4.0  # the vertices about the limbus
+    depth = float((d[rim] @ axis).mean()) if rim.any() else float(np.linalg.norm(apex - centre))
+    return centre, axis, centre + depth * axis
 
 
 def read_ict_eyeballs(prior_dir: Path | str) -> dict:
