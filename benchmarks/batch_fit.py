@@ -71,6 +71,13 @@ def timed(fn) -> float:
     return time.perf_counter() - t0
 
 
+def timed_cpu(fn) -> tuple[float, float]:
+    """Wall and CPU seconds (this process, every thread) of ``fn()``."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    fn()
+    return time.perf_counter() - t0, time.process_time() - c0
+
+
 class _Echo:
     def call(self, x):
         return x
@@ -91,23 +98,25 @@ def call_overhead(n: int = 200) -> tuple[float, float]:
     return serial, piped
 
 
-def fit_call_overhead(photos: list[Path], out: Path, args) -> tuple[float, list[float]]:
+def fit_call_overhead(photos: list[Path], out: Path, args) -> tuple[float, list[float], list[float]]:
     """One :class:`~fv_runtime.batch.FitWorker` actor of 1 CPU: its start (seconds), and per photo
-    (fitted one at a time, twice over) the driver's wall time of the call less the actor's own."""
+    (fitted one at a time, twice over) the driver's wall time of the call less the actor's own,
+    and the actor's CPU seconds."""
     bundle = load_bundle(args.bundle)
     config = FitConfig(stages=args.stages)
     t0 = time.perf_counter()
     actor = ray.remote(num_cpus=1)(FitWorker).remote(args.bundle, bundle.sha256, config, FORMATS, False, 1)
     ray.get(actor.ready.remote())
     start = time.perf_counter() - t0
-    overheads = []
+    overheads, cpu = [], []
     for k in range(2):
         for p in photos:
             t0 = time.perf_counter()
             reply = ray.get(actor.fit.remote(str(p), str(out / f"{p.stem}_{k}")))
             overheads.append(time.perf_counter() - t0 - reply["seconds"])
+            cpu.append(reply["cpu_seconds"])
     ray.kill(actor)
-    return start, overheads
+    return start, overheads, cpu
 
 
 def main() -> None:
@@ -146,15 +155,15 @@ def main() -> None:
             runs.append((f"ray, {k} actor{'s' if k > 1 else ''} of {c} CPU{'s' if c > 1 else ''}", on_ray))
         t_init = timed(lambda: ray.init(num_cpus=os.cpu_count(), include_dashboard=False, log_to_driver=False,
                                         configure_logging=False))
-        times: dict[str, list[float]] = {label: [] for label, _ in runs}
+        times: dict[str, list[tuple[float, float]]] = {label: [] for label, _ in runs}
         for r in range(args.repeats):
             for j, (label, fn) in enumerate(runs):
-                times[label].append(timed(lambda: fn(root / f"out_{j}_{r}")))
-        rows = [(label, min(t)) for label, t in times.items()]
+                times[label].append(timed_cpu(lambda: fn(root / f"out_{j}_{r}")))
+        rows = [(label, min(t)[0], min(c for _, c in t)) for label, t in times.items()]
         last = root / f"out_{len(runs) - 1}_{args.repeats - 1}"
         t_resume = timed(lambda: fv_main([*common, "-o", str(last), "--ray"]))
         serial, piped = call_overhead()
-        start_s, overheads = fit_call_overhead(photos, root / "direct", args)
+        start_s, overheads, actor_cpu = fit_call_overhead(photos, root / "direct", args)
         ray.shutdown()
         per_face_bytes = sum(f.stat().st_size for f in last.rglob("*") if f.is_file()) / n
         files_per_face = sum(1 for f in last.rglob("*") if f.is_file()) / n
@@ -169,17 +178,21 @@ def main() -> None:
               f"default iterations, every output written; best of {args.repeats} interleaved runs")
         print()
         base = rows[0][1]
-        print(f"| {'run':<25} | {'seconds':>7} | {'faces/s':>7} | {'s/face':>6} | {'vs local loop':>13} |")
-        print(f"|{'-' * 27}|{'-' * 9}:|{'-' * 9}:|{'-' * 8}:|{'-' * 15}:|")
-        for label, t in rows:
-            print(f"| {label:<25} | {t:7.2f} | {n / t:7.2f} | {t / n:6.3f} | {base / t:12.2f}x |")
-        print(f"| {'ray, resume only':<25} | {t_resume:7.2f} | {'':>7} | {t_resume / n:6.3f} | {'':>13} |")
-        print("| local process pool        |       - |       - |      - | none for fit: --ray without ADDRESS is it |")
+        print(f"| {'run':<25} | {'seconds':>7} | {'faces/s':>7} | {'s/face':>6} | {'vs local loop':>13} "
+              f"| {'CPU s/face, this process':>24} |")
+        print(f"|{'-' * 27}|{'-' * 8}:|{'-' * 8}:|{'-' * 7}:|{'-' * 14}:|{'-' * 25}:|")
+        for label, t, c in rows:
+            print(f"| {label:<25} | {t:7.2f} | {n / t:7.2f} | {t / n:6.3f} | {base / t:12.2f}x | {c / n:24.3f} |")
+        print(f"| {'ray, resume only':<25} | {t_resume:7.2f} | {'':>7} | {t_resume / n:6.3f} | {'':>13} | {'':>24} |")
+        print(f"| {'local process pool':<25} | {'-':>7} | {'-':>7} | {'-':>6} | {'-':>13} | {'-':>24} |")
+        print("\n(no local process pool for fit: --ray without ADDRESS is it; with Ray, 'this process' is the "
+              "driver alone: its CPU per face is the scheduling cost that one driver pays for every face)")
         print()
         print(f"ray.init (local instance, {os.cpu_count()} CPUs): {t_init:.2f} s, once per run; an actor's start "
               f"(bundle, Fitter): {start_s:.2f} s, once per actor")
         print(f"Ray's overhead per face: {np.median(overheads) * 1000:.1f} ms median, {max(overheads) * 1000:.1f} ms "
               f"max over {len(overheads)} calls (a fit's wall time at the driver less the actor's own time for it)")
+        print(f"an actor's CPU per face: {np.median(actor_cpu):.3f} s median (1 onnxruntime thread)")
         print(f"empty actor call: {serial * 1000:.2f} ms round trip, {piped * 1000:.2f} ms pipelined")
         print(f"written per face: {per_face_bytes / 1e6:.2f} MB in {files_per_face:.0f} files")
     finally:

@@ -114,20 +114,21 @@ class FitWorker:
     def fit(self, path: str, out: str) -> dict:
         """Fit one photo into ``out``: ``{"image", "faces": [summary...], "warnings", "seconds"}``
         or, when the photo failed, ``{"image", "error", "seconds"}`` (``seconds``: the actor's wall
-        time for it; a bundle or configuration error is raised)."""
+        time for it, ``cpu_seconds`` its CPU time, every thread; a bundle or configuration error is
+        raised)."""
         from .cli import _photo_error, face_summary
         from .fit_job import fit_photo
 
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         try:
             faces, notes = fit_photo(self.fitter, Path(path), Path(out), self.formats, self.all_faces)
+            reply = {"faces": [face_summary(f) for f in faces],
+                     "warnings": list(notes) + [w for f in faces for w in f.quality["warnings"]]}
         except (BundleError, ConfigError):
             raise
         except Exception as exc:  # this photo failed; the actor goes on with the next
-            return {"image": path, "error": _photo_error(exc), "seconds": time.perf_counter() - t0}
-        warnings = list(notes) + [w for f in faces for w in f.quality["warnings"]]
-        return {"image": path, "faces": [face_summary(f) for f in faces], "warnings": warnings,
-                "seconds": time.perf_counter() - t0}
+            reply = {"error": _photo_error(exc)}
+        return {"image": path, **reply, "seconds": time.perf_counter() - t0, "cpu_seconds": time.process_time() - c0}
 
 
 def check_address(address: str) -> None:
