@@ -226,7 +226,9 @@ def eyeball_texture(vertices: np.ndarray, triangles: np.ndarray, uv: np.ndarray,
 
 
 def socket_vertices(mean_shape: np.ndarray, centres: np.ndarray, radius: float = SOCKET_RADIUS_CM) -> np.ndarray:
-    """``[k] int32`` indices of the face vertices within ``radius`` of either rest eyeball centre."""
+    """``[k] int32`` indices of the face vertices within ``radius`` of either rest eyeball centre.
+    (Which vertices hardly matters where the identity lies in the prior's span, as a fitted one
+    does: the placement is then the one linear function of the identity coefficients.)"""
     d = np.linalg.norm(np.asarray(mean_shape)[:, None, :] - np.asarray(centres)[None], axis=2).min(1)
     return np.flatnonzero(d < radius).astype(np.int32)
 
