@@ -103,18 +103,21 @@ def _floats(values, digits: int = 6) -> list:
 
 
 def frame_record(index: int, time: float, how: str, pose=None, exp=None, arkit=None, quality=None,
-                 landmark_error_px=None, loss=None) -> dict:
+                 landmark_error_px=None, loss=None, gaze=None) -> dict:
     """One line of ``params.jsonl``: ``frame``, ``time`` (s), ``face`` (whether one was
     found), ``landmarks`` (``"detector"``, ``"tracked"`` or ``"none"``), and for a frame with a
     face the smoothed ``pose`` ``[6]`` (also ``euler_deg``), ``exp`` ``[n_exp]``, ``arkit``
     (``{name: weight}`` or ``null`` without a readout), ``quality``
     (:func:`~fv_runtime.quality.assess_quality`), ``landmark_error_px`` and ``loss`` of the
-    unsmoothed fit."""
+    unsmoothed fit; ``gaze`` (:meth:`fv_runtime.gaze.GazeFit.as_dict`, per eye yaw and pitch in
+    degrees) where the caller fitted one (docs/eyes.md)."""
     record = {"frame": int(index), "time": round(float(time), 6), "face": pose is not None, "landmarks": how}
     if pose is not None:
         record.update({"pose": _floats(pose), "euler_deg": _floats(np.degrees(np.asarray(pose)[:3]), 3),
                        "exp": _floats(exp, 5), "arkit": arkit, "quality": quality,
                        "landmark_error_px": round(float(landmark_error_px), 3), "loss": float(f"{loss:.6g}")})
+        if gaze is not None:
+            record["gaze"] = gaze
     return record
 
 

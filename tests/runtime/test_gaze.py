@@ -95,3 +95,12 @@ def test_eye_crops_follow_the_corners(rng):
     assert np.abs(x[0] - x_unflipped).mean() > 0.01
     with pytest.raises(ValueError, match="468"):
         eye_crop(lm[:10], 0)
+
+
+def test_frame_records_carry_a_gaze():
+    from fv_runtime.track_outputs import frame_record
+
+    gaze = {"left": {"yaw": 3.0, "pitch": -1.0}, "right": {"yaw": 2.0, "pitch": -1.5}}
+    record = frame_record(0, 0.0, "tracked", np.zeros(6), np.zeros(4), None, {}, 0.5, 1.0, gaze=gaze)
+    assert record["gaze"] == gaze
+    assert "gaze" not in frame_record(0, 0.0, "tracked", np.zeros(6), np.zeros(4), None, {}, 0.5, 1.0)
