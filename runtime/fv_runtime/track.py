@@ -158,21 +158,28 @@ class IdentityLandmarks:
 
 
 def fit_frame(fitter: Fitter, face, size: tuple[int, int], landmarks: IdentityLandmarks, exp: np.ndarray,
-              iterations: int) -> tuple[dict[str, np.ndarray], StageReport]:
+              iterations: int, previous_pose: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], StageReport]:
     """Expression and pose of one ``size = (width, height)`` frame's ``face`` with the identity
     held (``landmarks``: its :class:`IdentityLandmarks`, whose shape the parameters carry).
 
     The pose starts from ``solvePnP`` between the current model's landmarks (the identity with the
     starting expression ``exp``, the previous frame's) and the frame's, so fast head motion does
-    not have to be caught up by the optimiser; then ``iterations`` Adam steps of the landmark
-    stage move expression and pose. Only the landmark term is fitted, so the frame is never
-    resampled (:meth:`~fv_runtime.fitting.Fitter.landmark_targets`). Returns the parameters
-    (``shape``, ``exp``, ``pose``) and the stage's report."""
+    not have to be caught up by the optimiser, or from ``previous_pose`` (the previous frame's
+    fit) where that has the lower loss: on a still head ``solvePnP`` on noisy landmarks moves by
+    about a millimetre from frame to frame, three times the fits' jitter from the previous pose
+    (docs/tracking.md). Then ``iterations`` Adam steps of the landmark stage move expression and
+    pose. Only the landmark term is fitted, so the frame is never resampled
+    (:meth:`~fv_runtime.fitting.Fitter.landmark_targets`). Returns the parameters (``shape``,
+    ``exp``, ``pose``) and the stage's report."""
     target, depth, camera = fitter.landmark_targets(face, *size)
     use = fitter.lm_weight >= np.median(fitter.lm_weight)
     params = {"shape": landmarks.shape.copy(), "exp": np.array(exp, np.float32),
               "pose": initial_pose(landmarks.points(exp)[use], target[use], camera)}
     feeds = fitter.landmark_feeds(target, depth, camera)
+    if previous_pose is not None:
+        held = {**params, "pose": np.array(previous_pose, np.float32)}
+        if fitter.landmark_gradient(feeds, held)[0] < fitter.landmark_gradient(feeds, params)[0]:
+            params = held
 
     def step(p, it):
         loss, grads, _ = fitter.landmark_gradient(feeds, p)
@@ -243,7 +250,8 @@ class Tracker:
         identity_s = time.perf_counter() - t0
         coefficients = None if self.readout is None else self.readout.coefficients(identity.neutral)
         pose_filter = OneEuroFilter(c.min_cutoff, [c.beta_angle] * 3 + [c.beta_translation] * 3, c.d_cutoff)
-        exp_filter = OneEuroFilter(c.min_cutoff, c.beta_exp, c.d_cutoff)
+        exp_filter = OneEuroFilter(c.min_cutoff if c.exp_min_cutoff is None else c.exp_min_cutoff, c.beta_exp,
+                                   c.d_cutoff)
         tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
         zero_exp = np.zeros(fitter.model.dims["exp"], np.float32)
         camera = fitter.camera(*source.size)
@@ -255,7 +263,7 @@ class Tracker:
                               fitter.config.texture_size, formats, quality)
             t1 = time.perf_counter()
             with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
-                exp = zero_exp
+                exp, previous_pose = zero_exp, None
                 for index, rgb in source:
                     seconds = index / source.fps
                     face, how = tracker(rgb, f"frame {index}")
@@ -263,13 +271,14 @@ class Tracker:
                     if face is None:
                         pose_filter.reset()
                         exp_filter.reset()
-                        exp = zero_exp
+                        exp, previous_pose = zero_exp, None
                         files.write(frame_record(index, seconds, how), rgb if c.overlay else None)
                         self._tick("track", frames, t1)
                         continue
                     faces += 1
-                    params, report = fit_frame(fitter, face, source.size, points, exp, c.frame_iterations)
-                    exp = params["exp"].copy()
+                    params, report = fit_frame(fitter, face, source.size, points, exp, c.frame_iterations,
+                                               previous_pose)
+                    exp, previous_pose = params["exp"].copy(), params["pose"].copy()
                     pose, exp_out = params["pose"], params["exp"]
                     if c.smooth:
                         pose = pose_filter(pose, seconds).astype(np.float32)

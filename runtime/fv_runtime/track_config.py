@@ -28,10 +28,12 @@ class TrackConfig:
         keyframe_window: the keyframes are picked among the first this many frames with a face.
         frame_iterations: Adam steps of each frame's expression-and-pose fit.
         smooth: smooth pose and expression with the One-Euro filter.
-        min_cutoff: Hz, the filter's cutoff on a still face.
+        min_cutoff: Hz, the filter's cutoff on a still face (of the pose; of the expression too
+            unless ``exp_min_cutoff`` is given).
         beta_angle, beta_translation, beta_exp: the filter's speed coefficients of the head
             angles, the head translation and the expression coefficients.
         d_cutoff: Hz, the cutoff of the filter's speed estimate.
+        exp_min_cutoff: Hz, the expression's cutoff when still (``None``: ``min_cutoff``).
         fps: frames per second (``None``: the video's; a folder of frames: 30).
         overlay: write ``overlay.mp4``.
     """
@@ -47,6 +49,7 @@ class TrackConfig:
     beta_translation: float = 0.5
     beta_exp: float = 1.0
     d_cutoff: float = 1.0
+    exp_min_cutoff: float | None = None
     fps: float | None = None
     overlay: bool = True
 
@@ -64,6 +67,9 @@ class TrackConfig:
                     or (name in positive and v == 0)):
                 need = "a positive number" if name in positive else "a non-negative number"
                 raise ConfigError(f"{name.replace('_', '-')} must be {need}, got {v!r}")
+        e = self.exp_min_cutoff
+        if e is not None and (not isinstance(e, (int, float)) or isinstance(e, bool) or not math.isfinite(e) or e <= 0):
+            raise ConfigError(f"exp-min-cutoff must be a positive number, got {e!r}")
         if not self.presence_threshold <= 1:
             raise ConfigError(f"presence-threshold must be in [0, 1], got {self.presence_threshold!r}")
         if self.fps is not None and (not isinstance(self.fps, (int, float)) or isinstance(self.fps, bool)

@@ -2,7 +2,9 @@
 ``benchmarks/track_eval.py`` and the example video (docs/tracking.md).
 
 One random face of a bundle's model (shape and albedo at 0.7 sigma) turns its head (yaw
-``+-yaw_amplitude`` starting at ``-yaw_amplitude``, pitch and roll smaller sines at other rates),
+``+-yaw_amplitude`` starting at ``-yaw_amplitude``, pitch and roll smaller sines at other rates)
+and sways (``sway`` model units side to side, half that up and down, 1.5 times that towards and
+away from the camera, slowly),
 talks (``jawOpen`` in syllables of about 3-4 Hz inside phrases, with ``mouthFunnel``,
 ``mouthPucker``, ``mouthClose`` and ``mouthLowerDown`` riding on them), smiles
 (``mouthSmile*`` with ``cheekSquint*``, slowly, a little asymmetric), blinks and raises its brows;
@@ -100,7 +102,8 @@ def talking_weights(names: tuple[str, ...], t: np.ndarray, rng: np.random.Genera
 def make_talking_video(model, n_frames: int = 300, width: int = 640, height: int = 480, seed: int = 0,
                        fps: float = 30.0, yaw_amplitude: float = 40.0, pitch_amplitude: float = 10.0,
                        roll_amplitude: float = 5.0, period_s: float = 3.2, still_from: float = 0.7,
-                       ease_s: float = 1.0, distance: float = 85.0, noise: float = 3.0) -> TalkingVideo:
+                       ease_s: float = 1.0, distance: float = 85.0, noise: float = 3.0,
+                       sway: float = 2.0) -> TalkingVideo:
     """Render a talking head (see the module's docstring) of ``model`` (a
     :class:`fv_runtime.model.FaceModel` whose bundle has an ARKit readout).
 
@@ -108,6 +111,8 @@ def make_talking_video(model, n_frames: int = 300, width: int = 640, height: int
         yaw_amplitude, pitch_amplitude, roll_amplitude: degrees; period_s: seconds per yaw cycle.
         still_from: the motion eases out from this fraction of the frames on (1: never still).
         ease_s: seconds of the ease-out; distance: model units from the camera to the face.
+        sway: model units (cm) of the head's side-to-side sway (periods 5.3, 4.1 and 6.7 s in
+            x, y and z).
         noise: standard deviation (8-bit levels) of the Gaussian camera noise.
 
     Raises:
@@ -129,6 +134,8 @@ def make_talking_video(model, n_frames: int = 300, width: int = 640, height: int
     yaw = -yaw_amplitude * np.cos(2 * np.pi * t / period_s) * motion
     pitch = pitch_amplitude * np.sin(2 * np.pi * t / (1.7 * period_s) + 0.7) * motion
     roll = roll_amplitude * np.sin(2 * np.pi * t / (2.3 * period_s) + 1.9) * motion
+    shift = sway * np.stack([np.sin(2 * np.pi * t / 5.3), 0.5 * np.sin(2 * np.pi * t / 4.1 + 1.0),
+                             1.5 * np.sin(2 * np.pi * t / 6.7 + 2.0)], 1) * motion[:, None]
     weights = talking_weights(readout.names, frozen, rng).astype(np.float32)
     exps = (weights.astype(np.float64) @ readout_c).astype(np.float32)
     focal = 2.0 * max(width, height)
@@ -141,7 +148,7 @@ def make_talking_video(model, n_frames: int = 300, width: int = 640, height: int
         face = model.evaluate(coeffs["shape"], exps[i], coeffs["tex"])
         angles = np.radians([pitch[i], yaw[i], roll[i]])
         rot = euler_to_matrix(angles)
-        poses[i, :3], poses[i, 3:] = angles, -rot @ centre + np.array([0.0, 0.0, -distance])
+        poses[i, :3], poses[i, 3:] = angles, -rot @ centre + np.array([0.0, 0.0, -distance]) + shift[i]
         screen = model_to_screen(face.vertices, poses[i], camera)
         normals = (vertex_normals(face.vertices, model.triangles) @ rot.T).astype(np.float32)
         rgba = render_colours(screen.astype(np.float32), model.triangles, width, height,
