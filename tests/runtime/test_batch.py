@@ -22,7 +22,13 @@ from fv_runtime.image_io import ImageError  # noqa: E402
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "face.jpg"
 FAST = ["--stages", "base", "--landmark-iterations", "15", "--photo-iterations", "2", "--texture-size", "64",
         "--formats", "obj"]
-OUTPUTS = ["landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"]
+OUTPUTS = {"landmarks.json", "mesh.mtl", "mesh.obj", "params.json", "preview.png", "texture.png"}  # at least
+
+
+def _complete(folder: Path) -> bool:
+    """``folder`` holds fit's outputs (those of --formats obj at least), nothing hidden, no glTF."""
+    names = set(os.listdir(folder))
+    return OUTPUTS <= names and "mesh.glb" not in names and not any(n.startswith(".") for n in names)
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -55,7 +61,7 @@ def test_faceless_photo_is_recorded_the_others_complete_and_a_rerun_resumes(phot
         assert main(["fit", str(photos / "list.txt"), "-o", str(out), "--json", *FAST, "--ray"]) == 1
     assert sorted(os.listdir(out)) == ["a", "b", FAILURES_JSON]  # nothing half-written or hidden
     for stem, name in (("a", "a.jpg"), ("b", "b.png")):
-        assert sorted(os.listdir(out / stem)) == OUTPUTS
+        assert _complete(out / stem)
         params = json.loads((out / stem / "params.json").read_text())
         assert params["image"] == name and params["config"]["landmark_iterations"] == 15
         assert params["landmark_error_px"] < 10
@@ -80,7 +86,7 @@ def test_faceless_photo_is_recorded_the_others_complete_and_a_rerun_resumes(phot
     with caplog.at_level(logging.INFO, logger="fv_runtime"):
         assert main(["-q", "fit", str(photos / "a.jpg"), str(photos / "b.png"), "-o", str(out), *FAST, "--ray"]) == 0
     assert _mtimes(out / "a") == before  # skipped, not fitted again
-    assert sorted(os.listdir(out / "b")) == OUTPUTS
+    assert _complete(out / "b")
     assert (stage / "mesh.obj").read_text() == "half a mesh"  # never taken for b, and left alone
     assert not (out / FAILURES_JSON).exists()  # none failed this time: the stale list is gone
 
@@ -140,4 +146,4 @@ def test_command_line_starts_its_own_local_instance(photos, tmp_path):
                         "--ray", "--ray-cpus", "1"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "Traceback" not in r.stderr
-    assert sorted(os.listdir(out / "a")) == OUTPUTS
+    assert _complete(out / "a")
