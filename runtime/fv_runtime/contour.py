@@ -3,9 +3,10 @@
 The landmarks pin fixed surface points; the outline of a face (jaw line, cheeks, nose profile)
 is made by whichever vertices are edge-on to the camera, and those change with the pose. Per view:
 
-1. :meth:`ContourTerm.match` (every few steps): the face-region vertices on the model's silhouette
-   under the current parameters (visible, normal within ``max_cos`` of perpendicular to the
-   ray), each matched to the nearest image edge (Canny on the crop) along its projected normal
+1. :meth:`ContourTerm.match` (every few steps): the face-region vertices on the model's outer
+   silhouette under the current parameters (visible, normal within ``max_cos`` of perpendicular
+   to the ray, no mesh :data:`OUTER_PIXELS` outwards: the far cheek and jaw of a turned face
+   against the background, not the inner folds), each matched to the nearest image edge (Canny on the crop) along its projected normal
    within ``search`` pixels; the matched vertices, their targets and 2-D normals are held until
    the next match (the term is then a smooth function of the parameters);
 2. :meth:`ContourTerm.value_and_grad`: ``L = w * mean_i ((uv_i - t_i) . n_i)^2`` (crop pixels,
@@ -42,6 +43,7 @@ class ContourMatch:
     normals: np.ndarray
 
 
+OUTER_PIXELS = 3  # a silhouette vertex is on the outer outline when the mesh is absent this far outwards
 HOLE_RINGS = 3  # vertex rings around the mesh's holes (eyes, mouth) left out of the face region
 
 
@@ -57,6 +59,14 @@ def near_holes(triangles: np.ndarray, n_vertices: int, rings: int) -> np.ndarray
     for _ in range(rings):
         near[edges[near[edges].any(1)].ravel()] = True
     return near
+
+
+def outside_mesh(tri_id: np.ndarray) -> np.ndarray:
+    """``[H, W] bool``: the pixels of a raster (``tri_id`` -1 where empty) that the mesh leaves
+    empty and that connect to the image border (the background, not the eye and mouth holes)."""
+    count, labels = cv2.connectedComponents((tri_id < 0).astype(np.uint8), connectivity=4)
+    border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
+    return np.isin(labels, border[border > 0])
 
 
 def _rotation_derivatives(angles: np.ndarray) -> list[np.ndarray]:
@@ -131,6 +141,12 @@ class ContourTerm:
         sil = np.flatnonzero((np.abs(cos) <= self.max_cos) & seen)
         n2 = np.stack([normals[sil, 0], -normals[sil, 1]], 1)  # screen v points down
         n2 /= np.linalg.norm(n2, axis=1, keepdims=True) + 1e-12
+        # the outer outline only: the mesh leaves nothing behind it, a few pixels outwards
+        out = np.floor(uv[sil] + OUTER_PIXELS * n2).astype(int)
+        ok = (out >= 0).all(1) & (out < size).all(1)
+        outer = np.zeros(len(sil), bool)
+        outer[ok] = outside_mesh(raster.tri_id)[out[ok, 1], out[ok, 0]]
+        sil, n2 = sil[outer], n2[outer]
         grey = cv2.GaussianBlur((view.crop.rgb.mean(2) * 255).astype(np.uint8), (3, 3), 0)
         edges = cv2.Canny(grey, 30, 90) > 0
         steps = np.concatenate([[0], np.ravel([[s, -s] for s in range(1, self.search + 1)])])  # nearest first
@@ -179,4 +195,4 @@ class ContourTerm:
                       "pose": g_pose.astype(np.float32)}
 
 
-__all__ = ["HOLE_RINGS", "ContourMatch", "ContourTerm", "near_holes"]
+__all__ = ["HOLE_RINGS", "OUTER_PIXELS", "ContourMatch", "ContourTerm", "near_holes", "outside_mesh"]

@@ -58,8 +58,10 @@ class JointConfig:
             landmarks alone (``fit_landmarks``; ``tex`` and the lights stay at their phase-1 values).
         w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
             takes the fit config's. The default ``w_shape`` (0.003, against the single-photo
-            fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, which
-            benchmarks/multi_view.py does not score (docs/multi_view.md).
+            fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, the
+            defaults ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102; the
+            benchmarks (benchmarks/multi_view.py, identity_views.py) score neither
+            (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
         lms_scale: the landmark terms' weights (2-D and depth) of every view are multiplied by
             this in the joint stage (their error is largely shared by the views of one person).
@@ -86,11 +88,11 @@ class JointConfig:
     w_shape: float | None = 0.003
     w_tex: float | None = None
     lr_scale: float = 1.0
-    lms_scale: float = 1.0
+    lms_scale: float = 0.3
     oval_falloff: float = 0.0
     robust_views: bool = False
     w_contour: float = 0.0
-    mask_grow: float = 0.0
+    mask_grow: float = 0.15
     render_size: int | None = None
     max_pixels: int | None = None
 
