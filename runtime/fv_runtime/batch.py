@@ -190,6 +190,8 @@ def run_batch(args, config: FitConfig, formats: tuple[str, ...]) -> int:
     from .fit_job import is_complete
     from .progress import BatchProgress
 
+    if getattr(args, "same_person", False):
+        raise ConfigError("--same-person fits the photos together, in one process: it does not go with --ray")
     if args.actor_cpus < 1:
         raise ConfigError(f"--actor-cpus must be at least 1, got {args.actor_cpus}")
     if args.actors is not None and args.actors < 1:

@@ -133,6 +133,8 @@ def test_clear_errors(photos, tmp_path, caplog, monkeypatch):
     assert "put --ray after the inputs" in caplog.text
     assert main(["-q", "fit", str(photos / "a.jpg"), "-o", str(out), "--actors", "0", "--ray"]) == 1
     assert "--actors must be at least 1" in caplog.text
+    assert main(["-q", "fit", str(photos / "a.jpg"), "-o", str(out), "--same-person", "--ray"]) == 1
+    assert "does not go with --ray" in caplog.text
     monkeypatch.setitem(sys.modules, "ray", None)  # as if Ray were not installed
     assert main(["-q", "fit", str(photos / "a.jpg"), "-o", str(out), "--ray"]) == 1
     assert "pip install fv[ray]" in caplog.text
