@@ -4,7 +4,6 @@
 import json
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 ray = pytest.importorskip("ray")
@@ -16,8 +15,6 @@ from fv_training.ray_pool import ray_imap  # noqa: E402
 
 ICT = find_ict_prior_dir()
 needs_ict = pytest.mark.skipif(ICT is None, reason="the ICT prior (../shared/data) is not available")
-#: wall-clock timings a registration records in its meta: they differ between any two runs, local ones too
-TIMINGS = ("seconds_align", "seconds_nicp", "seconds_landmarks", "seconds_detail")
 
 
 @pytest.fixture(scope="module", autouse=True)
@@ -43,11 +40,6 @@ def _files(folder: Path) -> dict:
     return {p.relative_to(folder).as_posix(): p.read_bytes() for p in sorted(folder.rglob("*")) if p.is_file()}
 
 
-def _npz_members(path: Path) -> dict:
-    with np.load(path, allow_pickle=False) as npz:
-        return {k: npz[k].tobytes() for k in npz.files}
-
-
 @needs_ict
 def test_synth_and_register_on_ray_write_the_local_files(tmp_path):
     synth = ["synth", "coarse", "--prior", str(ICT), "--n", "2", "--impl", "numpy", "--frames", "2"]
@@ -65,15 +57,12 @@ def test_synth_and_register_on_ray_write_the_local_files(tmp_path):
     assert main(["register", data, "-o", str(tmp_path / "r_ray"), "--ray"]) == 0
     assert (tmp_path / "r_ray" / "samples" / "c00000.npz").stat().st_mtime_ns == first
     a, b = _files(tmp_path / "r_local"), _files(tmp_path / "r_ray")
-    assert sorted(a) == sorted(b) == ["manifest.json", "samples/c00000.npz", "samples/c00001.npz", "summary.json"]
-    assert a["manifest.json"] == b["manifest.json"]
-    for name in ("samples/c00000.npz", "samples/c00001.npz"):
-        la, lb = _npz_members(tmp_path / "r_local" / name), _npz_members(tmp_path / "r_ray" / name)
-        assert sorted(la) == sorted(lb)
-        assert {k: v for k, v in la.items() if k != "meta_json"} == {k: v for k, v in lb.items() if k != "meta_json"}
-        ma, mb = (json.loads(m["meta_json"]) for m in (la, lb))
-        assert {k for k in ma if ma[k] != mb.get(k)} <= set(TIMINGS)  # only the clocks differ
-        assert {k: v for k, v in ma.items() if k not in TIMINGS} == {k: v for k, v in mb.items() if k not in TIMINGS}
+    assert sorted(a) == sorted(b) == ["manifest.json", "samples/c00000.npz", "samples/c00001.npz", "summary.json",
+                                      "timings.jsonl"]
+    for name in ("manifest.json", "samples/c00000.npz", "samples/c00001.npz"):
+        assert a[name] == b[name], name  # byte for byte: the wall-clock timings are in timings.jsonl
+    timings = [json.loads(line) for line in b["timings.jsonl"].decode().splitlines()]
+    assert [t["name"] for t in timings] == ["c00000", "c00001"] and all(t["seconds_nicp"] > 0 for t in timings)
     sa, sb = (json.loads(s["summary.json"]) for s in (a, b))
     assert sa["samples"] == sb["samples"] == 2 and sa["failures"] == sb["failures"] == {}
     for key in ("error_mean_mm", "error_p95_mm_median", "surface_error_mean_mm"):

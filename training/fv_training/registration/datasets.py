@@ -100,6 +100,7 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
                 write_text_atomic(failures_path, json.dumps(failures, indent=1) + "\n")
                 log.warning("register %s: %s", name, err)
             else:
+                _append_timings(out_dir, reg)
                 writer.write(reg)
             now = time.monotonic()
             if now - last >= 10 or done == len(jobs):
@@ -116,14 +117,46 @@ def register_dataset(in_dir, out_dir, config: RegisterConfig, bundle=None, worke
     return summary
 
 
+#: the registered folder's file of wall-clock timings, one JSON object a line (``name``, ``seconds_*``):
+#: kept out of the registrations so that the same inputs and settings give the same files
+TIMINGS_FILE = "timings.jsonl"
+
+
+def _append_timings(out_dir, reg) -> None:
+    """Move the ``seconds_*`` entries of ``reg.meta`` into ``out_dir/timings.jsonl``."""
+    import json
+
+    timings = {k: reg.meta.pop(k) for k in [k for k in reg.meta if k.startswith("seconds_")]}
+    with open(Path(out_dir) / TIMINGS_FILE, "a") as f:
+        f.write(json.dumps({"name": reg.name, **timings}) + "\n")
+
+
+def read_timings(reg_dir) -> dict[str, dict]:
+    """name -> ``{seconds_*: float}`` of a registered folder (the last line of each name; a line cut
+    by an interrupted run is skipped)."""
+    import json
+
+    path, out = Path(reg_dir) / TIMINGS_FILE, {}
+    if path.exists():
+        for line in path.read_text().splitlines():
+            try:
+                entry = json.loads(line)
+                out[entry.pop("name")] = entry
+            except (ValueError, KeyError, AttributeError):
+                continue
+    return out
+
+
 def summarize_registrations(reg_dir) -> dict:
     """Error statistics of a registered dataset (see :func:`register_dataset`)."""
     from ..synth.hybrid_dataset import open_dataset
 
     reg = open_dataset(reg_dir, "registered")
+    timings = read_timings(reg_dir)
     groups: dict[str, list] = {}
     for r in reg:
-        groups.setdefault(r.split, []).append((r.error_mean, r.error_p95, r.meta.get("seconds_nicp", 0.0),
+        seconds_nicp = timings.get(r.name, {}).get("seconds_nicp", r.meta.get("seconds_nicp", 0.0))
+        groups.setdefault(r.split, []).append((r.error_mean, r.error_p95, seconds_nicp,
                                                r.meta.get("surface_error_mean_mm", np.nan),
                                                r.meta.get("surface_error_p95_mm", np.nan),
                                                r.meta.get("scan_distance_mm", np.nan),
