@@ -63,8 +63,9 @@ class JointConfig:
             benchmarks (benchmarks/multi_view.py, identity_views.py) score neither
             (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
-        lms_scale: the landmark terms' weights (2-D and depth) of every view are multiplied by
-            this in the joint stage (their error is largely shared by the views of one person).
+        lms_scale: with ``photometric``, the landmark terms' weights (2-D and depth) of every
+            view are multiplied by this (their error is largely shared by the views of one
+            person, the photometric term's is not); landmarks alone keep their weights.
         oval_falloff: the face-oval landmarks of a turned view are weighted by ``(c / c0) **
             oval_falloff`` (clipped to [0, 1]; 1 where ``c >= c0``), ``c`` the cosine between the surface normal at the
             landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
@@ -373,7 +374,7 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]
     # landmark errors are in crop pixels: keep their balance with the photometric term at another crop size
     px_scale = (fitter.config.render_size / runner.config.render_size) ** 2
-    lms_scale = config.lms_scale * px_scale
+    lms_scale = (config.lms_scale if photometric else 1.0) * px_scale  # against the photometric term
     rngs = [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))]
     data_weights = None
     if config.robust_views:  # each view's loss at the start (the mean identity, its own phase-1 rest)
