@@ -81,8 +81,10 @@ def smoothing_rows(fitter, root: Path, frames: int, size: int) -> list[dict]:
         t = np.array([r["time"] for r in ok])
         raw_pose = np.array([r["pose"] for r in ok])
         raw_exp = np.array([r["exp"] for r in ok])
-        pose_f = OneEuroFilter(cfg.min_cutoff, [cfg.beta_angle] * 3 + [cfg.beta_translation] * 3, cfg.d_cutoff)
-        exp_f = OneEuroFilter(cfg.min_cutoff, cfg.beta_exp, cfg.d_cutoff)
+        pose_f = OneEuroFilter(cfg.min_cutoff, [cfg.beta_angle] * 3 + [cfg.beta_translation] * 2 + [cfg.beta_depth],
+                               cfg.d_cutoff)
+        exp_f = OneEuroFilter(cfg.min_cutoff if cfg.exp_min_cutoff is None else cfg.exp_min_cutoff, cfg.beta_exp,
+                              cfg.d_cutoff)
         smooth_pose = np.array([pose_f(p, s) for p, s in zip(raw_pose, t)])
         smooth_exp = np.array([exp_f(e, s) for e, s in zip(raw_exp, t)])
         truth = np.degrees(video.poses[[r["frame"] for r in ok], 1])

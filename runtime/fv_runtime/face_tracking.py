@@ -16,6 +16,9 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import queue
+import threading
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -93,6 +96,54 @@ class LandmarkTracker:
         if self.fitter.refines_landmarks:
             face = refine_landmarks(rgb, face, self.fitter.bundle.session(Names.LANDMARK_REFINER))
         return face
+
+
+def tracked_frames(frames: Iterable[tuple[int, np.ndarray]], tracker: LandmarkTracker, ahead: int = 2
+                   ) -> Iterator[tuple[int, np.ndarray, FaceLandmarks | None, str]]:
+    """``(index, rgb, face, how)`` of each frame of ``frames``, the landmarks (``tracker``) found
+    in a second thread up to ``ahead`` frames before the caller takes them.
+
+    A frame's landmarks depend on the previous frame's landmarks only, not on its fit, so reading
+    and landmarking the next frames (onnxruntime and OpenCV release the GIL) overlaps with the
+    caller's fit of the current one: on 2 cores the two halves of the per-frame pass run side by
+    side (docs/tracking.md). An exception of the reader or the tracker is raised here, in
+    order; closing the generator early (or an exception in the caller) stops the thread.
+    """
+    done, items = object(), queue.Queue(maxsize=max(1, int(ahead)))
+    stop = threading.Event()
+
+    def put(item) -> bool:
+        while not stop.is_set():
+            try:
+                items.put(item, timeout=0.1)
+                return True
+            except queue.Full:
+                continue
+        return False
+
+    def work() -> None:
+        try:
+            for index, rgb in frames:
+                face, how = tracker(rgb, f"frame {index}")
+                if not put((index, rgb, face, how)):
+                    return
+            put(done)
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
+            put(exc)
+
+    thread = threading.Thread(target=work, name="fv-landmarks", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item = items.get()
+            if item is done:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            yield item
+    finally:
+        stop.set()
+        thread.join()
 
 
 @dataclass(frozen=True)

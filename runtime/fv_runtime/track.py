@@ -35,7 +35,7 @@ from .arkit import readout_of
 from .atomic import staged_directory
 from .camera import model_to_screen
 from .contract import Names
-from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker
+from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker, tracked_frames
 from .fit_outputs import write_fit_outputs
 from .fit_result import FitResult, StageReport
 from .fitting import Fitter, initial_pose, run_stage
@@ -249,7 +249,8 @@ class Tracker:
         identity = fit_identity(fitter, self.pick_keyframes(source))
         identity_s = time.perf_counter() - t0
         coefficients = None if self.readout is None else self.readout.coefficients(identity.neutral)
-        pose_filter = OneEuroFilter(c.min_cutoff, [c.beta_angle] * 3 + [c.beta_translation] * 3, c.d_cutoff)
+        pose_filter = OneEuroFilter(c.min_cutoff, [c.beta_angle] * 3 + [c.beta_translation] * 2 + [c.beta_depth],
+                                    c.d_cutoff)
         exp_filter = OneEuroFilter(c.min_cutoff if c.exp_min_cutoff is None else c.exp_min_cutoff, c.beta_exp,
                                    c.d_cutoff)
         tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
@@ -264,9 +265,8 @@ class Tracker:
             t1 = time.perf_counter()
             with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
                 exp, previous_pose = zero_exp, None
-                for index, rgb in source:
+                for index, rgb, face, how in tracked_frames(source, tracker):
                     seconds = index / source.fps
-                    face, how = tracker(rgb, f"frame {index}")
                     frames += 1
                     if face is None:
                         pose_filter.reset()

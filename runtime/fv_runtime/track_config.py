@@ -30,8 +30,9 @@ class TrackConfig:
         smooth: smooth pose and expression with the One-Euro filter.
         min_cutoff: Hz, the filter's cutoff on a still face (of the pose; of the expression too
             unless ``exp_min_cutoff`` is given).
-        beta_angle, beta_translation, beta_exp: the filter's speed coefficients of the head
-            angles, the head translation and the expression coefficients.
+        beta_angle, beta_translation, beta_depth, beta_exp: the filter's speed coefficients of
+            the head angles, the head translation across the image (x, y), its depth (z: noisier,
+            its lag less visible) and the expression coefficients.
         d_cutoff: Hz, the cutoff of the filter's speed estimate.
         exp_min_cutoff: Hz, the expression's cutoff when still (``None``: ``min_cutoff``).
         fps: frames per second (``None``: the video's; a folder of frames: 30).
@@ -44,12 +45,14 @@ class TrackConfig:
     keyframe_window: int = 60
     frame_iterations: int = 10
     smooth: bool = True
-    min_cutoff: float = 1.0
-    beta_angle: float = 5.0
+    # tuned by benchmarks/track_tuning.py on its own videos (docs/tracking.md)
+    min_cutoff: float = 0.05
+    beta_angle: float = 10.0
     beta_translation: float = 0.5
-    beta_exp: float = 1.0
+    beta_depth: float = 0.02
+    beta_exp: float = 3.0
     d_cutoff: float = 1.0
-    exp_min_cutoff: float | None = None
+    exp_min_cutoff: float | None = 4.0
     fps: float | None = None
     overlay: bool = True
 
@@ -61,7 +64,8 @@ class TrackConfig:
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ConfigError(f"{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {v!r}")
         positive = ("min_cutoff", "d_cutoff")
-        for name in ("presence_threshold", "min_cutoff", "beta_angle", "beta_translation", "beta_exp", "d_cutoff"):
+        for name in ("presence_threshold", "min_cutoff", "beta_angle", "beta_translation", "beta_depth", "beta_exp",
+                     "d_cutoff"):
             v = getattr(self, name)
             if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0
                     or (name in positive and v == 0)):

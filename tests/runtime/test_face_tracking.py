@@ -1,9 +1,13 @@
-"""Keyframes for the identity of a video: spread over head yaw and pitch, the most frontal first."""
+"""Keyframes for the identity of a video: spread over head yaw and pitch, the most frontal first;
+the landmarks tracked a few frames ahead in a second thread, in order, errors passed on."""
+
+import threading
 
 import numpy as np
 import pytest
 
-from fv_runtime.face_tracking import Keyframe, KeyframePicker
+from fv_runtime.face_tracking import Keyframe, KeyframePicker, tracked_frames
+from fv_runtime.video_io import VideoError
 
 
 def test_keyframes_spread_over_yaw_and_pitch():
@@ -25,3 +29,42 @@ def test_one_keyframe_is_the_most_frontal():
     assert [f.index for f in picker.frames()] == [2]
     with pytest.raises(ValueError):
         KeyframePicker(0)
+
+
+class _Numbering:
+    """A tracker stand-in that tags each frame with its first pixel (the plumbing under test is
+    the thread, not the landmarks)."""
+
+    detector_runs = 0
+
+    def __call__(self, rgb, name="frame"):
+        return int(rgb[0, 0, 0]), "tracked"
+
+
+def _frames(n, fail_at=None):
+    for k in range(n):
+        if k == fail_at:
+            raise VideoError(f"frame {k} cannot be read")
+        yield k, np.full((2, 2, 3), k, np.uint8)
+
+
+def test_tracked_frames_come_in_order_with_their_landmarks():
+    out = list(tracked_frames(_frames(25), _Numbering(), ahead=3))
+    assert [i for i, *_ in out] == list(range(25))
+    assert all(face == i and how == "tracked" for i, _, face, how in out)
+
+
+def test_tracked_frames_raise_the_readers_error_after_the_frames_before_it():
+    seen = []
+    with pytest.raises(VideoError, match="frame 7"):
+        for index, *_ in tracked_frames(_frames(20, fail_at=7), _Numbering()):
+            seen.append(index)
+    assert seen == list(range(7))
+
+
+def test_closing_tracked_frames_early_stops_the_thread():
+    before = threading.active_count()
+    frames = tracked_frames(_frames(10**6), _Numbering(), ahead=2)
+    assert next(frames)[0] == 0
+    frames.close()
+    assert threading.active_count() == before
