@@ -13,7 +13,7 @@ Measured, per video and over all of them:
 1. Speed, frames per second on this machine: ``Tracker.run`` (what ``fv-runtime track`` runs:
    landmarks tracked, the refiner, the per-frame fit, ARKit readout, quality, writing) without and
    with ``overlay.mp4`` (its per-frame pass, and the whole command with the keyframe pass and the
-   identity fit); the single-photo fit ``Fitter.fit_image`` (``stages="base"``: detection, 100
+   identity fit), and with ``--more-iterations`` frame iterations; the single-photo fit ``Fitter.fit_image`` (``stages="base"``: detection, 100
    landmark and 20 photometric steps) run on every ``--fit-every``-th frame; MediaPipe alone (the
    floor): the detector and the landmark model on every frame, and the landmark model on the
    previous frame's crop (tracked).
@@ -159,50 +159,61 @@ def weights_of(readout, arkit: dict) -> np.ndarray:
     return np.array([arkit[n] for n in readout.names], np.float32)
 
 
-def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_frames: int, fit_every: int,
-                   with_overlay: bool) -> dict:
-    video = make_talking_video(fitter.model, n_frames, seed=seed)
-    path = root / f"talk{seed}.mp4"
-    write_video(video, path)
-    m = Metrics(fitter, video)
-    row = {"seed": seed, "frames": n_frames}
-    speed, recs, shape = track_fits(fitter, path, root / f"track{seed}", overlay=False)
-    row["track"] = speed
-    if with_overlay:
-        row["track_overlay"], *_ = track_fits(fitter, path, root / f"track{seed}_overlay", overlay=True)
+def track_errors(m: Metrics, video, recs: list[dict], shape: np.ndarray) -> dict:
+    """Per-frame expression and ARKit errors (``{frame: value}``), still-head jitter and yaw RMS
+    error of one track's records."""
+    n_frames = len(video.frames)
     ok = np.array([r["face"] for r in recs])
     idx = np.flatnonzero(ok)
     exp = np.array([recs[i]["exp"] for i in idx], np.float32)
     pose = np.array([recs[i]["pose"] for i in idx], np.float64)
     arkit = np.stack([weights_of(m.readout, recs[i]["arkit"]) for i in idx])
-    row["faces"] = int(ok.sum())
-    track_exp = dict(zip(idx.tolist(), m.exp_error_mm(exp, idx)))
-    track_arkit = dict(zip(idx.tolist(), m.arkit_error(arkit, idx)))
-    row["truth_readout_arkit"] = float(m.truth_readout_error().mean())
     still = [i for i in still_frames(video) if ok[i]]
-    where = {f: k for k, f in enumerate(idx)}
     full_exp, full_pose = np.zeros((n_frames, exp.shape[1]), np.float32), np.zeros((n_frames, 6))
     full_exp[idx], full_pose[idx] = exp, pose
-    row["jitter_mm"] = m.jitter_mm(shape, full_exp, full_pose, np.array(still)) if len(still) > 1 else float("nan")
-    moving = [where[i] for i in idx if not video.still[i]]
-    row["yaw_rms_deg"] = float(np.degrees(np.sqrt(np.mean((pose[moving, 1] - video.poses[idx[moving], 1]) ** 2))))
+    moving = [k for k, i in enumerate(idx) if not video.still[i]]
+    return {"faces": int(ok.sum()), "exp": dict(zip(idx.tolist(), m.exp_error_mm(exp, idx))),
+            "arkit": dict(zip(idx.tolist(), m.arkit_error(arkit, idx))),
+            "jitter_mm": m.jitter_mm(shape, full_exp, full_pose, np.array(still)) if len(still) > 1 else float("nan"),
+            "yaw_rms_deg": float(np.degrees(np.sqrt(np.mean((pose[moving, 1] - video.poses[idx[moving], 1]) ** 2))))}
+
+
+def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_frames: int, fit_every: int,
+                   with_overlay: bool, more_iterations: int) -> dict:
+    video = make_talking_video(fitter.model, n_frames, seed=seed)
+    path = root / f"talk{seed}.mp4"
+    write_video(video, path)
+    m = Metrics(fitter, video)
+    row = {"seed": seed, "frames": n_frames, "truth_readout_arkit": float(m.truth_readout_error().mean())}
+    runs = {"track": {"overlay": False}}
+    if more_iterations:
+        runs["track_more"] = {"overlay": False, "frame_iterations": more_iterations}
+    errors = {}
+    for name, options in runs.items():
+        row[name], recs, shape = track_fits(fitter, path, root / f"{name}{seed}", **options)
+        errors[name] = track_errors(m, video, recs, shape)
+        for key in ("faces", "jitter_mm", "yaw_rms_deg"):
+            row[name][key] = errors[name][key]
+    if with_overlay:
+        row["track_overlay"], *_ = track_fits(fitter, path, root / f"track{seed}_overlay", overlay=True)
     frames = decoded_frames(path)
     row["floor"] = floor_speed(fitter, frames)
     picks = np.arange(0, n_frames, fit_every)
     row["single_fps"], singles = per_frame_fits(single, frames, picks)
-    both = np.array([i for i in singles if i in track_exp])
+    both = np.array([i for i in singles if all(i in e["exp"] for e in errors.values())])
     s_exp = np.stack([singles[i].params["exp"] for i in both])
     s_arkit = np.stack([weights_of(m.readout, singles[i].arkit) for i in both])
     row["single_exp_mm"] = m.exp_error_mm(s_exp, both).tolist()
     row["single_arkit"] = m.arkit_error(s_arkit, both).tolist()
-    row["track_exp_mm_on_single"] = [float(track_exp[i]) for i in both]
-    row["track_arkit_on_single"] = [float(track_arkit[i]) for i in both]
-    row["track_exp_mm"] = [float(v) for v in track_exp.values()]
-    row["track_arkit"] = [float(v) for v in track_arkit.values()]
     s_pose = np.stack([singles[i].params["pose"] for i in both])
     row["single_yaw_rms_deg"] = float(np.degrees(np.sqrt(np.mean((s_pose[:, 1] - video.poses[both, 1]) ** 2))))
+    for name, e in errors.items():
+        row[name].update(exp_mm=[float(v) for v in e["exp"].values()], arkit=[float(v) for v in e["arkit"].values()],
+                         exp_mm_on_single=[float(e["exp"][i]) for i in both],
+                         arkit_on_single=[float(e["arkit"][i]) for i in both])
     log.warning("seed %d: track %.1f frames/s, exp %.3f mm (single %.3f), jitter %.3f mm", seed,
-                speed["frames_fps"], np.mean(row["track_exp_mm"]), np.mean(row["single_exp_mm"]), row["jitter_mm"])
+                row["track"]["frames_fps"], np.mean(row["track"]["exp_mm"]), np.mean(row["single_exp_mm"]),
+                row["track"]["jitter_mm"])
     return row
 
 
@@ -215,29 +226,40 @@ def print_tables(info: dict, rows: list[dict]) -> None:
     print(f"Machine: {info['machine']}, {info['cpus']} CPUs; Python {info['python']}, onnxruntime "
           f"{info['onnxruntime']}, OpenCV {info['opencv']}, numpy {info['numpy']}; {len(rows)} video(s) of "
           f"{rows[0]['frames']} frames, 640 x 480 (seeds {', '.join(str(r['seed']) for r in rows)})\n")
-    mean = lambda key, sub=None: np.mean([r[key] if sub is None else r[key][sub] for r in rows if key in r])  # noqa: E731
+
+    def mean(key, sub=None):
+        return float(np.mean([r[key] if sub is None else r[key][sub] for r in rows if key in r]))
+
+    def cat(key, sub=None):
+        return np.concatenate([r[key] if sub is None else r[key][sub] for r in rows])
+
+    label = {"track": f"`track --no-overlay` ({TrackConfig().frame_iterations} steps)"}
+    if "track_more" in rows[0]:
+        label["track_more"] = f"`track --no-overlay --frame-iterations {rows[0]['track_more']['frame_iterations_used']}`"
     print("| what runs on each frame | frames/s |")
     print("|---|---|")
     print(f"| MediaPipe detector + landmark model (the floor) | {mean('floor', 'detect_fps'):.1f} |")
     print(f"| MediaPipe landmark model, tracked crop (the tracking floor) | {mean('floor', 'tracked_fps'):.1f} |")
-    print(f"| `track --no-overlay`, per-frame pass | {mean('track', 'frames_fps'):.1f} |")
-    print(f"| `track --no-overlay`, whole command (keyframes, identity) | {mean('track', 'command_fps'):.1f} |")
+    for name in label:
+        print(f"| {label[name]}, per-frame pass | {mean(name, 'frames_fps'):.1f} |")
+        print(f"| {label[name]}, whole command (keyframes, identity) | {mean(name, 'command_fps'):.1f} |")
     if any("track_overlay" in r for r in rows):
         print(f"| `track` with overlay.mp4, per-frame pass | {mean('track_overlay', 'frames_fps'):.1f} |")
         print(f"| `track` with overlay.mp4, whole command | {mean('track_overlay', 'command_fps'):.1f} |")
     print(f"| single-photo fit (`Fitter.fit_image`, base) | {mean('single_fps'):.2f} |")
-    cat = lambda key: np.concatenate([r[key] for r in rows])  # noqa: E731
-    print("\n| fit | frames | expression error, mm (mean / p95) | ARKit weight error (mean / p95) | yaw RMS error (deg) |")
-    print("|---|---|---|---|---|")
-    print(f"| track | all {len(cat('track_exp_mm'))} | {mean_p95(cat('track_exp_mm'))} | {mean_p95(cat('track_arkit'))} | "
-          f"{mean('yaw_rms_deg'):.2f} |")
-    print(f"| track | the single fit's {len(cat('single_exp_mm'))} | {mean_p95(cat('track_exp_mm_on_single'))} | "
-          f"{mean_p95(cat('track_arkit_on_single'))} | |")
-    print(f"| single-photo fit per frame | the same {len(cat('single_exp_mm'))} | {mean_p95(cat('single_exp_mm'))} | "
-          f"{mean_p95(cat('single_arkit'))} | {mean('single_yaw_rms_deg'):.2f} |")
-    print(f"| the truth's own readout | all | 0 | {mean('truth_readout_arkit'):.3f} | |")
-    print(f"\nJitter on the still head (camera-frame vertices, mm/frame): "
-          f"{', '.join(format(r['jitter_mm'], '.3f') for r in rows)} (mean {mean('jitter_mm'):.3f})")
+    print("\n| fit | frames | expression error, mm (mean / p95) | ARKit weight error (mean / p95) | "
+          "yaw RMS error (deg) | still-head jitter (mm/frame) |")
+    print("|---|---|---|---|---|---|")
+    n_single = len(cat("single_exp_mm"))
+    for name in label:
+        print(f"| {label[name]} | all {len(cat(name, 'exp_mm'))} | {mean_p95(cat(name, 'exp_mm'))} | "
+              f"{mean_p95(cat(name, 'arkit'))} | {mean(name, 'yaw_rms_deg'):.2f} | {mean(name, 'jitter_mm'):.3f} |")
+        print(f"| {label[name]} | the single fit's {n_single} | {mean_p95(cat(name, 'exp_mm_on_single'))} | "
+              f"{mean_p95(cat(name, 'arkit_on_single'))} | | |")
+    print(f"| single-photo fit per frame | the same {n_single} | {mean_p95(cat('single_exp_mm'))} | "
+          f"{mean_p95(cat('single_arkit'))} | {mean('single_yaw_rms_deg'):.2f} | |")
+    print(f"| the truth's own readout | all | 0 | {mean('truth_readout_arkit'):.3f} | | |")
+    print("\nStill-head jitter per video (mm/frame): " + ", ".join(format(r["track"]["jitter_mm"], ".3f") for r in rows))
 
 
 def main() -> int:
@@ -245,14 +267,19 @@ def main() -> int:
     ap.add_argument("--videos", type=int, default=2)
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--fit-every", type=int, default=10, help="the single-photo fit runs on every N-th frame")
+    ap.add_argument("--more-iterations", type=int, default=30,
+                    help="also track with this many frame iterations (0: not)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     fitter = Fitter(config=FitConfig(stages="base"))
     single = Fitter(fitter.bundle, FitConfig(stages="base"))
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [evaluate_video(fitter, single, Path(tmp), EVAL_SEED + k, args.frames, args.fit_every, k == 0)
-                for k in range(args.videos)]
+        rows = [evaluate_video(fitter, single, Path(tmp), EVAL_SEED + k, args.frames, args.fit_every, k == 0,
+                               args.more_iterations) for k in range(args.videos)]
+    for r in rows:
+        if "track_more" in r:
+            r["track_more"]["frame_iterations_used"] = args.more_iterations
     info = machine_info()
     print_tables(info, rows)
     if args.out:

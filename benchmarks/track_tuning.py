@@ -39,8 +39,9 @@ from fv_runtime.one_euro import OneEuroFilter
 from fv_runtime.track_config import TrackConfig
 from fv_training.synth.synthetic_video import write_video
 from fv_training.synth.talking_video import make_talking_video
-from track_eval import Metrics, machine_info, still_frames, track_fits
-from track_speed import lag_frames
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # its sibling script, however it is run
+from track_eval import Metrics, machine_info, still_frames, track_fits  # noqa: E402
+from track_speed import lag_frames  # noqa: E402
 
 log = logging.getLogger("track_tuning")
 TUNING_SEED = 2000

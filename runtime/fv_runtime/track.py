@@ -11,7 +11,8 @@ Two passes over the frames:
    every frame are then offsets of one face, ``identity/`` is the face every frame's expression
    applies to, and nothing pops when a new view arrives. (Updating it as views arrive would
    change the meaning of the frames already written.)
-2. **frames**: the landmarks are tracked again from the first frame; each frame with a face
+2. **frames**: the landmarks are tracked again from the first frame, a frame or two ahead in a
+   second thread (:func:`~fv_runtime.face_tracking.tracked_frames`); each frame with a face
    fits expression and pose (:func:`fit_frame`: ``frame_iterations`` landmark steps, the
    identity held, warm-started from the previous frame's expression, the pose from ``solvePnP``
    on the current model), smoothed by a One-Euro filter (:mod:`fv_runtime.one_euro`) whose
