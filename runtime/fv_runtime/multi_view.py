@@ -14,7 +14,9 @@ pose and light per photo:
 The joint stage starts from the mean of the per-photo coefficients. Averaging alone does not
 help much (the detector's error is largely the same in every photo of one person); the joint
 stage adds the photometric term of every view, whose covered pixels and shading change with each
-view's pose. A photo that cannot be read or has no face is reported and left out.
+view's pose, with the landmark terms down-weighted (``lms_scale``) and the pixels taken a little
+past the detected face outline (``mask_grow``); an occluding-contour term
+(:mod:`fv_runtime.contour`) is an option. A photo that cannot be read or has no face is reported and left out.
 """
 
 from __future__ import annotations
