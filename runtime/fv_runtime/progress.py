@@ -9,7 +9,30 @@ import time
 log = logging.getLogger(__name__)
 
 
-class FitProgress:
+class _ProgressLine:
+    """What the progress displays share: one line redrawn on a terminal ``stream`` (default
+    ``sys.stderr``), nothing when not ``enabled`` (``--quiet``)."""
+
+    def __init__(self, stream=None, enabled: bool = True):
+        self.stream = stream or sys.stderr
+        self.enabled = enabled
+        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
+        self._drawn = False
+
+    def _draw(self, text: str) -> None:
+        self.stream.write(f"\r{text}   ")
+        self.stream.flush()
+        self._drawn = True
+
+    def close(self) -> None:
+        """End the line (call once the work is done)."""
+        if self._drawn:
+            self.stream.write("\n")
+            self.stream.flush()
+            self._drawn = False
+
+
+class FitProgress(_ProgressLine):
     """A callback ``(stage, iteration, total, loss)`` for :class:`fv_runtime.fitting.Fitter`.
 
     On a terminal it redraws one line per image (``face.jpg  fit_photo  [#####.....] 12/20
@@ -24,12 +47,9 @@ class FitProgress:
     WIDTH = 24
 
     def __init__(self, label: str, stream=None, enabled: bool = True):
+        super().__init__(stream, enabled)
         self.label = label
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
         self._last = 0.0
-        self._drawn = False
 
     def __call__(self, stage: str, iteration: int, total: int, loss: float) -> None:
         if not self.enabled:
@@ -40,21 +60,13 @@ class FitProgress:
             if done or now - self._last > 0.05:
                 filled = int(self.WIDTH * iteration / max(total, 1))
                 bar = "#" * filled + "." * (self.WIDTH - filled)
-                self.stream.write(f"\r{self.label}  {stage:<13} [{bar}] {iteration:>4}/{total:<4} loss {loss:.4g}   ")
-                self.stream.flush()
-                self._last, self._drawn = now, True
+                self._draw(f"{self.label}  {stage:<13} [{bar}] {iteration:>4}/{total:<4} loss {loss:.4g}")
+                self._last = now
         elif done:
             log.info("%s: %s %d/%d, loss %.4g", self.label, stage, iteration, total, loss)
 
-    def close(self) -> None:
-        """End the bar's line (call once the image is done)."""
-        if self._drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._drawn = False
 
-
-class BatchProgress:
+class BatchProgress(_ProgressLine):
     """Progress of a batch fit over many photos (``fit --ray``): photos done of the total, faces
     per second across every worker since the start, failures and the time left.
 
@@ -70,13 +82,10 @@ class BatchProgress:
     WIDTH = 24
 
     def __init__(self, total: int, stream=None, enabled: bool = True, every_s: float = 10.0):
+        super().__init__(stream, enabled)
         self.total, self.done, self.failed, self.faces = total, 0, 0, 0
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
         self.every_s = every_s
         self._t0 = self._last = time.monotonic()
-        self._drawn = False
 
     def rate(self) -> float:
         """Faces written per second since the start."""
@@ -98,22 +107,13 @@ class BatchProgress:
         end = self.done >= self.total
         if self.tty:
             filled = int(self.WIDTH * self.done / max(self.total, 1))
-            self.stream.write(f"\rfit  [{'#' * filled}{'.' * (self.WIDTH - filled)}] {text}   ")
-            self.stream.flush()
-            self._drawn = True
+            self._draw(f"fit  [{'#' * filled}{'.' * (self.WIDTH - filled)}] {text}")
         elif end or now - self._last >= self.every_s:
             log.info("fit: %s", text)
             self._last = now
 
-    def close(self) -> None:
-        """End the bar's line."""
-        if self._drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._drawn = False
 
-
-class TrackProgress:
+class TrackProgress(_ProgressLine):
     """Progress of ``fv-runtime track``: a callback ``(pass_name, frames_done, fps)``. On a
     terminal it redraws one line (``clip.mp4  track  120 frames  14.2 frames/s``); elsewhere it
     logs an INFO line at most every ``every_s`` seconds.
@@ -123,13 +123,10 @@ class TrackProgress:
     """
 
     def __init__(self, label: str, stream=None, enabled: bool = True, every_s: float = 10.0):
+        super().__init__(stream, enabled)
         self.label = label
-        self.stream = stream or sys.stderr
-        self.enabled = enabled
-        self.tty = enabled and hasattr(self.stream, "isatty") and self.stream.isatty()
         self.every_s = every_s
         self._last = time.monotonic()
-        self._drawn = False
 
     def __call__(self, name: str, frames: int, fps: float) -> None:
         if not self.enabled:
@@ -138,16 +135,8 @@ class TrackProgress:
         text = f"{self.label}  {name:<9} {frames:>6} frames  {fps:6.1f} frames/s"
         if self.tty:
             if now - self._last > 0.1:
-                self.stream.write(f"\r{text}   ")
-                self.stream.flush()
-                self._last, self._drawn = now, True
+                self._draw(text)
+                self._last = now
         elif now - self._last >= self.every_s:
             log.info("%s", text)
             self._last = now
-
-    def close(self) -> None:
-        """End the line."""
-        if self._drawn:
-            self.stream.write("\n")
-            self.stream.flush()
-            self._drawn = False
