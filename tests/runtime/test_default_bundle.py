@@ -1,5 +1,8 @@
 """The embedded default bundle: present, valid, within budget, and a plausible face model."""
 
+import importlib.util
+from pathlib import Path
+
 import numpy as np
 import pytest
 
@@ -16,7 +19,13 @@ def test_default_bundle_is_valid_and_small(model):
     b.check_graphs()
     assert b.root == default_bundle_path()
     total = sum(p.stat().st_size for p in b.root.rglob("*") if p.is_file())
-    assert total <= 45e6  # of the installed package's 60 MB budget (the detail model: about 10 MB)
+    # the installed package's budget is 60 MB in all (the three packages' code is under 1 MB); the
+    # bundle: detail model 10 MB, refiner 3, iris model 2.7, ARKit shapes 2.9 (docs/bundle.md)
+    assert total <= 52e6
+    packages = [Path(importlib.util.find_spec(n).submodule_search_locations[0])  # found, not imported
+                for n in ("fv_runtime", "fv_export", "fv_training")]
+    shipped = sum(f.stat().st_size for d in packages for f in d.rglob("*") if f.is_file() and "__pycache__" not in f.parts)
+    assert shipped <= 60e6
     assert "MIT License" in (b.root / "LICENSE.ict-facekit.txt").read_text()
     assert model.n_vertices == 9409
     prov = b.manifest.provenance
