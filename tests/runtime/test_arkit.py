@@ -82,11 +82,11 @@ def test_default_bundle_reads_each_ict_shape_as_itself():
     readout = ArkitReadout(bundle)
     shapes = readout.shapes.astype(np.float64).reshape(52, -1)
     basis, std = bundle.array(Names.EXP_BASIS).astype(np.float64), bundle.array(Names.EXP_STD)
+    exps = np.linalg.lstsq(basis.T, shapes.T, rcond=None)[0].T / std  # [52, n_exp], one solve for all
     for k, name in enumerate(readout.names):
         if not shapes[k].any():
             assert name == "tongueOut"
             continue
-        exp = np.linalg.lstsq(basis.T, shapes[k], rcond=None)[0] / std
-        w = readout.weights(exp)
+        w = readout.weights(exps[k])
         assert w[k] > 0.98, name
         assert np.delete(w, k).max() < 0.02, (name, readout.names[int(np.argmax(np.delete(w, k)))])
