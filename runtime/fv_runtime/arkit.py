@@ -39,39 +39,53 @@ def bounded_least_squares(h: np.ndarray, g: np.ndarray, lower: float = 0.0, uppe
 
     Each outer step frees the bound variable whose gradient points inward most; the inner loop
     solves for the free variables with the others held and, where that leaves the box, steps to
-    the box's edge and binds the variables that reach it. ``tol`` is the KKT tolerance relative
-    to ``max |g|``.
+    the box's edge and binds the variables that reach it. A variable freed and bound again at once
+    without moving anything (rounding, at a degenerate optimum) is not tried again until something
+    moves, so the method cannot cycle. ``tol`` is the KKT tolerance relative to ``max |g|``.
     """
     h, g = np.asarray(h, np.float64), np.asarray(g, np.float64)
     k = g.shape[0]
     w = np.full(k, float(lower))
     free = np.zeros(k, bool)
+    blocked = np.zeros(k, bool)
     scale = tol * max(float(np.abs(g).max(initial=0.0)), 1e-300)
-    for _ in range(4 * k + 8):
+    slack = 1e-12 * (upper - lower)
+    for _ in range(10 * k + 20):
         grad = h @ w - g
         push = np.where(~free & (w <= lower), -grad, 0.0) + np.where(~free & (w >= upper), grad, 0.0)
+        push[blocked] = 0.0
         j = int(np.argmax(push))
         if push[j] <= scale:
             return w
+        before = w.copy()
         free[j] = True
         for _ in range(k + 1):
             f = np.flatnonzero(free)
             z = w.copy()
             z[f] = np.linalg.solve(h[np.ix_(f, f)], g[f] - h[np.ix_(f, ~free)] @ w[~free])
-            outside = (z[f] < lower) | (z[f] > upper)
+            outside = (z[f] < lower - slack) | (z[f] > upper + slack)
             if not outside.any():
-                w = z
+                w = np.clip(z, lower, upper)
                 break
             d = z[f] - w[f]
             with np.errstate(divide="ignore", invalid="ignore"):
-                reach = np.where(z[f] < lower, (lower - w[f]) / d, np.where(z[f] > upper, (upper - w[f]) / d, np.inf))
+                reach = np.where(z[f] < lower - slack, (lower - w[f]) / d,
+                                 np.where(z[f] > upper + slack, (upper - w[f]) / d, np.inf))
             alpha = float(np.clip(reach.min(), 0.0, 1.0))
             w[f] = np.clip(w[f] + alpha * d, lower, upper)
-            hit = f[(reach <= alpha + 1e-15) | (w[f] <= lower) | (w[f] >= upper)]
+            at = (reach <= alpha + 1e-15) | (w[f] <= lower) | (w[f] >= upper)
+            hit = f[at]
+            # exactly on the bound it reached (a step of alpha * d can stop a rounding error short)
+            w[hit] = np.where(z[hit] < lower - slack, lower, np.where(z[hit] > upper + slack, upper,
+                                                                      np.where(w[hit] - lower < upper - w[hit], lower, upper)))
             free[hit] = False
             if not free.any():
                 break
-    return w  # not reached for a positive definite h (each outer step lowers the objective)
+        if not free[j] and np.array_equal(w, before):
+            blocked[j] = True  # freed and bound again without a move: skip it until something moves
+        else:
+            blocked[:] = False
+    return w  # not reached for a positive definite h (each step that moves lowers the objective)
 
 
 class ArkitReadout:

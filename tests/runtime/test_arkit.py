@@ -25,6 +25,23 @@ def test_bounded_least_squares_matches_scipy(rng):
         np.testing.assert_allclose(got, want, atol=1e-6)
 
 
+def test_bounded_least_squares_reaches_both_bounds_from_inside(rng):
+    """Problems like the readout's: exact or noisy images of weights in [0, 1] with zeros, ones and
+    some past 1, so the active set steps onto both bounds (a step that stopped a rounding error
+    short of the upper bound once left a variable stuck there)."""
+    optimize = pytest.importorskip("scipy.optimize")
+    for _ in range(200):
+        k = int(rng.integers(2, 53))
+        a = rng.normal(size=(k + int(rng.integers(0, 30)), k))
+        w = rng.uniform(0, 1, k) * (rng.uniform(size=k) < 0.7)
+        w[rng.integers(k, size=2)] = rng.choice([1.0, 1.6], size=2)
+        b = a @ w + (0.3 * rng.normal(size=len(a)) if rng.uniform() < 0.5 else 0.0)
+        want = optimize.lsq_linear(a, b, bounds=(0, 1), method="bvls", tol=1e-12).x
+        got = bounded_least_squares(a.T @ a, a.T @ b)
+        cost = lambda x: float(np.sum((a @ x - b) ** 2))  # noqa: E731
+        assert cost(got) <= cost(want) * (1 + 1e-8) + 1e-10, (k, np.abs(got - want).max())
+
+
 def test_tiny_bundle_reads_its_shapes_back(tiny_bundle_dir, rng):
     readout = ArkitReadout(load_bundle(tiny_bundle_dir))
     assert readout.names == ArkitNames.ALL
