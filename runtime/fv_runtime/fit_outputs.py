@@ -416,8 +416,8 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
         details: the bundle's :class:`~fv_runtime.detail_model.DetailModel` when the fit ran
             phases 2 and 3 (``result.detail``): a second row shows base, detailed and refined meshes
             (:func:`~fv_runtime.detail_outputs.detail_preview_row`).
-        eyes: the fitted eyeballs (:func:`~fv_runtime.eye_outputs.eye_meshes`), drawn behind the
-            face in the textured panel, or ``None``.
+        eyes: the fitted eyeballs (:func:`~fv_runtime.eye_outputs.eye_meshes`), drawn in (c) and (d)
+            where they are nearer than the face (through its eye openings), or ``None``.
 
     Returns:
         ``[panel, 4 * panel, 3] uint8`` RGB (``[2 * panel, 4 * panel, 3]`` with the detail row).
@@ -441,9 +441,16 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     for pts, colour in ((result.landmarks_target, (0, 255, 0)), (result.landmarks_fitted, (255, 0, 0))):
         _dots(marks, (np.asarray(pts, np.float64) - [x0, y0]) * s - 0.5, colour, radius)
 
+    eye_on = None
+    if eyes is not None:  # seen through the eye openings: where nearer than the face
+        eye_rgba, eye_depth = render_eyes(eyes, lambda v: camera_to_screen(model_to_camera(v, result.params["pose"]),
+                                                                           camera), panel, panel, impl)
+        eye_on = (eye_rgba[..., 3] > 0) & (eye_depth < rasterize(screen, triangles, panel, panel, impl=impl).depth)
     grey = render_colours(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
     overlay = crop.copy()
     on = grey[..., 3] > 0
+    if eye_on is not None:
+        grey[eye_on, :3], on = eye_rgba[eye_on, :3], on | eye_on
     overlay[on] = np.round(0.6 * grey[on, :3] + 0.4 * crop[on]).astype(np.uint8)
 
     # the SH light on the albedo part of the texture: per-vertex factor w + (1 - w) * irradiance
@@ -460,10 +467,7 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     tex = render_texture(screen, triangles, panel, panel, texture, uv, tri_uv, impl=impl)
     textured = np.full((panel, panel, 3), PREVIEW_BACKGROUND, np.uint8)
     on = tex[..., 3] > 0
-    if eyes is not None:  # seen through the eye openings: where nearer than the face
-        eye_rgba, eye_depth = render_eyes(eyes, lambda v: camera_to_screen(model_to_camera(v, result.params["pose"]),
-                                                                           camera), panel, panel, impl)
-        eye_on = (eye_rgba[..., 3] > 0) & (eye_depth < rasterize(screen, triangles, panel, panel, impl=impl).depth)
+    if eye_on is not None:
         textured[eye_on] = eye_rgba[eye_on, :3]
         on &= ~eye_on
     textured[on] = np.clip(tex[on, :3] * (lit[on, :3] * (2.0 / 255.0)) + 0.5, 0, 255).astype(np.uint8)

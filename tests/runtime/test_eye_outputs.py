@@ -84,3 +84,26 @@ def test_render_eyes_shows_both_eyeballs(eyes_bundle):
     on = rgba[..., 3] > 0
     assert on[:, :32].any() and on[:, 32:].any()  # the right eye (-x) left in the image, the left eye right
     assert np.isfinite(depth[on]).all() and np.isinf(depth[~on]).all()
+
+
+def test_the_preview_shows_the_eyes_in_the_mesh_and_textured_panels():
+    """A fit of the example photo with the default bundle: with its eyes, panels (c) and (d) change
+    inside the eye openings, and nowhere in (a) and (b)."""
+    from pathlib import Path
+
+    from fv_runtime import FitConfig, Fitter, read_image
+    from fv_runtime.fit_outputs import make_preview, unwrap_texture
+
+    fitter = Fitter(config=FitConfig.from_options(stages="base", landmark_iterations=20, photo_iterations=2))
+    image = read_image(Path(__file__).resolve().parents[2] / "examples" / "face.jpg")
+    (r,) = fitter.fit_image(image)
+    m = fitter.model
+    texture, visibility = unwrap_texture(r, image.rgb, m.triangles, m.uv, m.tri_uv, 256)
+    args = (r, image.rgb, m.triangles, m.uv, m.tri_uv, texture)
+    eyes = eye_meshes(fitter.bundle, r)
+    assert eyes is not None  # the default bundle has eyes and the fit a gaze
+    with_eyes = make_preview(*args, panel=128, visibility=visibility, eyes=eyes).astype(int)
+    without = make_preview(*args, panel=128, visibility=visibility).astype(int)
+    changed = np.abs(with_eyes - without).max(axis=2) > 0
+    per_panel = [changed[:, k * 128:(k + 1) * 128].sum() for k in range(4)]
+    assert per_panel[0] == per_panel[1] == 0 and per_panel[2] > 20 and per_panel[3] > 20, per_panel
