@@ -188,6 +188,16 @@ def summarise(records: list[dict]) -> dict:
     return out
 
 
+def prior_or_exit(path: Path):
+    """The ICT prior at ``path``, or exit with a message naming what is wrong."""
+    if not path.is_dir():
+        sys.exit(f"ICT FaceKit Light not found at {path} (give its directory with --ict)")
+    try:
+        return load_face_prior(path)
+    except PriorError as exc:
+        sys.exit(f"cannot load the ICT prior: {exc}")
+
+
 def machine_info() -> dict:
     """Platform, CPU count and the versions that matter."""
     return {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count(),
@@ -250,12 +260,7 @@ def main() -> None:
         if args.error_scale not in (None, 0.0):
             sys.exit("--landmarks oracle is --error-scale 0; give one of them")
         args.error_scale = 0.0
-    if not args.ict.is_dir():
-        sys.exit(f"ICT FaceKit Light not found at {args.ict} (give its directory with --ict)")
-    try:
-        prior = load_face_prior(args.ict)
-    except PriorError as exc:
-        sys.exit(f"cannot load the ICT prior: {exc}")
+    prior = prior_or_exit(args.ict)
     overrides = {}
     for item in args.set:
         key, _, value = item.partition("=")

@@ -38,11 +38,10 @@ from fv_runtime.config import ConfigError
 from fv_runtime.detect import NoFaceError
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.multi_view import JointConfig, joint_stage, phase_one
-from fv_training.models.ict_prior import PriorError, load_face_prior
 from fv_training.synth.synthetic_faces import NARROW_FACE_VERTICES
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from multi_view import DEFAULT_ICT, machine_info, machine_line, make_person, score  # noqa: E402
+from multi_view import DEFAULT_ICT, machine_info, machine_line, make_person, prior_or_exit, score  # noqa: E402
 
 log = logging.getLogger("identity_views")
 
@@ -121,12 +120,7 @@ def main() -> None:
         sys.exit(f"bad --photos or --variant: {exc}")
     if args.people < 1 or not counts or counts[0] < 1:
         sys.exit("--people and every --photos count must be at least 1")
-    if not args.ict.is_dir():
-        sys.exit(f"ICT FaceKit Light not found at {args.ict} (give its directory with --ict)")
-    try:
-        prior = load_face_prior(args.ict)
-    except PriorError as exc:
-        sys.exit(f"cannot load the ICT prior: {exc}")
+    prior = prior_or_exit(args.ict)
     fitter = Fitter(args.bundle, FitConfig(stages="base"))
     same_topology = len(fitter.model.evaluate().vertices) == prior.n_vertices
     region = np.ones(prior.n_vertices, bool)

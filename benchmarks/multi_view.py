@@ -29,27 +29,23 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
-import platform
 import sys
 import time
 from pathlib import Path
 
-import fv_runtime
 import numpy as np
-import onnxruntime as ort
 from fv_runtime import FitConfig, Fitter
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.multi_view import JointConfig, SamePersonError, fit_same_person, joint_gradient
 from fv_training.evaluation.face_metric import face_error_mm
-from fv_training.models.ict_prior import PriorError, load_face_prior
 from fv_training.models.sampling import deformation_jacobians, expression_weights
 from fv_training.synth.albedo import generate_vertex_albedo
 from fv_training.synth.synthetic_faces import (EXPRESSION_SCALE, NARROW_FACE_VERTICES, render_photo_like,
                                                sample_pose)
 
-REPO = Path(__file__).resolve().parents[1]
-DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from fit_accuracy import DEFAULT_ICT, machine_info, prior_or_exit  # noqa: E402  (one place for each)
+
 ROWS = ("one photo alone", "mean of the per-photo shapes", "joint, landmarks only", "joint, landmarks + photometric",
         "mean face")
 
@@ -78,13 +74,6 @@ def score(person: dict, prior, model, region, vertices: np.ndarray, same_topolog
     """Mean 3-D error (mm) of the neutral ``vertices`` against the person's true neutral."""
     return float(face_error_mm(person["neutral"], prior.triangles, vertices, model.triangles, region=region,
                                correspondence=same_topology)["mean_mm"])
-
-
-def machine_info() -> dict:
-    """The machine and the versions a table was measured with."""
-    return {"platform": platform.platform(), "machine": platform.machine(), "cpu_count": os.cpu_count(),
-            "python": platform.python_version(), "numpy": np.__version__, "onnxruntime": ort.__version__,
-            "fv": fv_runtime.__version__}
 
 
 def machine_line(info: dict) -> str:
@@ -140,12 +129,7 @@ def main() -> None:
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     if args.people < 1 or args.photos < 1:
         sys.exit("--people and --photos must be at least 1")
-    if not args.ict.is_dir():
-        sys.exit(f"ICT FaceKit Light not found at {args.ict} (give its directory with --ict)")
-    try:
-        prior = load_face_prior(args.ict)
-    except PriorError as exc:
-        sys.exit(f"cannot load the ICT prior: {exc}")
+    prior = prior_or_exit(args.ict)
     fitter = Fitter(args.bundle, FitConfig(stages="base"))
     model = fitter.model
     joint_options = {k: v for k, v in (("iterations", args.iterations), ("lr_scale", args.lr_scale),
