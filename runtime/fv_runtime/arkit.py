@@ -126,16 +126,24 @@ class ArkitReadout:
         the mean face, the shapes as stored)."""
         if identity is None and hasattr(self, "_on_mean"):
             return self._on_mean
-        shapes = self.shapes
+        shapes, key = self.shapes, None
         if identity is not None:
             identity = np.asarray(identity, np.float64)
             if identity.shape != self._mean.shape or not np.isfinite(identity).all():
                 raise ValueError(f"identity must be finite vertices of shape {self._mean.shape}, got {identity.shape}")
+            key = identity.tobytes()
+            last = getattr(self, "_last", None)
+            if last is not None and last[0] == key:  # the same face again (a fit's params and its mesh.glb)
+                return last[1]
             jac = deformation_jacobians(self._mean, identity, self._triangles).astype(np.float32)
             shapes = transfer_offsets(jac, shapes)
         flat = shapes.reshape(len(shapes), -1)
         scaled = np.linalg.solve(self._gram, (self._basis @ flat.T).astype(np.float64)).T  # c * std
-        return scaled / self._std[None, :]
+        out = scaled / self._std[None, :]
+        if key is not None:
+            out.flags.writeable = False
+            self._last = (key, out)
+        return out
 
     def weights(self, exp: np.ndarray, identity: np.ndarray | None = None,
                 coefficients: np.ndarray | None = None) -> np.ndarray:
@@ -222,7 +230,7 @@ def read_fit(bundle: Bundle, vertices: np.ndarray, exp: np.ndarray) -> ArkitFit 
     if readout is None:
         return None
     exp = np.asarray(exp, np.float32)
-    offsets = (exp * bundle.array(Names.EXP_STD)) @ bundle.array(Names.EXP_BASIS).astype(np.float32)
+    offsets = (exp * bundle.array(Names.EXP_STD)) @ readout._basis  # the float32 basis it holds
     neutral = (np.asarray(vertices, np.float32).reshape(-1) - offsets).reshape(-1, 3)
     coefficients = readout.coefficients(neutral)
     weights = readout.weights(exp, coefficients=coefficients)
