@@ -39,12 +39,15 @@ from .contract import Names
 from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker, tracked_frames
 from .fit_outputs import write_fit_outputs
 from .fit_result import FitResult, StageReport
+from .eyes import eye_model_of
 from .fitting import Fitter, initial_pose, run_stage
+from .gaze import with_eye_look
 from .image_io import as_rgb_image
 from .one_euro import OneEuroFilter
 from .quality import assess_quality
 from .track_config import TrackConfig
-from .track_outputs import IDENTITY_DIR, TrackFiles, frame_record, overlay_frame
+from .track_gaze import EyeLandmarkTracker, GazeTracker, gaze_available, gaze_record
+from .track_outputs import IDENTITY_DIR, TrackFiles, eye_vertex_colours, frame_record, overlay_frame
 from .video_io import FrameSource, VideoError
 
 log = logging.getLogger(__name__)
@@ -209,6 +212,10 @@ class Tracker:
         if self.readout is None:
             log.warning("bundle %s has no ARKit readout: arkit.csv gets the head rotation only "
                         "(fv-export arkit adds one)", fitter.bundle.root)
+        self.gaze = self.config.gaze and gaze_available(fitter.bundle)
+        if self.config.gaze and not self.gaze:
+            log.warning("bundle %s has no eyes or no iris model: no gaze is tracked (fv-export eyes, fv-export iris "
+                        "add them)", fitter.bundle.root)
 
     def _tick(self, name: str, done: int, t0: float) -> None:
         if self.progress:
@@ -255,6 +262,13 @@ class Tracker:
         exp_filter = OneEuroFilter(c.min_cutoff if c.exp_min_cutoff is None else c.exp_min_cutoff, c.beta_exp,
                                    c.d_cutoff)
         tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
+        gazes = eyes_overlay = None
+        if self.gaze:  # the iris model runs in the landmark thread (track_gaze)
+            tracker = EyeLandmarkTracker(tracker, fitter.bundle)
+            gazes = GazeTracker(fitter.bundle, identity.neutral, c.gaze_min_cutoff, c.gaze_beta, c.d_cutoff, c.blink,
+                                c.blink_openness, c.smooth)
+            eye_model = eye_model_of(fitter.bundle)
+            eyes_overlay = (eye_model.triangles, eye_vertex_colours(eye_model))
         zero_exp = np.zeros(fitter.model.dims["exp"], np.float32)
         camera = fitter.camera(*source.size)
         points = IdentityLandmarks(fitter, identity.shape)
@@ -272,6 +286,8 @@ class Tracker:
                     if face is None:
                         pose_filter.reset()
                         exp_filter.reset()
+                        if gazes is not None:
+                            gazes.reset()
                         exp, previous_pose = zero_exp, None
                         files.write(frame_record(index, seconds, how), rgb if c.overlay else None)
                         self._tick("track", frames, t1)
@@ -289,12 +305,18 @@ class Tracker:
                                                 source.size)
                     arkit = None if coefficients is None else self.readout.as_dict(
                         self.readout.weights(exp_out, coefficients=coefficients))
+                    gaze = None if gazes is None else gazes(face.eyes, pose, camera, seconds)
+                    if gaze is not None:
+                        arkit = with_eye_look(arkit, gaze[0])
                     record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
-                                          result.landmark_error(), report.loss_end)
+                                          result.landmark_error(), report.loss_end,
+                                          None if gaze is None else gaze_record(*gaze))
                     overlay = None
                     if c.overlay:
                         vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
-                        overlay = overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl)
+                        eyes = None if gaze is None else (gaze[0].placed.vertices(gaze[0].angles), *eyes_overlay)
+                        overlay = overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl,
+                                                eyes=eyes)
                     files.write(record, overlay)
                     self._tick("track", frames, t1)
             frames_s = time.perf_counter() - t1

@@ -37,6 +37,11 @@ class TrackConfig:
         exp_min_cutoff: Hz, the expression's cutoff when still (``None``: ``min_cutoff``).
         fps: frames per second (``None``: the video's; a folder of frames: 30).
         overlay: write ``overlay.mp4``.
+        gaze: fit two gaze angles per eye on every frame where the bundle has eyes and the iris
+            model (:mod:`fv_runtime.track_gaze`); ``False``: no gaze, as for a bundle without eyes.
+        gaze_min_cutoff, gaze_beta: the gaze's One-Euro filter (Hz; Hz per degree/s).
+        blink: what a closed eye's gaze does: ``"hold"`` its previous angles, or ``"rest"``.
+        blink_openness: an eye whose lid opening over its width is under this is closed.
     """
 
     detect_every: int = 0
@@ -55,6 +60,12 @@ class TrackConfig:
     exp_min_cutoff: float | None = 4.0
     fps: float | None = None
     overlay: bool = True
+    gaze: bool = True
+    # tuned by benchmarks/track_eval.py --tune-gaze on its tuning seeds (docs/tracking.md)
+    gaze_min_cutoff: float = 1.0
+    gaze_beta: float = 0.05
+    blink: str = "hold"
+    blink_openness: float = 0.12
 
     def __post_init__(self) -> None:
         ints = {"detect_every": (0, 10**6), "keyframes": (1, 64), "keyframe_window": (1, 10**6),
@@ -79,7 +90,15 @@ class TrackConfig:
         if self.fps is not None and (not isinstance(self.fps, (int, float)) or isinstance(self.fps, bool)
                                      or not math.isfinite(self.fps) or not 0 < self.fps <= 1000):
             raise ConfigError(f"fps must be a number in (0, 1000], got {self.fps!r}")
-        for name in ("smooth", "overlay"):
+        for name in ("gaze_min_cutoff", "gaze_beta", "blink_openness"):
+            v = getattr(self, name)
+            if (not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0
+                    or (name == "gaze_min_cutoff" and v == 0)):
+                raise ConfigError(f"{name.replace('_', '-')} must be a {'positive' if name == 'gaze_min_cutoff' else 'non-negative'} "
+                                  f"number, got {v!r}")
+        if self.blink not in ("hold", "rest"):
+            raise ConfigError(f"blink must be 'hold' or 'rest', got {self.blink!r}")
+        for name in ("smooth", "overlay", "gaze"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 

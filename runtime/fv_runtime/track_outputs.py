@@ -20,7 +20,7 @@ import numpy as np
 
 from .camera import euler_to_matrix, model_to_screen
 from .contract import ArkitNames
-from .render import render_colours, vertex_normals
+from .render import DEFAULT_COLOUR, render_colours, vertex_normals
 from .video_io import OverlayWriter
 
 PARAMS_JSONL, ARKIT_CSV, OVERLAY_MP4, IDENTITY_DIR = "params.jsonl", "arkit.csv", "overlay.mp4", "identity"
@@ -49,22 +49,38 @@ def timecode(seconds: float, fps: float) -> str:
 
 def csv_row(record: dict, fps: float) -> list[str]:
     """The ``arkit.csv`` row of a :func:`frame_record`: blendshape cells empty where the bundle has
-    no ARKit readout; every value cell empty on a frame without a face; eye angles 0 (no gaze is
-    fitted); head angles in radians (``HeadYaw`` = ry, ``HeadPitch`` = rx, ``HeadRoll`` = rz of
-    the fitted pose, docs/fitting.md's conventions)."""
+    no ARKit readout; every value cell empty on a frame without a face; head angles in radians
+    (``HeadYaw`` = ry, ``HeadPitch`` = rx, ``HeadRoll`` = rz of the fitted pose, docs/fitting.md's
+    conventions); the eye angles (:func:`eye_angles_rad`) from the record's ``gaze``, 0 without
+    one."""
     row = [timecode(record["time"], fps), str(len(LIVE_LINK_COLUMNS))]
     if not record["face"]:
         return row + [""] * len(LIVE_LINK_COLUMNS)
     arkit = record.get("arkit")
     row += [f"{arkit[n]:.5f}" for n in ArkitNames.ALL] if arkit else [""] * len(ArkitNames.ALL)
     rx, ry, rz = record["pose"][:3]
-    return row + [f"{ry:.6f}", f"{rx:.6f}", f"{rz:.6f}"] + ["0"] * 6
+    gaze = record.get("gaze")
+    eyes = ["0"] * 6 if gaze is None else [f"{v:.6f}" for v in eye_angles_rad(gaze)]
+    return row + [f"{ry:.6f}", f"{rx:.6f}", f"{rz:.6f}"] + eyes
+
+
+def eye_angles_rad(gaze: dict) -> list[float]:
+    """``arkit.csv``'s six eye cells (``LeftEyeYaw, LeftEyePitch, LeftEyeRoll, RightEye...``) of
+    a ``params.jsonl`` ``gaze``, in radians with the head columns' signs (docs/tracking.md): yaw
+    the gaze's yaw (> 0 towards the subject's left, as ``HeadYaw`` = ry), pitch the gaze's pitch
+    negated (> 0 down, as ``HeadPitch`` = rx), roll 0 (the eyeballs do not roll)."""
+    out = []
+    for name in ("left", "right"):
+        out += [float(np.radians(gaze[name]["yaw"])), float(-np.radians(gaze[name]["pitch"])), 0.0]
+    return out
 
 
 def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camera: np.ndarray,
-                  triangles: np.ndarray, impl: str = "egl", scale: float = OVERLAY_SCALE) -> np.ndarray:
+                  triangles: np.ndarray, impl: str = "egl", scale: float = OVERLAY_SCALE, eyes=None) -> np.ndarray:
     """``rgb [H, W, 3] uint8`` with the mesh (``vertices [n, 3]`` model frame, ``pose [6]``,
-    ``camera (f, cx, cy)`` of the frame) shaded grey at :data:`OVERLAY_OPACITY` over it.
+    ``camera (f, cx, cy)`` of the frame) shaded grey at :data:`OVERLAY_OPACITY` over it; with
+    ``eyes = (vertices [2, m, 3], triangles [2, T, 3], colours [m, 3] in [0, 1])`` the eyeballs
+    too, coloured (:func:`eye_vertex_colours`), where they are nearer than the face.
 
     Only the mesh's bounding box is rendered (its size rounded up to :data:`OVERLAY_BLOCK`
     pixels so that the renderer's framebuffer is reused), at ``scale`` times the frame's
@@ -73,6 +89,14 @@ def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camer
     if not 0 < scale <= 1:
         raise ValueError(f"overlay scale must be in (0, 1], got {scale!r}")
     h, w = rgb.shape[:2]
+    colours = None
+    if eyes is not None:
+        eye_v, eye_t, eye_c = eyes
+        n, m = len(vertices), eye_v.shape[1]
+        triangles = np.concatenate([triangles] + [np.asarray(eye_t[e]) + n + e * m for e in range(len(eye_v))])
+        colours = np.concatenate([np.broadcast_to(np.float32(DEFAULT_COLOUR), (n, 3))]
+                                 + [eye_c] * len(eye_v)).astype(np.float32)
+        vertices = np.concatenate([vertices, np.asarray(eye_v, np.float32).reshape(-1, 3)])
     screen = model_to_screen(vertices, pose, camera).astype(np.float32)
     front = screen[:, 2] > 0
     out = rgb.copy()
@@ -88,7 +112,7 @@ def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camer
     screen[:, 0] = (screen[:, 0] - x0) * scale
     screen[:, 1] = (screen[:, 1] - y0) * scale
     normals = (vertex_normals(vertices, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
-    grey = render_colours(screen, triangles, rw, rh, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
+    grey = render_colours(screen, triangles, rw, rh, colours, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
     if scale != 1:
         grey = cv2.resize(grey, (int(round(rw / scale)), int(round(rh / scale))), interpolation=cv2.INTER_LINEAR)
     grey = grey[:y1 - y0, :x1 - x0]
@@ -96,6 +120,19 @@ def overlay_frame(rgb: np.ndarray, vertices: np.ndarray, pose: np.ndarray, camer
     a = grey[..., 3:].astype(np.float32) * np.float32(OVERLAY_OPACITY / 255)
     roi[:] = np.round(roi + a * (grey[..., :3].astype(np.float32) - roi)).astype(np.uint8)
     return out
+
+
+def eye_vertex_colours(eye_model) -> np.ndarray:
+    """``[m, 3] float32`` in [0, 1]: each eyeball vertex's colour in the bundle's eye texture (at
+    its texture coordinate; the left eye's, the right's vertices being its mirror image), for
+    :func:`overlay_frame`'s eyes."""
+    uv_of = np.zeros((eye_model.vertices.shape[1], 2), np.float32)
+    uv_of[np.asarray(eye_model.triangles[0]).reshape(-1)] = np.asarray(eye_model.uv)[np.asarray(eye_model.tri_uv).reshape(-1)]
+    tex = np.asarray(eye_model.texture)
+    s = tex.shape[0]
+    col = np.clip(np.round(uv_of[:, 0] * (s - 1)), 0, s - 1).astype(int)
+    row = np.clip(np.round((1 - uv_of[:, 1]) * (s - 1)), 0, s - 1).astype(int)
+    return (tex[row, col, :3].astype(np.float32) / np.float32(255.0)).astype(np.float32)
 
 
 def _floats(values, digits: int = 6) -> list:

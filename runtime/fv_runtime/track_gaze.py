@@ -1,0 +1,151 @@
+"""Per-frame gaze in ``fv-runtime track`` (docs/tracking.md, docs/eyes.md).
+
+Where a bundle has eyes and the iris model (contract 1.4), each frame with a face gets two gaze
+angles per eye, as ``fit`` fits them (:mod:`fv_runtime.gaze`), in two halves:
+
+1. **the iris model** on the frame's two eye crops from its tracked landmarks
+   (:class:`EyeLandmarkTracker`: it wraps the :class:`~fv_runtime.face_tracking.LandmarkTracker`,
+   so it runs in the landmark thread of :func:`~fv_runtime.face_tracking.tracked_frames`, a frame
+   or two ahead of the fit, where its ~20 ms overlap with the main thread's work), and how open
+   each eye is (:func:`eye_openness`, from the iris model's eyelid contour);
+2. **the angles** (:class:`GazeTracker`): :func:`~fv_runtime.gaze.fit_eye`'s Gauss-Newton with
+   the frame's smoothed head pose and the identity's eyeballs (placed once: the identity is held),
+   then a One-Euro filter per eye (degrees). An eye whose opening is under
+   ``blink_openness`` is *closed*: the iris model's centre is then wherever the eyelid is, so the
+   eye keeps its previous smoothed angles (``blink = "hold"``) or goes to the rest gaze
+   (``"rest"``) until it opens again (docs/tracking.md measures both).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass
+
+import numpy as np
+
+from .detect import FaceLandmarks
+from .eyes import N_EYES, eye_model_of
+from .gaze import PIXEL_SIGMA_IRIS, GazeFit, fit_eye, iris_residuals
+from .iris import EyeLandmarks, available as iris_available, eye_landmarks
+from .one_euro import OneEuroFilter
+
+log = logging.getLogger(__name__)
+
+#: the iris model's eye-contour points (of its 71) facing each other across the eye: upper lid
+#: 160, 159, 158 and lower lid 144, 145, 153 of the face mesh; the corners 33 and 133
+LID_PAIRS = ((11, 3), (12, 4), (13, 5))
+CORNERS = (0, 8)
+
+
+def eye_openness(eye: EyeLandmarks) -> float:
+    """How open an eye is: the mean distance between its upper and lower lid (three pairs of the
+    iris model's contour points, :data:`LID_PAIRS`) over the distance between its corners; about
+    0.3 for an open eye, under 0.1 for a closed one (docs/tracking.md)."""
+    c = np.asarray(eye.contour[:, :2], np.float64)
+    width = float(np.linalg.norm(c[CORNERS[0]] - c[CORNERS[1]]))
+    if not width > 0:
+        return 0.0
+    return float(np.mean([np.linalg.norm(c[a] - c[b]) for a, b in LID_PAIRS]) / width)
+
+
+@dataclass(frozen=True)
+class FaceWithEyes(FaceLandmarks):
+    """A tracked face with the iris model's points of its eyes (``eyes``: both
+    :class:`~fv_runtime.iris.EyeLandmarks`, eye 0 the subject's left), as
+    :class:`EyeLandmarkTracker` returns it."""
+
+    eyes: tuple[EyeLandmarks, EyeLandmarks] | None = None
+
+
+class EyeLandmarkTracker:
+    """A :class:`~fv_runtime.face_tracking.LandmarkTracker` whose faces also carry their eyes:
+    called like it (``(face or None, how)``), each face found is a :class:`FaceWithEyes` with the
+    iris model run on its two eye crops (from MediaPipe's landmarks, as ``fit`` does)."""
+
+    def __init__(self, tracker, bundle):
+        self.tracker, self.bundle = tracker, bundle
+
+    @property
+    def detector_runs(self) -> int:
+        return self.tracker.detector_runs
+
+    def __call__(self, rgb: np.ndarray, name: str = "frame") -> tuple[FaceWithEyes | None, str]:
+        face, how = self.tracker(rgb, name)
+        if face is None:
+            return None, how
+        eyes = eye_landmarks(self.bundle, rgb, face.landmarks)
+        fields = {f.name: getattr(face, f.name) for f in dataclasses.fields(FaceLandmarks)}
+        return FaceWithEyes(**fields, eyes=eyes), how
+
+
+def gaze_available(bundle) -> bool:
+    """Whether ``bundle`` has what the gaze needs: eyeballs and the iris model."""
+    return eye_model_of(bundle) is not None and iris_available(bundle)
+
+
+class GazeTracker:
+    """The smoothed gaze of one identity's eyes through a video.
+
+    Args:
+        bundle: with eyes and the iris model (:func:`gaze_available`).
+        neutral: ``[n_vertices, 3]`` the identity's neutral face (its eyeballs are placed once).
+        min_cutoff, beta, d_cutoff: the One-Euro filter's settings per eye (Hz; Hz per degree/s).
+        blink: ``"hold"`` (a closed eye keeps its previous angles) or ``"rest"`` (it looks straight
+            ahead) while closed.
+        blink_openness: an eye whose :func:`eye_openness` is under this is closed.
+        smooth: filter the angles (``False``: each frame's fit as it is).
+
+    Attributes:
+        closed_frames: ``[2]`` frames on which each eye was closed.
+    """
+
+    def __init__(self, bundle, neutral: np.ndarray, min_cutoff: float, beta: float, d_cutoff: float = 1.0,
+                 blink: str = "hold", blink_openness: float = 0.12, smooth: bool = True):
+        if blink not in ("hold", "rest"):
+            raise ValueError(f"blink must be 'hold' or 'rest', got {blink!r}")
+        self.placed = eye_model_of(bundle).place(neutral)
+        self.filters = [OneEuroFilter(min_cutoff, beta, d_cutoff) for _ in range(N_EYES)]
+        self.blink, self.blink_openness, self.smooth = blink, float(blink_openness), bool(smooth)
+        self.closed_frames = np.zeros(N_EYES, np.int64)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the past (the face was lost): the next frame's angles pass unfiltered."""
+        for f in self.filters:
+            f.reset()
+        self._last = np.zeros((N_EYES, 2))
+
+    def __call__(self, eyes: tuple[EyeLandmarks, EyeLandmarks], pose: np.ndarray, camera: np.ndarray,
+                 seconds: float) -> tuple[GazeFit, np.ndarray]:
+        """The gaze of one frame: ``(GazeFit with the smoothed angles, open [2] bool)`` from its
+        eyes (the iris model's points), the frame's smoothed head ``pose [6]`` and ``camera [3]``
+        at time ``seconds``."""
+        p = self.placed
+        target = np.array([e.centre + 0.5 for e in eyes])  # OpenCV indices -> continuous pixels
+        radius = np.array([max(e.radius, 0.5) for e in eyes])
+        is_open = np.array([eye_openness(e) >= self.blink_openness for e in eyes])
+        angles = np.zeros((N_EYES, 2))
+        for e in range(N_EYES):
+            if is_open[e]:
+                raw = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e], PIXEL_SIGMA_IRIS * radius[e])
+                angles[e] = self.filters[e](raw, seconds) if self.smooth else raw
+            else:
+                self.closed_frames[e] += 1
+                if self.blink == "rest":
+                    self.filters[e].reset()
+                angles[e] = self._last[e] if self.blink == "hold" else 0.0
+        self._last = angles.copy()
+        fitted = np.array([iris_residuals(angles[e], p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e])[0]
+                           for e in range(N_EYES)]) + target
+        return GazeFit(angles=angles, iris_target=target, iris_fitted=fitted, iris_radius=radius, eyes=tuple(eyes),
+                       placed=p), is_open
+
+
+def gaze_record(gaze: GazeFit, is_open: np.ndarray) -> dict:
+    """``params.jsonl``'s ``gaze`` of a frame: :meth:`~fv_runtime.gaze.GazeFit.as_dict` (fit's
+    ``params.json`` form) with ``open`` per eye (``false``: closed, its angles held or at rest)."""
+    out = gaze.as_dict()
+    for e, name in enumerate(out):
+        out[name]["open"] = bool(is_open[e])
+    return out

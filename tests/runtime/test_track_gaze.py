@@ -1,0 +1,173 @@
+"""The gaze in ``fv-runtime track`` (fv_runtime.track_gaze): params.jsonl carries it, arkit.csv's
+eye angles and the eyeLook weights come from it, ``--no-gaze`` leaves them as before; the
+per-frame gaze tracker (a known gaze recovered, the filter, a closed eye held or sent to rest),
+the eyelid opening, and the overlay's eyeballs."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+
+from fv_runtime.camera import model_to_screen
+from fv_runtime.cli import main
+from fv_runtime.config import ConfigError
+from fv_runtime.eyes import eye_model_of
+from fv_runtime.fit_config import FitConfig
+from fv_runtime.fitting import Fitter
+from fv_runtime.gaze import PIXEL_SIGMA_IRIS, eye_look_weights, fit_eye
+from fv_runtime.iris import EyeLandmarks
+from fv_runtime.track_config import TrackConfig
+from fv_runtime.track_gaze import LID_PAIRS, GazeTracker, eye_openness
+from fv_runtime.track_outputs import LIVE_LINK_HEADER, eye_angles_rad, eye_vertex_colours, overlay_frame
+from fv_training.synth.synthetic_video import write_video
+from fv_training.synth.talking_video import make_talking_video
+
+N_FRAMES, W, H = 8, 400, 300
+FAST = ["--frame-iterations", "5", "--keyframes", "1", "--keyframe-window", "2", "--no-overlay"]
+EYE_COLUMNS = ("LeftEyeYaw", "LeftEyePitch", "LeftEyeRoll", "RightEyeYaw", "RightEyePitch", "RightEyeRoll")
+
+
+@pytest.fixture(scope="module")
+def fitter():
+    return Fitter(config=FitConfig(stages="base"))
+
+
+@pytest.fixture(scope="module")
+def tracks(fitter, tmp_path_factory):
+    """A talking head with eyes and a moving gaze, tracked with and without ``--no-gaze``:
+    ``{name: (records, csv rows as dicts)}``."""
+    assert eye_model_of(fitter.bundle) is not None  # the default bundle has eyes and the iris model
+    root = tmp_path_factory.mktemp("track_gaze")
+    video = make_talking_video(fitter.model, N_FRAMES, W, H, seed=44, still_from=1.0, eyes=True, noise=2.0)
+    write_video(video, root / "clip.mp4")
+    out = {}
+    for name, extra in (("gaze", []), ("no_gaze", ["--no-gaze"])):
+        assert main(["-q", "track", str(root / "clip.mp4"), "-o", str(root / name), *FAST, *extra]) == 0
+        records = [json.loads(line) for line in (root / name / "params.jsonl").read_text().splitlines()]
+        with open(root / name / "arkit.csv", newline="") as f:
+            rows = list(csv.DictReader(f))
+        assert tuple(rows[0]) == LIVE_LINK_HEADER
+        out[name] = records, rows
+    return out
+
+
+def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
+    records, rows = tracks["gaze"]
+    assert len(records) == N_FRAMES and all(r["face"] for r in records)
+    moved = []
+    for r, row in zip(records, rows):
+        g = r["gaze"]
+        for name in ("left", "right"):
+            assert set(g[name]) == {"yaw", "pitch", "iris_px", "error_px", "open"}
+            assert abs(g[name]["yaw"]) <= 50 and abs(g[name]["pitch"]) <= 50
+        cells = [float(row[c]) for c in EYE_COLUMNS]
+        np.testing.assert_allclose(cells, eye_angles_rad(g), atol=2e-6)
+        np.testing.assert_allclose(cells[0], np.radians(g["left"]["yaw"]), atol=2e-6)
+        np.testing.assert_allclose(cells[1], -np.radians(g["left"]["pitch"]), atol=2e-6)
+        assert cells[2] == cells[5] == 0.0
+        moved.append(cells)
+        # the eyeLook weights are the gaze's, in params.jsonl and arkit.csv alike
+        angles = np.array([[g[n]["yaw"], g[n]["pitch"]] for n in ("left", "right")])
+        for k, v in eye_look_weights(angles).items():
+            assert r["arkit"][k] == pytest.approx(v, abs=1e-3)
+            assert float(row[k[0].upper() + k[1:]]) == pytest.approx(v, abs=2e-5)
+    assert np.abs(np.array(moved)).max() > 0  # the eye cells are filled, not left at 0
+
+
+def test_no_gaze_leaves_the_outputs_as_before(tracks):
+    records, rows = tracks["no_gaze"]
+    with_gaze, _ = tracks["gaze"]
+    assert all("gaze" not in r for r in records)
+    assert all(row[c] == "0" for row in rows for c in EYE_COLUMNS)
+    # the expression readout's eyeLook weights, not the gaze's
+    look = [k for k in records[0]["arkit"] if k.startswith("eyeLook")]
+    assert len(look) == 8
+    assert any(abs(a["arkit"][k] - b["arkit"][k]) > 1e-3 for a, b in zip(records, with_gaze) for k in look)
+    # everything else is the same fit
+    for a, b in zip(records, with_gaze):
+        np.testing.assert_allclose(a["pose"], b["pose"], atol=1e-6)
+        np.testing.assert_allclose(a["exp"], b["exp"], atol=1e-5)
+
+
+def _eye(target_xy: np.ndarray, openness: float, radius: float = 6.0) -> EyeLandmarks:
+    """An iris model's output: the iris centre at ``target_xy`` (OpenCV indices) and an eye
+    contour 30 px wide whose lid pairs are ``openness * 30`` apart."""
+    iris = np.zeros((5, 3), np.float32)
+    iris[0, :2] = target_xy
+    iris[1:, :2] = target_xy + radius * np.array([[1, 0], [0, 1], [-1, 0], [0, -1]])
+    contour = np.zeros((71, 3), np.float32)
+    contour[0, :2], contour[8, :2] = target_xy - [15, 0], target_xy + [15, 0]
+    for up, low in LID_PAIRS:
+        contour[up, :2] = target_xy + [up - 12, -15 * openness]
+        contour[low, :2] = target_xy + [low - 4, 15 * openness]
+    return EyeLandmarks(iris=iris, contour=contour, crop_side=60.0)
+
+
+def test_eye_openness_is_the_lid_gap_over_the_width():
+    assert eye_openness(_eye(np.array([50.0, 40.0]), 0.3)) == pytest.approx(0.3, abs=0.02)
+    assert eye_openness(_eye(np.array([50.0, 40.0]), 0.02)) == pytest.approx(0.02, abs=0.01)
+
+
+def test_gaze_tracker_fits_filters_and_holds_or_rests_a_closed_eye(fitter, rng):
+    neutral = fitter.model.evaluate(fitter.model.random_coefficients(rng, 0.5)["shape"]).vertices
+    pose = np.r_[np.radians(rng.uniform(-15, 15, 3)), 0.0, 0.0, -60.0]
+    camera = np.array([800.0, 320.0, 240.0])
+    tracker = GazeTracker(fitter.bundle, neutral, min_cutoff=1.0, beta=0.0, blink="hold", smooth=True)
+    placed = tracker.placed
+
+    def eyes_at(gaze, openness=0.3):
+        iris = model_to_screen(placed.iris_points(gaze), pose, camera)[:, :2] - 0.5  # continuous px -> indices
+        return tuple(_eye(iris[e], openness) for e in range(2))
+
+    truth = rng.uniform(-20, 20, (2, 2))
+    first, is_open = tracker(eyes_at(truth), pose, camera, 0.0)
+    assert is_open.all()
+    target = model_to_screen(placed.iris_points(truth), pose, camera)[:, :2]
+    for e in range(2):  # the first frame passes the filter unchanged: fit_eye's own answer
+        raw = fit_eye(placed.centres[e], placed.scales[e], placed.iris[e], pose, camera, target[e],
+                      PIXEL_SIGMA_IRIS * 6.0)
+        np.testing.assert_allclose(first.angles[e], raw, atol=1e-6)
+        assert np.abs(raw - truth[e]).max() < 1.0  # close to the truth (the weak prior pulls a little)
+    # the filter: a jump is followed only part of the way in one frame
+    second, _ = tracker(eyes_at(np.zeros((2, 2))), pose, camera, 1 / 30)
+    assert np.all(np.abs(second.angles) < np.abs(first.angles) + 1e-9) and np.abs(second.angles).max() > 0.5
+    # a closed eye keeps the previous angles
+    held, is_open = tracker(eyes_at(rng.uniform(-20, 20, (2, 2)), openness=0.02), pose, camera, 2 / 30)
+    assert not is_open.any() and tracker.closed_frames.tolist() == [1, 1]
+    np.testing.assert_array_equal(held.angles, second.angles)
+    rest = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, blink="rest")
+    rest(eyes_at(truth), pose, camera, 0.0)
+    closed, _ = rest(eyes_at(truth, openness=0.02), pose, camera, 1 / 30)
+    np.testing.assert_array_equal(closed.angles, 0.0)
+    reopened, _ = rest(eyes_at(truth), pose, camera, 2 / 30)  # the filter starts afresh
+    np.testing.assert_allclose(reopened.angles, first.angles, atol=1e-6)
+
+
+def test_the_overlay_draws_the_eyeballs_in_their_texture(fitter, rng):
+    model = eye_model_of(fitter.bundle)
+    neutral = fitter.model.evaluate(None).vertices
+    placed = model.place(neutral)
+    pose = np.array([0.0, 0.0, 0.0, 0.0, 0.0, -50.0])
+    camera = np.array([900.0, 200.0, 150.0])
+    rgb = np.full((300, 400, 3), 40, np.uint8)
+    colours = eye_vertex_colours(model)
+    assert colours.shape == (model.vertices.shape[1], 3) and colours.min() >= 0 and colours.max() <= 1
+    eyes = (placed.vertices(np.zeros((2, 2))), model.triangles, colours)
+    with_eyes = overlay_frame(rgb, neutral, pose, camera, fitter.model.triangles, fitter.config.impl, eyes=eyes)
+    without = overlay_frame(rgb, neutral, pose, camera, fitter.model.triangles, fitter.config.impl)
+    changed = np.abs(with_eyes.astype(int) - without).sum(2) > 0
+    pupils = model_to_screen(placed.iris_points(), pose, camera)[:, :2]
+    for x, y in pupils:  # where the eyes are, and darker there (the pupil and iris) than the grey face
+        xi, yi = int(x), int(y)
+        assert changed[yi - 2:yi + 3, xi - 2:xi + 3].all()
+        assert with_eyes[yi, xi].mean() < without[yi, xi].mean()
+    assert changed.mean() < 0.05  # only the eyes changed
+
+
+def test_gaze_settings_are_validated():
+    assert TrackConfig().gaze and TrackConfig(gaze=False).blink == "hold"
+    for bad in ({"blink": "close"}, {"gaze_min_cutoff": 0}, {"gaze_beta": -1}, {"gaze": "yes"},
+                {"blink_openness": float("nan")}):
+        with pytest.raises(ConfigError):
+            TrackConfig(**bad)
