@@ -1,7 +1,7 @@
 """Gaze error of the fit on held-out synthetic photos with eyeballs turned by a known gaze.
 
     python benchmarks/gaze_eval.py [--n 40] [--seed 3000] [--ict DIR] [--bundle DIR] [--size 512]
-                                   [--max-gaze 25] [--impl egl|numpy] [--picture PNG]
+                                   [--max-gaze 25] [--iris-tint 0] [--impl egl|numpy] [--picture PNG]
 
 Face ``i`` is :func:`fv_training.synth.synthetic_faces.make_test_face` from ``default_rng(seed +
 i)`` (seeds training and the other benchmarks do not use) with ICT's two eyeballs added: the true
@@ -14,6 +14,12 @@ between the true and the fitted gaze directions is scored (degrees; also yaw and
 against the rest gaze (predicting 0). The iris model's centre is scored against the projection
 of the true iris disc's centre (pixels, and in true iris radii). Eyes the expression closes
 (ICT ``eyeBlink`` weight over 0.3) are reported apart.
+
+Each fit's gaze is scored twice, side by side: the iris step alone (``fit_gaze``) and refined
+photometrically (:func:`fv_runtime.gaze_photometric.refine_gaze` on the same fit, its time per
+fit reported). The photos' eyes carry the bundle's own eyeball texture, which flatters the
+photometric term; ``--iris-tint T`` recolours each photo's iris by per-channel factors
+``exp(N(0, T))`` (drawn apart, so the faces and gazes stay those of the seeds).
 """
 
 from __future__ import annotations
@@ -41,14 +47,16 @@ def _truth_eyes(ict_npz: Path, id_coeffs: np.ndarray) -> np.ndarray:
     return np.asarray(out, np.float64)
 
 
-def add_eyes_to_photo(face, eyes_rest: np.ndarray, gaze: np.ndarray, eye_model, impl: str):
-    """The test photo with the eyeballs ``eyes_rest [2, n, 3]`` turned by ``gaze [2]`` drawn in:
+def add_eyes_to_photo(face, eyes_rest: np.ndarray, gaze: np.ndarray, eye_model, impl: str,
+                      tint: np.ndarray | None = None):
+    """The test photo with the eyeballs ``eyes_rest [2, n, 3]`` turned by ``gaze [2]`` drawn in
+    (the iris's colour multiplied by ``tint [3]`` where given):
     ``(image, true iris centres [2, 2] continuous px, true iris radii [2] px)``."""
     from fv_export.eye_bundle import IRIS_ANGLE_DEG, eyeball_frame
     from fv_runtime.camera import model_to_screen
     from fv_runtime.eyes import gaze_rotation
     from fv_runtime.raster import rasterize
-    from fv_runtime.render import render_texture
+    from fv_runtime.render import render_colours, render_texture
 
     size = face.image.shape[0]
     face_depth = rasterize(model_to_screen(face.vertices, face.pose, face.camera), face.triangles, size, size,
@@ -65,7 +73,15 @@ def add_eyes_to_photo(face, eyes_rest: np.ndarray, gaze: np.ndarray, eye_model, 
                               impl=impl)
         depth = rasterize(screen, eye_model.triangles[e], size, size, impl=impl).depth
         on = (rgba[..., 3] > 0) & (depth < face_depth)
-        image[on] = np.round(rgba[on, :3] * 0.85).astype(np.uint8)  # a little darker than the texture: shade
+        colour = rgba[on, :3] * 0.85  # a little darker than the texture: shade
+        if tint is not None:  # the iris (within IRIS_ANGLE_DEG of the axis, a 2-degree soft edge) recoloured
+            d = eyes_rest[e] - centre
+            ang = np.degrees(np.arccos(np.clip(d @ axis / np.linalg.norm(d, axis=1), -1, 1)))
+            m = np.clip((IRIS_ANGLE_DEG - ang) / 2.0 + 0.5, 0, 1)
+            mask = render_colours(screen, eye_model.triangles[e], size, size, np.repeat(m[:, None], 3, 1),
+                                  impl=impl)[..., 0].astype(np.float64) / 255.0
+            colour = colour * (1 + mask[on, None] * (np.asarray(tint) - 1))
+        image[on] = np.clip(np.round(colour), 0, 255).astype(np.uint8)
         disc = centre + r @ (apex - centre)  # eyeball_frame's iris point: the iris disc's centre
         iris.append(model_to_screen(disc[None], face.pose, face.camera)[0, :2])
         # a point of the iris's edge: IRIS_ANGLE_DEG off the axis, in the disc's plane
@@ -93,6 +109,7 @@ def main(argv=None) -> int:
     p.add_argument("--bundle", type=Path, default=None)
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--max-gaze", type=float, default=25.0)
+    p.add_argument("--iris-tint", type=float, default=0.0, help="recolour the photos' irises (log-normal sigma)")
     p.add_argument("--impl", default="egl", choices=("egl", "numpy"))
     p.add_argument("--picture", type=Path, default=None, help="write the first 4 faces' eye regions and fits here")
     args = p.parse_args(argv)
@@ -102,6 +119,7 @@ def main(argv=None) -> int:
     from fv_runtime.eyes import eye_model_of
     from fv_runtime.fit_config import FitConfig
     from fv_runtime.fitting import Fitter
+    from fv_runtime.gaze_photometric import refine_gaze
     from fv_training.models.ict_prior import load_face_prior
     from fv_training.synth.synthetic_faces import make_test_face
 
@@ -111,24 +129,34 @@ def main(argv=None) -> int:
     eye_model = eye_model_of(bundle)
     if eye_model is None:
         sys.exit(f"bundle {bundle.root} has no eyes (fv-export eyes)")
-    fitter = Fitter(bundle, FitConfig(stages="base"))
-    rows, failures, pictures = [], [], []
+    fitter = Fitter(bundle, FitConfig(stages="base", gaze_photometric=False))
+    rows, failures, pictures, refine_s = [], [], [], []
     t0 = time.perf_counter()
     for i in range(args.n):
         rng = np.random.default_rng(args.seed + i)
         face = make_test_face(prior, rng, size=args.size, impl=args.impl)
         gaze = rng.uniform(-args.max_gaze, args.max_gaze, 2)
+        tint = (np.exp(np.random.default_rng([args.seed + i, 1]).normal(0, args.iris_tint, 3))
+                if args.iris_tint > 0 else None)
         image, iris_true, iris_radius = add_eyes_to_photo(face, _truth_eyes(args.ict / "ict_face_model.npz",
-                                                                            face.id_coeffs), gaze, eye_model, args.impl)
+                                                                            face.id_coeffs), gaze, eye_model, args.impl,
+                                                          tint)
         try:
             result = fitter.fit_image(image)[0]
         except Exception as exc:  # noqa: BLE001 (a failed face is counted and listed)
             failures.append((i, str(exc)[:80]))
             continue
         g = result.gaze
+        t1 = time.perf_counter()
+        refined = refine_gaze(bundle, image, g, result.vertices, fitter.model.triangles, result.params["pose"],
+                              result.camera, result.params["light"], impl=args.impl)
+        refine_s.append(time.perf_counter() - t1)
         for e in range(2):
             closed = float(face.exp_weights[blink[e]]) > BLINK_LIMIT
             rows.append({"face": i, "eye": e, "closed": closed, "error": angle_between(g.angles[e], gaze),
+                         "photo": angle_between(refined.angles[e], gaze),
+                         "photo_yaw": abs(refined.angles[e, 0] - gaze[0]),
+                         "photo_pitch": abs(refined.angles[e, 1] - gaze[1]),
                          "rest": angle_between(np.zeros(2), gaze), "yaw": abs(g.angles[e, 0] - gaze[0]),
                          "pitch": abs(g.angles[e, 1] - gaze[1]),
                          "iris_px": float(np.linalg.norm(g.iris_target[e] - iris_true[e])),
@@ -144,15 +172,20 @@ def main(argv=None) -> int:
             return
         col = lambda k: np.array([r[k] for r in sel])  # noqa: E731
         print(f"{what}: {len(sel)} eyes")
-        print("| quantity | median | mean | 90th pct |\n|---|---|---|---|")
-        for k, name in (("error", "gaze error, fitted (deg)"), ("rest", "gaze error, rest gaze (deg)"),
-                        ("yaw", "yaw error (deg)"), ("pitch", "pitch error (deg)"),
+        print("| quantity | median | mean | 90th pct | 95th pct |\n|---|---|---|---|---|")
+        for k, name in (("error", "gaze error, iris step (deg)"), ("photo", "gaze error, photometric (deg)"),
+                        ("rest", "gaze error, rest gaze (deg)"),
+                        ("yaw", "yaw error, iris step (deg)"), ("photo_yaw", "yaw error, photometric (deg)"),
+                        ("pitch", "pitch error, iris step (deg)"), ("photo_pitch", "pitch error, photometric (deg)"),
                         ("iris_px", "iris centre error (px)"), ("iris_rel", "iris centre error (iris radii)")):
             v = col(k)
-            print(f"| {name} | {np.median(v):.2f} | {v.mean():.2f} | {np.percentile(v, 90):.2f} |")
+            print(f"| {name} | {np.median(v):.2f} | {v.mean():.2f} | {np.percentile(v, 90):.2f} "
+                  f"| {np.percentile(v, 95):.2f} |")
 
     print(f"{args.n} faces ({args.size} px, gaze uniform in +-{args.max_gaze:g} deg, seeds {args.seed}..."
-          f"{args.seed + args.n - 1}), {len(failures)} failed, {wall:.0f} s")
+          f"{args.seed + args.n - 1}, iris tint {args.iris_tint:g}), {len(failures)} failed, {wall:.0f} s; "
+          f"photometric refinement {1000 * np.mean(refine_s) if refine_s else float('nan'):.0f} ms per fit "
+          f"(median {1000 * np.median(refine_s) if refine_s else float('nan'):.0f})")
     table([r for r in rows if not r["closed"]], "open eyes")
     table([r for r in rows if r["closed"]], f"closed eyes (eyeBlink > {BLINK_LIMIT})")
     for i, msg in failures:

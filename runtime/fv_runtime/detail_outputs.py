@@ -95,11 +95,13 @@ def write_detail_fit(directory: Path, fit, details, header: str = "", formats: t
 
 def detail_preview_row(result, details, crop_rgb: np.ndarray, camera: np.ndarray, base_screen: np.ndarray,
                        base_triangles: np.ndarray, base_normals: np.ndarray,
-                       impl: str = "egl") -> tuple[np.ndarray, list[str]]:
+                       impl: str = "egl", eyes=None) -> tuple[np.ndarray, list[str]]:
     """``([P, 4 P, 3] uint8, labels)``: the base mesh (``base_screen``, ``base_triangles``, camera-space
     ``base_normals``), phase 2's detailed mesh and (after phase 3) the refined one, shaded grey
     over the preview crop ``crop_rgb [P, P, 3]`` (whose pinhole is ``camera``), and a close-up
-    of the final mesh under a grazing light."""
+    of the final mesh under a grazing light; the fitted eyeballs ``eyes``
+    (:func:`~fv_runtime.eye_outputs.eye_meshes`, or ``None``) drawn, textured, in every panel
+    where they are nearer than that panel's mesh (through its eye openings)."""
     from .camera import euler_to_matrix, model_to_screen
     from .render import render_colours, vertex_normals
 
@@ -107,12 +109,14 @@ def detail_preview_row(result, details, crop_rgb: np.ndarray, camera: np.ndarray
     pose = result.params["pose"]
     r = euler_to_matrix(pose[:3])
     tris = details.layout.triangles
+    eye_layer = None if eyes is None else _eye_layer(eyes, pose, camera, panel, impl)
 
     def shaded(screen, triangles, normals):
         grey = render_colours(screen, triangles, panel, panel, normals=normals, light_dir=(0.3, 0.4, 1.0), impl=impl)
         out = crop_rgb.copy()
         on = grey[..., 3] > 0
         out[on] = grey[on, :3]
+        _draw_eyes(out, eye_layer, screen, triangles, impl)
         return out
 
     def grid_panel(positions):
@@ -128,15 +132,36 @@ def detail_preview_row(result, details, crop_rgb: np.ndarray, camera: np.ndarray
     else:
         panels.append(np.full_like(crop_rgb, 128))
         labels.append("no phase 3")
-    panels.append(_close_up(fit.positions, tris, pose, camera, panel, impl))
+    panels.append(_close_up(fit.positions, tris, pose, camera, panel, impl, eyes))
     labels.append("close-up, grazing light")
     return np.concatenate(panels, axis=1), labels
 
 
+def _eye_layer(eyes, pose: np.ndarray, camera: np.ndarray, panel: int, impl: str):
+    """The eyeballs rendered into a ``panel``-pixel view: ``(rgba, depth)`` of
+    :func:`~fv_runtime.eye_outputs.render_eyes`."""
+    from .camera import model_to_screen
+    from .eye_outputs import render_eyes
+
+    return render_eyes(eyes, lambda v: model_to_screen(v, pose, camera), panel, panel, impl)
+
+
+def _draw_eyes(out: np.ndarray, eye_layer, screen: np.ndarray, triangles: np.ndarray, impl: str) -> None:
+    """Paint ``eye_layer`` (:func:`_eye_layer`, or ``None``) into ``out [P, P, 3]`` where the eyes
+    are nearer than the mesh ``screen``/``triangles``."""
+    if eye_layer is None:
+        return
+    from .raster import rasterize
+
+    rgba, depth = eye_layer
+    on = (rgba[..., 3] > 0) & (depth < rasterize(screen, triangles, out.shape[1], out.shape[0], impl=impl).depth)
+    out[on] = rgba[on, :3]
+
+
 def _close_up(positions: np.ndarray, triangles: np.ndarray, pose: np.ndarray, camera: np.ndarray, panel: int,
-              impl: str) -> np.ndarray:
+              impl: str, eyes=None) -> np.ndarray:
     """The central third of the face, twice as large, shaded with a grazing light (shows pores
-    and wrinkles)."""
+    and wrinkles), with the eyeballs ``eyes`` (or ``None``) where nearer than the face."""
     from .camera import euler_to_matrix, model_to_screen
     from .render import render_colours, vertex_normals
 
@@ -145,9 +170,11 @@ def _close_up(positions: np.ndarray, triangles: np.ndarray, pose: np.ndarray, ca
     centre = np.median(screen[:, :2], axis=0)
     zoom = np.array([2.0 * f, 2.0 * (cx - centre[0]) + panel / 2, 2.0 * (cy - centre[1]) + panel / 2])
     normals = (vertex_normals(positions, triangles) @ euler_to_matrix(pose[:3]).T).astype(np.float32)
-    img = render_colours(model_to_screen(positions, pose, zoom), triangles, panel, panel, normals=normals,
+    zoomed = model_to_screen(positions, pose, zoom)
+    img = render_colours(zoomed, triangles, panel, panel, normals=normals,
                          light_dir=(0.8, 0.5, 0.6), impl=impl)
     out = np.full((panel, panel, 3), 128, np.uint8)
     on = img[..., 3] > 0
     out[on] = img[on, :3]
+    _draw_eyes(out, None if eyes is None else _eye_layer(eyes, pose, zoom, panel, impl), zoomed, triangles, impl)
     return out

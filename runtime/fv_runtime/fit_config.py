@@ -51,6 +51,9 @@ class FitConfig:
         lr_z, lr_noise: Adam step sizes of the latent codes and of the noise maps.
         w_noise: weight of the noise maps' L2 regulariser (``sum of mean(noise^2)``).
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
+        gaze_photometric: refine the gaze after the iris step by comparing the rendered eyeballs
+            with the photo inside the eye openings (:mod:`fv_runtime.gaze_photometric`,
+            docs/eyes.md); only with a bundle's eyes.
     """
 
     seed: int = 0
@@ -83,6 +86,7 @@ class FitConfig:
     lr_noise: float = 0.05
     w_noise: float = 1e-4
     impl: str = "egl"
+    gaze_photometric: bool = False
 
     def __post_init__(self) -> None:
         ints = {"seed": (0, 2**32 - 1), "landmark_iterations": (1, 100000), "rigid_iterations": (0, 100000),
@@ -108,6 +112,8 @@ class FitConfig:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):
             raise ConfigError(f"refine-landmarks must be true or false, got {self.refine_landmarks!r}")
+        if not isinstance(self.gaze_photometric, bool):
+            raise ConfigError(f"gaze-photometric must be true or false, got {self.gaze_photometric!r}")
         if self.stages not in STAGES:
             raise ConfigError(f"stages must be one of {', '.join(STAGES)}, got {self.stages!r}")
         if self.impl not in IMPLS:

@@ -479,7 +479,7 @@ def make_preview(result: FitResult, image_rgb: np.ndarray, triangles: np.ndarray
     if details is not None and getattr(result, "detail", None) is not None:
         from .detail_outputs import detail_preview_row
 
-        row, labels = detail_preview_row(result, details, crop, camera, screen, triangles, normals, impl)
+        row, labels = detail_preview_row(result, details, crop, camera, screen, triangles, normals, impl, eyes=eyes)
         for k, text in enumerate(labels):
             _label(row[:, k * panel:(k + 1) * panel], text)
         rows.append(row)

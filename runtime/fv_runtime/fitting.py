@@ -369,7 +369,7 @@ class Fitter:
                 timings[report.name] = report.seconds
         fitted = self.model.evaluate(params["shape"], params["exp"], params["tex"])
         lm2d = model_to_screen(self._landmark_points(fitted.vertices), params["pose"], cam_img)[:, :2]
-        gaze = self._gaze(image.rgb, face.landmarks, params, cam_img, timings)
+        gaze = self._gaze(image.rgb, face.landmarks, params, cam_img, timings, fitted.vertices)
         return FitResult(
             image_name=image.name, image_size=(w, h),
             params={k: np.asarray(v, np.float32).copy() for k, v in params.items()},
@@ -386,13 +386,21 @@ class Fitter:
             gaze=gaze,
         )
 
-    def _gaze(self, rgb, landmarks, params, cam_img, timings):
-        """The gaze (:func:`fv_runtime.gaze.fit_gaze`) where the bundle has eyes, its time in ``timings``."""
+    def _gaze(self, rgb, landmarks, params, cam_img, timings, vertices=None):
+        """The gaze (:func:`fv_runtime.gaze.fit_gaze`) where the bundle has eyes, refined
+        photometrically (:func:`fv_runtime.gaze_photometric.refine_gaze`, the fitted face
+        ``vertices`` occluding the eyeballs) where the config says so; its time in ``timings``."""
         if not (eye_model_of(self.bundle) is not None and iris_available(self.bundle)):
             return None
         t0 = time.perf_counter()
         neutral = self.model.evaluate(params["shape"]).vertices
         gaze = fit_gaze(self.bundle, rgb, landmarks, neutral, params["pose"], cam_img)
+        if gaze is not None and self.config.gaze_photometric and vertices is not None:
+            from .gaze_photometric import refine_gaze
+
+            timings["gaze_iris"] = time.perf_counter() - t0
+            gaze = refine_gaze(self.bundle, rgb, gaze, vertices, self.model.triangles, params["pose"], cam_img,
+                               params.get("light"), impl=self.config.impl)
         timings["gaze"] = time.perf_counter() - t0
         return gaze
 
