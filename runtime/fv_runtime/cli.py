@@ -42,7 +42,8 @@ TRACK_OPTIONS = (
     ("--detect-every", int, "N", "also run the face detector every N frames while tracking (default 0: only when lost)"),
     ("--keyframes", int, "K", "frames the identity is fitted on, spread over yaw and pitch (default 5)"),
     ("--keyframe-window", int, "N", "pick the keyframes among the first N frames with a face (default 60)"),
-    ("--frame-iterations", int, "N", "Adam steps of each frame's expression and pose fit (default 10)"),
+    ("--frame-solver", str, "NAME", "what fits each frame's expression and pose: gauss-newton (default) or adam"),
+    ("--frame-iterations", int, "N", "iterations of that fit (default 5 gauss-newton iterations, 10 adam steps)"),
     ("--fps", float, "F", "frames per second (default: the video's; a folder of frames: 30)"),
 )
 

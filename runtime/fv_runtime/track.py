@@ -35,12 +35,14 @@ import numpy as np
 from .arkit import readout_of
 from .atomic import staged_directory
 from .camera import model_to_screen
+from .config import ConfigError
 from .contract import Names
 from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker, tracked_frames
 from .fit_outputs import write_fit_outputs
 from .fit_result import FitResult, StageReport
 from .eyes import eye_model_of
 from .fitting import Fitter, initial_pose, run_stage
+from .frame_solver import DEFAULT_ITERATIONS, FRAME_SOLVERS, FrameObjective, linear_landmarks, solve_frame
 from .gaze import with_eye_look
 from .image_io import as_rgb_image
 from .one_euro import OneEuroFilter
@@ -162,7 +164,8 @@ class IdentityLandmarks:
 
 
 def fit_frame(fitter: Fitter, face, size: tuple[int, int], landmarks: IdentityLandmarks, exp: np.ndarray,
-              iterations: int, previous_pose: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], StageReport]:
+              iterations: int | None, previous_pose: np.ndarray | None = None, solver: str = FRAME_SOLVERS[0]
+              ) -> tuple[dict[str, np.ndarray], StageReport]:
     """Expression and pose of one ``size = (width, height)`` frame's ``face`` with the identity
     held (``landmarks``: its :class:`IdentityLandmarks`, whose shape the parameters carry).
 
@@ -171,19 +174,35 @@ def fit_frame(fitter: Fitter, face, size: tuple[int, int], landmarks: IdentityLa
     not have to be caught up by the optimiser, or from ``previous_pose`` (the previous frame's
     fit) where that has the lower loss: on a still head ``solvePnP`` on noisy landmarks moves by
     about a millimetre from frame to frame, three times the fits' jitter from the previous pose
-    (docs/tracking.md). Then ``iterations`` Adam steps of the landmark stage move expression and
-    pose. Only the landmark term is fitted, so the frame is never resampled
+    (docs/tracking.md). Then ``iterations`` (``None``: the solver's default,
+    :data:`~fv_runtime.frame_solver.DEFAULT_ITERATIONS`) of the ``solver`` minimise the landmark
+    stage's objective over expression and pose: ``"gauss-newton"``
+    (:func:`~fv_runtime.frame_solver.solve_frame`, Levenberg-Marquardt iterations on the same
+    objective in numpy) or ``"adam"`` (Adam steps of the ``fit_landmarks`` graph). Only the
+    landmark term is fitted, so the frame is never resampled
     (:meth:`~fv_runtime.fitting.Fitter.landmark_targets`). Returns the parameters (``shape``,
-    ``exp``, ``pose``) and the stage's report."""
+    ``exp``, ``pose``) and the stage's report.
+
+    Raises:
+        ConfigError: an unknown ``solver``."""
+    if solver not in FRAME_SOLVERS:
+        raise ConfigError(f"frame-solver must be one of {', '.join(FRAME_SOLVERS)}, got {solver!r}")
+    iterations = DEFAULT_ITERATIONS[solver] if iterations is None else iterations
     target, depth, camera = fitter.landmark_targets(face, *size)
     use = fitter.lm_weight >= np.median(fitter.lm_weight)
     params = {"shape": landmarks.shape.copy(), "exp": np.array(exp, np.float32),
               "pose": initial_pose(landmarks.points(exp)[use], target[use], camera)}
     feeds = fitter.landmark_feeds(target, depth, camera)
+    objective = FrameObjective(*linear_landmarks(landmarks), feeds, landmarks.shape) if solver == "gauss-newton" else None
     if previous_pose is not None:
         held = {**params, "pose": np.array(previous_pose, np.float32)}
-        if fitter.landmark_gradient(feeds, held)[0] < fitter.landmark_gradient(feeds, params)[0]:
+        if objective is not None:
+            if objective.loss(held["exp"], held["pose"]) < objective.loss(params["exp"], params["pose"]):
+                params = held
+        elif fitter.landmark_gradient(feeds, held)[0] < fitter.landmark_gradient(feeds, params)[0]:
             params = held
+    if objective is not None:
+        return params, solve_frame(objective, params, iterations)
 
     def step(p, it):
         loss, grads, _ = fitter.landmark_gradient(feeds, p)
@@ -294,7 +313,7 @@ class Tracker:
                         continue
                     faces += 1
                     params, report = fit_frame(fitter, face, source.size, points, exp, c.frame_iterations,
-                                               previous_pose)
+                                               previous_pose, c.frame_solver)
                     exp, previous_pose = params["exp"].copy(), params["pose"].copy()
                     pose, exp_out = params["pose"], params["exp"]
                     if c.smooth:

@@ -1,8 +1,9 @@
 """The validated options of ``fv-runtime track`` (docs/tracking.md): :class:`TrackConfig`.
 
 The identity fit on the keyframes uses the command's :class:`~fv_runtime.fit_config.FitConfig`
-(its landmark and photometric steps); the per-frame fits use ``frame_iterations`` landmark steps
-with the identity held. Smoothing: a One-Euro filter (:mod:`fv_runtime.one_euro`) per group of
+(its landmark and photometric steps); the per-frame fits minimise the landmark stage's objective
+over expression and pose with the identity held (``frame_solver``: Levenberg-Marquardt,
+:mod:`fv_runtime.frame_solver`, or Adam). Smoothing: a One-Euro filter (:mod:`fv_runtime.one_euro`) per group of
 parameters, ``beta`` in Hz per (unit / s) of that group (radians, model units, unit-variance
 coefficients).
 """
@@ -14,6 +15,7 @@ from dataclasses import asdict, dataclass, fields
 from typing import Any
 
 from .config import ConfigError
+from .frame_solver import FRAME_SOLVERS
 
 
 @dataclass(frozen=True)
@@ -26,7 +28,13 @@ class TrackConfig:
         presence_threshold: landmark-model face presence under which the track is lost.
         keyframes: frames the identity is fitted on (spread over yaw and pitch).
         keyframe_window: the keyframes are picked among the first this many frames with a face.
-        frame_iterations: Adam steps of each frame's expression-and-pose fit.
+        frame_solver: what fits each frame's expression and pose: ``"gauss-newton"``
+            (Levenberg-Marquardt on the landmark objective in numpy, a few iterations:
+            :mod:`fv_runtime.frame_solver`) or ``"adam"`` (Adam steps of the ``fit_landmarks``
+            graph, the first version's).
+        frame_iterations: that solver's iterations per frame (``None``: its default,
+            :data:`fv_runtime.frame_solver.DEFAULT_ITERATIONS`: 5 Gauss-Newton iterations, 10
+            Adam steps).
         smooth: smooth pose and expression with the One-Euro filter.
         min_cutoff: Hz, the filter's cutoff on a still face (of the pose; of the expression too
             unless ``exp_min_cutoff`` is given).
@@ -48,7 +56,8 @@ class TrackConfig:
     presence_threshold: float = 0.5
     keyframes: int = 5
     keyframe_window: int = 60
-    frame_iterations: int = 10
+    frame_solver: str = FRAME_SOLVERS[0]
+    frame_iterations: int | None = None
     smooth: bool = True
     # tuned by benchmarks/track_tuning.py on its own videos (docs/tracking.md)
     min_cutoff: float = 0.05
@@ -70,8 +79,12 @@ class TrackConfig:
     def __post_init__(self) -> None:
         ints = {"detect_every": (0, 10**6), "keyframes": (1, 64), "keyframe_window": (1, 10**6),
                 "frame_iterations": (1, 10000)}
+        if self.frame_solver not in FRAME_SOLVERS:
+            raise ConfigError(f"frame-solver must be one of {', '.join(FRAME_SOLVERS)}, got {self.frame_solver!r}")
         for name, (lo, hi) in ints.items():
             v = getattr(self, name)
+            if name == "frame_iterations" and v is None:
+                continue
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
                 raise ConfigError(f"{name.replace('_', '-')} must be an integer in [{lo}, {hi}], got {v!r}")
         positive = ("min_cutoff", "d_cutoff")
