@@ -1,12 +1,15 @@
 """Accuracy and speed of ``fv-runtime track`` on held-out synthetic talking heads (issue 18).
 
-    python benchmarks/track_eval.py [--videos 2] [--frames 300] [--fit-every 10] [--out results.json]
+    python benchmarks/track_eval.py [--videos 2] [--frames 300] [--fit-every 10] [--no-eyes] [--out results.json]
 
 Videos: :func:`fv_training.synth.talking_video.make_talking_video`, seeds 1000, 1001, ... (the
 One-Euro tuning of ``benchmarks/track_tuning.py`` uses 2000 on): one random face of the default
 model turning its head +-40 degrees of yaw (+-10 pitch, +-5 roll), talking, smiling and blinking
 (expressions drawn as ARKit weights), then still for the last 2 s; 640 x 480, 30 frames/s, camera
-noise of 3 levels, written as MPEG-4 (``mp4v``) and read back as ``track`` reads a video.
+noise of 3 levels, written as MPEG-4 (``mp4v``) and read back as ``track`` reads a video. The
+faces have eyes (``eyes=True``: the bundle's eyeballs with a known moving gaze, drawn from their
+own random stream, so pose, expression and noise are a seed's as before); ``--no-eyes`` renders
+the videos of the first measurements, with holes for eyes.
 
 Measured, per video and over all of them:
 
@@ -21,11 +24,15 @@ Measured, per video and over all of them:
    fitted expression's vertex offsets (``(exp * exp_std) @ exp_basis``) and the truth's, mm; mean
    and 95th percentile over frames. Both fits are compared on the single-photo fit's frames.
 3. ARKit weight error: mean absolute error over the 52 weights per frame against the weights that
-   made the frame; ``truth's readout`` is the readout of the true expression on the true identity
+   made the frame (with eyes, the eyeLook weights of the true gaze); ``truth's readout`` is the readout of the true expression on the true identity
    (the readout's own error: the floor of any fit's).
 4. Jitter: the mean frame-to-frame motion of the fitted vertices in the camera frame (pose
    applied) on the still segment (its first 10 frames skipped), mm per frame; the truth's is 0.
    Also the yaw's RMS error (degrees) on the moving frames.
+5. Gaze (videos with eyes): per eye and frame the angle between the tracked and the true gaze
+   directions (degrees) on the frames whose eye is open in the truth (ARKit ``eyeBlink`` under
+   0.3), median and 95th percentile, against the single-photo fit's gaze on the same frames (and
+   the rest gaze); frames per second of ``track --no-gaze`` beside ``track`` in the same run.
 
 Not a test. Prints Markdown tables (machine and versions first); ``--out`` writes JSON.
 """
@@ -51,6 +58,8 @@ from fv_runtime.arkit import readout_of
 from fv_runtime.camera import model_to_camera
 from fv_runtime.contract import Names
 from fv_runtime.detect import LANDMARK_SIZE, NoFaceError, detect_landmarks, find_faces, landmarks_to_crop
+from fv_runtime.eyes import gaze_rotation
+from fv_runtime.gaze import eye_look_weights
 from fv_runtime.track import Tracker
 from fv_runtime.track_config import TrackConfig
 from fv_runtime.video_io import open_frames
@@ -58,7 +67,7 @@ from fv_training.synth.synthetic_video import write_video
 from fv_training.synth.talking_video import make_talking_video
 
 log = logging.getLogger("track_eval")
-EVAL_SEED, SETTLE = 1000, 10
+EVAL_SEED, SETTLE, BLINK_LIMIT = 1000, 10, 0.3
 
 
 def machine_info() -> dict:
@@ -80,15 +89,27 @@ class Metrics:
         self.std = a(Names.EXP_STD).astype(np.float32)
         self.basis = a(Names.EXP_BASIS).astype(np.float32)
         self.readout = readout_of(fitter.bundle)
+        self._truth = self.true_weights()
 
     def exp_error_mm(self, exp: np.ndarray, frames: np.ndarray) -> np.ndarray:
         """``[k]`` per frame: mean vertex distance of ``exp [k, n_exp]``'s offsets to the truth's."""
         d = ((np.asarray(exp, np.float32) - self.video.exps[frames]) * self.std) @ self.basis
         return 10 * np.linalg.norm(d.reshape(len(frames), -1, 3), axis=2).mean(1)
 
+    def true_weights(self) -> np.ndarray:
+        """``[n, 52]`` the weights that made the frames; with eyes, the 8 eyeLook weights are the
+        true gaze's (:func:`fv_runtime.gaze.eye_look_weights`: the expression drew none)."""
+        w = self.video.weights.copy()
+        if self.video.gaze is not None:
+            names = list(self.readout.names)
+            for i, g in enumerate(self.video.gaze):
+                for k, v in eye_look_weights(np.array([g, g])).items():
+                    w[i, names.index(k)] = v
+        return w
+
     def arkit_error(self, weights: np.ndarray, frames: np.ndarray) -> np.ndarray:
-        """``[k]`` per frame: mean absolute error of ``weights [k, 52]``."""
-        return np.abs(np.asarray(weights) - self.video.weights[frames]).mean(1)
+        """``[k]`` per frame: mean absolute error of ``weights [k, 52]`` (against :meth:`true_weights`)."""
+        return np.abs(np.asarray(weights) - self._truth[frames]).mean(1)
 
     def truth_readout_error(self) -> np.ndarray:
         neutral = self.model.evaluate(self.video.shape).vertices
@@ -105,6 +126,27 @@ class Metrics:
         """Mean frame-to-frame vertex motion (camera frame, mm) over consecutive ``frames``."""
         v = self.camera_vertices(shape, exp[frames], pose[frames])
         return float(10 * np.linalg.norm(np.diff(v, axis=0), axis=2).mean())
+
+
+def gaze_error_deg(angles: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``[k, 2]`` degrees between the gaze directions of ``angles [k, 2, 2]`` (per eye) and the
+    true ``truth [k, 2]`` (both eyes)."""
+    def direction(a):
+        return np.array([gaze_rotation(*x)[:, 2] for x in np.asarray(a, np.float64).reshape(-1, 2)])
+
+    d = direction(angles).reshape(len(truth), 2, 3)
+    t = direction(truth)[:, None]
+    return np.degrees(np.arccos(np.clip((d * t).sum(-1), -1, 1)))
+
+
+def open_eyes(m: Metrics, frames: np.ndarray) -> np.ndarray:
+    """``[k, 2] bool`` whether each eye is open in the truth (eyeBlink under :data:`BLINK_LIMIT`)."""
+    names = m.readout.names
+    return m.video.weights[np.asarray(frames)][:, [names.index("eyeBlinkLeft"), names.index("eyeBlinkRight")]] < BLINK_LIMIT
+
+
+def record_gaze(r: dict) -> np.ndarray:
+    return np.array([[r["gaze"][n]["yaw"], r["gaze"][n]["pitch"]] for n in ("left", "right")])
 
 
 def still_frames(video) -> np.ndarray:
@@ -172,20 +214,26 @@ def track_errors(m: Metrics, video, recs: list[dict], shape: np.ndarray) -> dict
     full_exp, full_pose = np.zeros((n_frames, exp.shape[1]), np.float32), np.zeros((n_frames, 6))
     full_exp[idx], full_pose[idx] = exp, pose
     moving = [k for k, i in enumerate(idx) if not video.still[i]]
-    return {"faces": int(ok.sum()), "exp": dict(zip(idx.tolist(), m.exp_error_mm(exp, idx))),
+    gaze = {}
+    if video.gaze is not None and all("gaze" in recs[i] for i in idx):
+        err = gaze_error_deg(np.stack([record_gaze(recs[i]) for i in idx]), video.gaze[idx])
+        gaze = {int(i): [float(v) for v in e[o]] for i, e, o in zip(idx, err, open_eyes(m, idx))}
+    return {"faces": int(ok.sum()), "exp": dict(zip(idx.tolist(), m.exp_error_mm(exp, idx))), "gaze": gaze,
             "arkit": dict(zip(idx.tolist(), m.arkit_error(arkit, idx))),
             "jitter_mm": m.jitter_mm(shape, full_exp, full_pose, np.array(still)) if len(still) > 1 else float("nan"),
             "yaw_rms_deg": float(np.degrees(np.sqrt(np.mean((pose[moving, 1] - video.poses[idx[moving], 1]) ** 2))))}
 
 
 def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_frames: int, fit_every: int,
-                   with_overlay: bool, more_iterations: int) -> dict:
-    video = make_talking_video(fitter.model, n_frames, seed=seed)
+                   with_overlay: bool, more_iterations: int, eyes: bool = True) -> dict:
+    video = make_talking_video(fitter.model, n_frames, seed=seed, eyes=eyes)
     path = root / f"talk{seed}.mp4"
     write_video(video, path)
     m = Metrics(fitter, video)
     row = {"seed": seed, "frames": n_frames, "truth_readout_arkit": float(m.truth_readout_error().mean())}
     runs = {"track": {"overlay": False}}
+    if eyes:
+        runs["track_no_gaze"] = {"overlay": False, "gaze": False}
     if more_iterations:
         runs["track_more"] = {"overlay": False, "frame_iterations": more_iterations}
     errors = {}
@@ -207,6 +255,16 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
     row["single_arkit"] = m.arkit_error(s_arkit, both).tolist()
     s_pose = np.stack([singles[i].params["pose"] for i in both])
     row["single_yaw_rms_deg"] = float(np.degrees(np.sqrt(np.mean((s_pose[:, 1] - video.poses[both, 1]) ** 2))))
+    if eyes and errors["track"]["gaze"]:
+        g_both = [i for i in both if singles[i].gaze is not None and i in errors["track"]["gaze"]]
+        open_ = open_eyes(m, np.array(g_both))
+        s_err = gaze_error_deg(np.stack([singles[i].gaze.angles for i in g_both]), video.gaze[g_both])
+        rest = gaze_error_deg(np.zeros((len(g_both), 2, 2)), video.gaze[g_both])
+        row["gaze"] = {"track": [v for vals in errors["track"]["gaze"].values() for v in vals],
+                       "track_on_single": [v for i in g_both for v in errors["track"]["gaze"][i]],
+                       "single": s_err[open_].tolist(), "rest_on_single": rest[open_].tolist(),
+                       "rest": gaze_error_deg(np.zeros((len(video.gaze), 2, 2)), video.gaze)[
+                           open_eyes(m, np.arange(len(video.gaze)))].tolist()}
     for name, e in errors.items():
         row[name].update(exp_mm=[float(v) for v in e["exp"].values()], arkit=[float(v) for v in e["arkit"].values()],
                          exp_mm_on_single=[float(e["exp"][i]) for i in both],
@@ -234,6 +292,8 @@ def print_tables(info: dict, rows: list[dict]) -> None:
         return np.concatenate([r[key] if sub is None else r[key][sub] for r in rows])
 
     label = {"track": f"`track --no-overlay` ({TrackConfig().frame_iterations} steps)"}
+    if "track_no_gaze" in rows[0]:
+        label["track_no_gaze"] = "`track --no-overlay --no-gaze`"
     if "track_more" in rows[0]:
         label["track_more"] = f"`track --no-overlay --frame-iterations {rows[0]['track_more']['frame_iterations_used']}`"
     print("| what runs on each frame | frames/s |")
@@ -259,6 +319,18 @@ def print_tables(info: dict, rows: list[dict]) -> None:
     print(f"| single-photo fit per frame | the same {n_single} | {mean_p95(cat('single_exp_mm'))} | "
           f"{mean_p95(cat('single_arkit'))} | {mean('single_yaw_rms_deg'):.2f} | |")
     print(f"| the truth's own readout | all | 0 | {mean('truth_readout_arkit'):.3f} | | |")
+    if all("gaze" in r for r in rows):
+        def med_p95(key):
+            v = cat("gaze", key)
+            return f"{np.median(v):.2f} / {np.percentile(v, 95):.2f}"
+
+        print("\n| gaze (open eyes) | eyes x frames | error, deg (median / p95) |")
+        print("|---|---|---|")
+        print(f"| `track` | all {len(cat('gaze', 'track'))} | {med_p95('track')} |")
+        print(f"| `track` | the single fit's {len(cat('gaze', 'single'))} | {med_p95('track_on_single')} |")
+        print(f"| single-photo fit (`fit`) per frame | the same {len(cat('gaze', 'single'))} | {med_p95('single')} |")
+        print(f"| the rest gaze (0, 0) | the same | {med_p95('rest_on_single')} |")
+        print(f"| the rest gaze (0, 0) | all | {med_p95('rest')} |")
     print("\nStill-head jitter per video (mm/frame): " + ", ".join(format(r["track"]["jitter_mm"], ".3f") for r in rows))
 
 
@@ -269,6 +341,8 @@ def main() -> int:
     ap.add_argument("--fit-every", type=int, default=10, help="the single-photo fit runs on every N-th frame")
     ap.add_argument("--more-iterations", type=int, default=30,
                     help="also track with this many frame iterations (0: not)")
+    ap.add_argument("--no-eyes", dest="eyes", action="store_false",
+                    help="the videos without eyes (the first measurements'): no gaze is measured")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
@@ -276,7 +350,7 @@ def main() -> int:
     single = Fitter(fitter.bundle, FitConfig(stages="base"))
     with tempfile.TemporaryDirectory() as tmp:
         rows = [evaluate_video(fitter, single, Path(tmp), EVAL_SEED + k, args.frames, args.fit_every, k == 0,
-                               args.more_iterations) for k in range(args.videos)]
+                               args.more_iterations, args.eyes) for k in range(args.videos)]
     for r in rows:
         if "track_more" in r:
             r["track_more"]["frame_iterations_used"] = args.more_iterations

@@ -329,7 +329,7 @@ class Tracker:
                         arkit = with_eye_look(arkit, gaze[0])
                     record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
                                           result.landmark_error(), report.loss_end,
-                                          None if gaze is None else gaze_record(*gaze))
+                                          None if gaze is None else gaze_record(*gaze, c.blink_openness))
                     overlay = None
                     if c.overlay:
                         vertices = fitter.model.evaluate(identity.shape, exp_out).vertices

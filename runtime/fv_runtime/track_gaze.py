@@ -118,16 +118,25 @@ class GazeTracker:
 
     def __call__(self, eyes: tuple[EyeLandmarks, EyeLandmarks], pose: np.ndarray, camera: np.ndarray,
                  seconds: float) -> tuple[GazeFit, np.ndarray]:
-        """The gaze of one frame: ``(GazeFit with the smoothed angles, open [2] bool)`` from its
+        """The gaze of one frame: ``(GazeFit with the smoothed angles, openness [2])`` from its
         eyes (the iris model's points), the frame's smoothed head ``pose [6]`` and ``camera [3]``
         at time ``seconds``."""
-        p = self.placed
         target = np.array([e.centre + 0.5 for e in eyes])  # OpenCV indices -> continuous pixels
-        radius = np.array([max(e.radius, 0.5) for e in eyes])
-        is_open = np.array([eye_openness(e) >= self.blink_openness for e in eyes])
+        radius = np.array([e.radius for e in eyes])
+        openness = np.array([eye_openness(e) for e in eyes])
+        return self.update(target, radius, openness, pose, camera, seconds, eyes), openness
+
+    def update(self, target: np.ndarray, radius: np.ndarray, openness: np.ndarray, pose: np.ndarray,
+               camera: np.ndarray, seconds: float, eyes=None) -> GazeFit:
+        """:meth:`__call__` from the iris model's centres ``target [2, 2]`` (continuous pixels),
+        iris radii ``radius [2]`` (pixels) and :func:`eye_openness` ``[2]`` (what
+        ``params.jsonl`` records, so a track's gaze can be replayed with other settings)."""
+        p = self.placed
+        target = np.asarray(target, np.float64)
+        radius = np.maximum(np.asarray(radius, np.float64), 0.5)
         angles = np.zeros((N_EYES, 2))
         for e in range(N_EYES):
-            if is_open[e]:
+            if openness[e] >= self.blink_openness:
                 raw = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e], PIXEL_SIGMA_IRIS * radius[e])
                 angles[e] = self.filters[e](raw, seconds) if self.smooth else raw
             else:
@@ -138,14 +147,16 @@ class GazeTracker:
         self._last = angles.copy()
         fitted = np.array([iris_residuals(angles[e], p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e])[0]
                            for e in range(N_EYES)]) + target
-        return GazeFit(angles=angles, iris_target=target, iris_fitted=fitted, iris_radius=radius, eyes=tuple(eyes),
-                       placed=p), is_open
+        return GazeFit(angles=angles, iris_target=target, iris_fitted=fitted, iris_radius=radius,
+                       eyes=None if eyes is None else tuple(eyes), placed=p)
 
 
-def gaze_record(gaze: GazeFit, is_open: np.ndarray) -> dict:
+def gaze_record(gaze: GazeFit, openness: np.ndarray, blink_openness: float) -> dict:
     """``params.jsonl``'s ``gaze`` of a frame: :meth:`~fv_runtime.gaze.GazeFit.as_dict` (fit's
-    ``params.json`` form) with ``open`` per eye (``false``: closed, its angles held or at rest)."""
+    ``params.json`` form) with, per eye, ``open`` (``false``: closed, its angles held or at
+    rest), ``openness`` (:func:`eye_openness`) and ``iris_radius_px`` (the iris model's)."""
     out = gaze.as_dict()
     for e, name in enumerate(out):
-        out[name]["open"] = bool(is_open[e])
+        out[name].update(open=bool(openness[e] >= blink_openness), openness=round(float(openness[e]), 4),
+                         iris_radius_px=round(float(gaze.iris_radius[e]), 3))
     return out

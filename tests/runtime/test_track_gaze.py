@@ -59,7 +59,8 @@ def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
     for r, row in zip(records, rows):
         g = r["gaze"]
         for name in ("left", "right"):
-            assert set(g[name]) == {"yaw", "pitch", "iris_px", "error_px", "open"}
+            assert set(g[name]) == {"yaw", "pitch", "iris_px", "error_px", "open", "openness", "iris_radius_px"}
+            assert g[name]["open"] == (g[name]["openness"] >= TrackConfig().blink_openness)
             assert abs(g[name]["yaw"]) <= 50 and abs(g[name]["pitch"]) <= 50
         cells = [float(row[c]) for c in EYE_COLUMNS]
         np.testing.assert_allclose(cells, eye_angles_rad(g), atol=2e-6)
@@ -121,8 +122,8 @@ def test_gaze_tracker_fits_filters_and_holds_or_rests_a_closed_eye(fitter, rng):
         return tuple(_eye(iris[e], openness) for e in range(2))
 
     truth = rng.uniform(-20, 20, (2, 2))
-    first, is_open = tracker(eyes_at(truth), pose, camera, 0.0)
-    assert is_open.all()
+    first, openness = tracker(eyes_at(truth), pose, camera, 0.0)
+    np.testing.assert_allclose(openness, 0.3, atol=0.02)
     target = model_to_screen(placed.iris_points(truth), pose, camera)[:, :2]
     for e in range(2):  # the first frame passes the filter unchanged: fit_eye's own answer
         raw = fit_eye(placed.centres[e], placed.scales[e], placed.iris[e], pose, camera, target[e],
@@ -133,8 +134,8 @@ def test_gaze_tracker_fits_filters_and_holds_or_rests_a_closed_eye(fitter, rng):
     second, _ = tracker(eyes_at(np.zeros((2, 2))), pose, camera, 1 / 30)
     assert np.all(np.abs(second.angles) < np.abs(first.angles) + 1e-9) and np.abs(second.angles).max() > 0.5
     # a closed eye keeps the previous angles
-    held, is_open = tracker(eyes_at(rng.uniform(-20, 20, (2, 2)), openness=0.02), pose, camera, 2 / 30)
-    assert not is_open.any() and tracker.closed_frames.tolist() == [1, 1]
+    held, openness = tracker(eyes_at(rng.uniform(-20, 20, (2, 2)), openness=0.02), pose, camera, 2 / 30)
+    assert (openness < tracker.blink_openness).all() and tracker.closed_frames.tolist() == [1, 1]
     np.testing.assert_array_equal(held.angles, second.angles)
     rest = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, blink="rest")
     rest(eyes_at(truth), pose, camera, 0.0)
