@@ -16,7 +16,8 @@ Measured, per video and over all of them:
 1. Speed, frames per second on this machine: ``Tracker.run`` (what ``fv-runtime track`` runs:
    landmarks tracked, the refiner, the per-frame fit, ARKit readout, quality, writing) without and
    with ``overlay.mp4`` (its per-frame pass, and the whole command with the keyframe pass and the
-   identity fit), and with ``--more-iterations`` frame iterations; the single-photo fit ``Fitter.fit_image`` (``stages="base"``: detection, 100
+   identity fit), with ``--frame-solver adam`` (the first version's per-frame solver, 10 Adam steps) and
+   with ``--more-iterations`` Adam steps; the single-photo fit ``Fitter.fit_image`` (``stages="base"``: detection, 100
    landmark and 20 photometric steps) run on every ``--fit-every``-th frame; MediaPipe alone (the
    floor): the detector and the landmark model on every frame, and the landmark model on the
    previous frame's crop (tracked).
@@ -60,6 +61,7 @@ from fv_runtime.contract import Names
 from fv_runtime.detect import LANDMARK_SIZE, NoFaceError, detect_landmarks, find_faces, landmarks_to_crop
 from fv_runtime.eyes import gaze_rotation
 from fv_runtime.gaze import eye_look_weights
+from fv_runtime.frame_solver import DEFAULT_ITERATIONS
 from fv_runtime.track import Tracker
 from fv_runtime.track_config import TrackConfig
 from fv_runtime.video_io import open_frames
@@ -231,11 +233,11 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
     write_video(video, path)
     m = Metrics(fitter, video)
     row = {"seed": seed, "frames": n_frames, "truth_readout_arkit": float(m.truth_readout_error().mean())}
-    runs = {"track": {"overlay": False}}
+    runs = {"track": {"overlay": False}, "track_adam": {"overlay": False, "frame_solver": "adam"}}
     if eyes:
         runs["track_no_gaze"] = {"overlay": False, "gaze": False}
     if more_iterations:
-        runs["track_more"] = {"overlay": False, "frame_iterations": more_iterations}
+        runs["track_more"] = {"overlay": False, "frame_solver": "adam", "frame_iterations": more_iterations}
     errors = {}
     for name, options in runs.items():
         row[name], recs, shape = track_fits(fitter, path, root / f"{name}{seed}", **options)
@@ -291,11 +293,14 @@ def print_tables(info: dict, rows: list[dict]) -> None:
     def cat(key, sub=None):
         return np.concatenate([r[key] if sub is None else r[key][sub] for r in rows])
 
-    label = {"track": f"`track --no-overlay` ({TrackConfig().frame_iterations} steps)"}
+    solver = TrackConfig().frame_solver
+    label = {"track": f"`track --no-overlay` ({DEFAULT_ITERATIONS[solver]} {solver} iterations)",
+             "track_adam": f"`track --no-overlay --frame-solver adam` ({DEFAULT_ITERATIONS['adam']} steps)"}
     if "track_no_gaze" in rows[0]:
         label["track_no_gaze"] = "`track --no-overlay --no-gaze`"
     if "track_more" in rows[0]:
-        label["track_more"] = f"`track --no-overlay --frame-iterations {rows[0]['track_more']['frame_iterations_used']}`"
+        label["track_more"] = (f"`track --no-overlay --frame-solver adam --frame-iterations "
+                               f"{rows[0]['track_more']['frame_iterations_used']}`")
     print("| what runs on each frame | frames/s |")
     print("|---|---|")
     print(f"| MediaPipe detector + landmark model (the floor) | {mean('floor', 'detect_fps'):.1f} |")
@@ -340,7 +345,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=300)
     ap.add_argument("--fit-every", type=int, default=10, help="the single-photo fit runs on every N-th frame")
     ap.add_argument("--more-iterations", type=int, default=30,
-                    help="also track with this many frame iterations (0: not)")
+                    help="also track with this many Adam steps per frame (0: not)")
     ap.add_argument("--no-eyes", dest="eyes", action="store_false",
                     help="the videos without eyes (the first measurements'): no gaze is measured")
     ap.add_argument("--out", type=Path, default=None)

@@ -43,7 +43,7 @@ TRACK_OPTIONS = (
     ("--keyframes", int, "K", "frames the identity is fitted on, spread over yaw and pitch (default 5)"),
     ("--keyframe-window", int, "N", "pick the keyframes among the first N frames with a face (default 60)"),
     ("--frame-solver", str, "NAME", "what fits each frame's expression and pose: gauss-newton (default) or adam"),
-    ("--frame-iterations", int, "N", "iterations of that fit (default 5 gauss-newton iterations, 10 adam steps)"),
+    ("--frame-iterations", int, "N", "iterations of that fit (default 2 gauss-newton iterations, 10 adam steps)"),
     ("--fps", float, "F", "frames per second (default: the video's; a folder of frames: 30)"),
 )
 

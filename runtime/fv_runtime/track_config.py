@@ -33,7 +33,7 @@ class TrackConfig:
             :mod:`fv_runtime.frame_solver`) or ``"adam"`` (Adam steps of the ``fit_landmarks``
             graph, the first version's).
         frame_iterations: that solver's iterations per frame (``None``: its default,
-            :data:`fv_runtime.frame_solver.DEFAULT_ITERATIONS`: 5 Gauss-Newton iterations, 10
+            :data:`fv_runtime.frame_solver.DEFAULT_ITERATIONS`: 2 Gauss-Newton iterations, 10
             Adam steps).
         smooth: smooth pose and expression with the One-Euro filter.
         min_cutoff: Hz, the filter's cutoff on a still face (of the pose; of the expression too
