@@ -62,3 +62,35 @@ def test_the_head_turns_and_sways_then_holds_still(video):
 def test_a_bundle_without_an_arkit_readout_or_a_bad_size_is_refused(model):
     with pytest.raises(ValueError, match="32 x 32"):
         make_talking_video(model, 3, 16, 16)
+
+
+def test_eyes_add_a_known_moving_gaze_and_change_nothing_else(model, video):
+    from fv_runtime.camera import model_to_screen
+    from fv_runtime.eyes import eye_model_of
+    from fv_training.synth.talking_video import gaze_path
+
+    eyed = make_talking_video(model, N, W, H, seed=5, still_from=0.6, ease_s=0.2, period_s=1.0, noise=2.0, eyes=True)
+    assert video.gaze is None and eyed.gaze.shape == (N, 2)
+    for name in ("poses", "exps", "weights", "still"):  # the gaze has its own random stream
+        np.testing.assert_array_equal(getattr(eyed, name), getattr(video, name))
+    changed = np.abs(eyed.frames.astype(int) - video.frames).sum(-1) > 30
+    assert changed.any(axis=(1, 2)).mean() > 0.8  # the eyes are drawn on (nearly) every frame
+    # only where the eyeballs project (within a pixel of their outline)
+    placed = eye_model_of(model.bundle).place(model.evaluate(video.shape).vertices)
+    for i in range(N):
+        ys, xs = np.nonzero(changed[i])
+        centres = model_to_screen(placed.centres, video.poses[i], video.camera)[:, :2]
+        ball = model_to_screen(placed.vertices(np.array([eyed.gaze[i]] * 2)).reshape(-1, 3), video.poses[i],
+                               video.camera)[:, :2].reshape(2, -1, 2)
+        radius = np.linalg.norm(ball - centres[:, None], axis=2).max()
+        d = np.min(np.linalg.norm(np.stack([xs, ys], 1)[:, None] - centres[None], axis=2), axis=1)
+        assert (d < radius + 1.5).all(), (d.max(), radius)
+    # the gaze holds still on the still segment and stays in its range
+    assert np.ptp(eyed.gaze[eyed.still], axis=0).max() == 0
+    t = np.arange(3000) / 30.0
+    path = gaze_path(t, np.random.default_rng(1))
+    assert np.abs(path[:, 0]).max() <= 20 and np.abs(path[:, 1]).max() <= 12
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) * 30
+    assert speed.max() > 150  # saccades
+    assert ((speed > 2) & (speed < 60)).mean() > 0.1  # and smooth pursuit
+    assert (speed < 1e-9).mean() > 0.2  # and fixations
