@@ -138,7 +138,8 @@ class FrameObjective:
                        np.stack([zero, -f / d, -f * cam[:, 1] / d ** 2], 1),
                        np.broadcast_to([0.0, 0.0, -1.0], cam.shape)], 1)
         turned = np.einsum("kij,lj->lik", euler_derivatives(pose[:3]), points)  # [L, 3, 3 angles]: dR_k X
-        j3 = np.empty((count, 3, n + 6))
+        j = np.zeros((len(r), n + 6))
+        j3 = j[:3 * count].reshape(count, 3, n + 6)  # a view: the landmarks' rows
         j3[:, :, :n] = (dq @ rot) @ self.basis  # through the model point X = X0 + B exp
         j3[:, :, n:n + 3] = dq @ turned
         j3[:, :, n + 3:] = dq
@@ -146,8 +147,6 @@ class FrameObjective:
         jm = self._mean_depth(jd)
         j3[:, 2] = f * (jd / m - d[:, None] * jm[None] / m ** 2)  # the relative depth rel
         j3 *= self.scale[:, :, None]
-        j = np.zeros((len(r), n + 6))
-        j[:3 * count] = j3.reshape(3 * count, n + 6)
         j[3 * count:, :n] = self.c * np.eye(n)
         return r, j
 
