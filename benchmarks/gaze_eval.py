@@ -25,6 +25,7 @@ photometric term; ``--iris-tint T`` recolours each photo's iris by per-channel f
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import logging
 import sys
 import time
@@ -163,7 +164,7 @@ def main(argv=None) -> int:
                          "iris_rel": float(np.linalg.norm(g.iris_target[e] - iris_true[e]) / iris_radius[e]),
                          "head_yaw": float(np.degrees(face.pose[1]))})
         if args.picture is not None and len(pictures) < 4:
-            pictures.append((image, result, iris_true))
+            pictures.append((image, dataclasses.replace(result, gaze=refined), iris_true))
     wall = time.perf_counter() - t0
 
     def table(sel, what):
@@ -196,8 +197,9 @@ def main(argv=None) -> int:
 
 
 def write_picture(path: Path, pictures, bundle) -> None:
-    """Per face: the photo's eye region, and the fitted eyes rendered over it (the preview's
-    textured panel cropped the same way); the iris model's centres (red) and the truth (green)."""
+    """Per face: the photo's eye region, and the fitted eyes (the photometric refinement's gaze)
+    rendered over it (the preview's textured panel cropped the same way); the iris model's centres
+    (red) and the truth (green)."""
     import cv2
 
     from fv_runtime.fit_outputs import make_preview, unwrap_texture

@@ -418,6 +418,15 @@ def observe_eye(image_rgb: np.ndarray, geom: EyeGeometry, face_camera: np.ndarra
     return geom, obs, rgb
 
 
+def _blurred(geom: EyeGeometry, obs: EyeObservation, window: np.ndarray, blur: float):
+    """``(geom, obs)`` with the texture and the photo blurred by ``blur`` window pixels (as they are for 0)."""
+    if blur <= 0:
+        return geom, obs
+    ij = np.floor(obs.xy).astype(np.int64)
+    rgb = cv2.GaussianBlur(window, (0, 0), blur)[ij[:, 1], ij[:, 0]]
+    return replace(geom, texture=cv2.GaussianBlur(geom.texture, (0, 0), blur * TEXELS_PER_PX)), replace(obs, rgb=rgb)
+
+
 def refine_gaze(bundle, image_rgb: np.ndarray, gaze: GazeFit, face_vertices: np.ndarray, face_triangles: np.ndarray,
                 pose: np.ndarray, camera: np.ndarray, light: np.ndarray | None = None,
                 config: PhotoGazeConfig | None = None, impl: str = "egl") -> GazeFit:
@@ -450,14 +459,8 @@ def refine_gaze(bundle, image_rgb: np.ndarray, gaze: GazeFit, face_vertices: np.
         if seen is None:
             log.debug("eye %d: the opening shows too little eyeball; the iris step's gaze stands", e)
             continue
-        geom_e, obs_e, window = seen
-        for blur in (*config.coarse_blur, 0.0):  # coarse to fine: texture and photo blurred, then as they are
-            g_b, o_b = geom_e, obs_e
-            if blur > 0:
-                g_b = replace(geom_e, texture=cv2.GaussianBlur(geom_e.texture, (0, 0), blur * TEXELS_PER_PX))
-                rgb = cv2.GaussianBlur(window, (0, 0), blur)
-                ij = np.floor(obs_e.xy).astype(np.int64)
-                o_b = replace(obs_e, rgb=rgb[ij[:, 1], ij[:, 0]])
+        stages = [_blurred(*seen, blur) for blur in (*config.coarse_blur, 0.0)]  # coarse to fine
+        for g_b, o_b in stages:
             angles[e], _ = refine_eye(g_b, o_b, angles[e], config, impl)
     fitted = np.array([iris_residuals(angles[e], gaze.placed.centres[e], gaze.placed.scales[e], gaze.placed.iris[e],
                                       pose, camera, gaze.iris_target[e])[0] for e in range(N_EYES)]) + gaze.iris_target
