@@ -53,7 +53,8 @@ class FitConfig:
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
         gaze_photometric: refine the gaze after the iris step by comparing the rendered eyeballs
             with the photo inside the eye openings (:mod:`fv_runtime.gaze_photometric`,
-            docs/eyes.md); only with a bundle's eyes.
+            docs/eyes.md; on: 14.9 -> 5.6 degrees median on benchmarks/gaze_eval.py); only with a
+            bundle's eyes and iris model.
     """
 
     seed: int = 0
@@ -86,7 +87,7 @@ class FitConfig:
     lr_noise: float = 0.05
     w_noise: float = 1e-4
     impl: str = "egl"
-    gaze_photometric: bool = False
+    gaze_photometric: bool = True
 
     def __post_init__(self) -> None:
         ints = {"seed": (0, 2**32 - 1), "landmark_iterations": (1, 100000), "rigid_iterations": (0, 100000),
