@@ -76,6 +76,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="how far to fit: base (phase 1), detail (+ G_detail) or exp (+ G_exp; default: all the bundle has)")
     p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
                    help="fit to MediaPipe's landmarks as they are, without the bundle's landmark refiner")
+    p.add_argument("--no-gaze-photometric", dest="gaze_photometric", action="store_false", default=None,
+                   help="the gaze from the iris model alone, without the photometric refinement (docs/eyes.md)")
     p.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
                    help="fit on a Ray cluster (pip install fv[ray]; docs/ray.md): ADDRESS of its head, or none to "
                         "start a local one; resumable, failures in OUT/failures.json. Put it after the images")
@@ -173,6 +175,7 @@ def fit_options(args: argparse.Namespace) -> tuple[FitConfig, tuple[str, ...]]:
     from .fit_outputs import check_formats
 
     config = FitConfig.from_options(impl=args.impl, refine_landmarks=args.refine_landmarks, stages=args.stages,
+                                    gaze_photometric=args.gaze_photometric,
                                     **{k: getattr(args, k) for k in FIT_OPTIONS})
     try:
         formats = check_formats(f.strip() for f in args.formats.split(",") if f.strip())

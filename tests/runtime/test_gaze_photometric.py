@@ -187,3 +187,11 @@ def test_the_detail_row_shows_the_eyes(example_fits):
     row = [changed[128:, k * 128:(k + 1) * 128].sum() for k in range(4)]
     assert min(row) > 20, row
     assert all(c < 0.05 * 128 * 128 for c in row), row  # the openings only, not the face
+
+
+def test_fit_cli_turns_the_refinement_off():
+    from fv_runtime.cli import build_parser, fit_options
+
+    parser = build_parser()
+    assert fit_options(parser.parse_args(["fit", "x.jpg"]))[0].gaze_photometric is True
+    assert fit_options(parser.parse_args(["fit", "x.jpg", "--no-gaze-photometric"]))[0].gaze_photometric is False
