@@ -70,9 +70,9 @@ class TrackConfig:
     fps: float | None = None
     overlay: bool = True
     gaze: bool = True
-    # tuned by benchmarks/track_eval.py --tune-gaze on its tuning seeds (docs/tracking.md)
-    gaze_min_cutoff: float = 1.0
-    gaze_beta: float = 0.05
+    # chosen by benchmarks/gaze_tuning.py on its tuning seeds (docs/tracking.md)
+    gaze_min_cutoff: float = 0.5
+    gaze_beta: float = 0.0
     blink: str = "hold"
     blink_openness: float = 0.12
 
