@@ -12,7 +12,9 @@ machine's other jobs only ever add time):
 - the frame fit's set-up: ``Fitter.prepare_view`` (resamples the frame, as before) against
   ``Fitter.landmark_targets`` (geometry only); the landmark points from the whole mesh
   (``FaceModel.evaluate``) against :class:`fv_runtime.track.IdentityLandmarks`; ``solvePnP``;
-- the landmark stage's Adam steps (``frame_iterations``, one ``fit_landmarks`` graph run each);
+- the frame fit: with the first version's 10 Adam steps (one ``fit_landmarks`` graph run each,
+  also timed alone) against the default Gauss-Newton solver's iterations (one residual and
+  Jacobian evaluation each, also timed alone; :mod:`fv_runtime.frame_solver`);
 - the ARKit readout; the quality block;
 - the overlay: the whole frame rendered and blended with numpy (before) against the mesh's
   bounding box at scale 1 and at :data:`~fv_runtime.track_outputs.OVERLAY_SCALE` (now), and the
@@ -42,6 +44,7 @@ from fv_runtime.contract import Names
 from fv_runtime.detect import LANDMARK_SIZE, detect_landmarks, landmarks_to_crop
 from fv_runtime.face_tracking import LandmarkTracker
 from fv_runtime.fitting import initial_pose
+from fv_runtime.frame_solver import DEFAULT_ITERATIONS, FrameObjective, linear_landmarks
 from fv_runtime.quality import assess_quality
 from fv_runtime.refine import refine_landmarks
 from fv_runtime.render import render_colours, vertex_normals
@@ -52,6 +55,7 @@ from fv_runtime.video_io import OverlayWriter
 from fv_training.synth.talking_video import make_talking_video
 
 log = logging.getLogger("track_profile")
+ADAM, GAUSS_NEWTON = DEFAULT_ITERATIONS["adam"], DEFAULT_ITERATIONS["gauss-newton"]
 
 
 def full_frame_overlay(rgb, vertices, pose, camera, triangles):
@@ -106,8 +110,14 @@ def profile(fitter: Fitter, video, repeat: int, tmp: Path) -> dict[str, float]:
         target, depth, cam = fitter.landmark_targets(face, *size)
         feeds = fitter.landmark_feeds(target, depth, cam)
         p = {"shape": points.shape, "exp": prev, "pose": np.zeros(6, np.float32)}
-        for _ in range(cfg.frame_iterations):
+        for _ in range(ADAM):
             fitter.landmark_gradient(feeds, p)
+
+    def jacobian_only(it):
+        _, face, (params, _), prev = it
+        target, depth, cam = fitter.landmark_targets(face, *size)
+        objective = FrameObjective(*linear_landmarks(points), fitter.landmark_feeds(target, depth, cam), points.shape)
+        objective.residuals(np.concatenate([prev, params["pose"]]).astype(np.float64))
 
     steps = {
         "landmark model (tracked crop)": lambda it: detect_landmarks(
@@ -121,9 +131,12 @@ def profile(fitter: Fitter, video, repeat: int, tmp: Path) -> dict[str, float]:
         "solvePnP start": lambda it: initial_pose(points.points(it[3])[use],
                                                   fitter.landmark_targets(it[1], *size)[0][use],
                                                   fitter.landmark_targets(it[1], *size)[2]),
-        f"{cfg.frame_iterations} fit_landmarks graph runs": stage_only,
-        f"whole frame fit (fit_frame, {cfg.frame_iterations} steps)": lambda it: fit_frame(
-            fitter, it[1], size, points, it[3], cfg.frame_iterations),
+        f"{ADAM} fit_landmarks graph runs": stage_only,
+        f"whole frame fit (fit_frame, {ADAM} Adam steps: before)": lambda it: fit_frame(
+            fitter, it[1], size, points, it[3], ADAM, solver="adam"),
+        "Gauss-Newton: one residual and Jacobian evaluation": jacobian_only,
+        f"whole frame fit (fit_frame, {GAUSS_NEWTON} Gauss-Newton iterations: now)": lambda it: fit_frame(
+            fitter, it[1], size, points, it[3], GAUSS_NEWTON, solver="gauss-newton"),
         "ARKit readout": lambda it: readout.weights(it[2][0]["exp"], coefficients=coefficients),
         "mesh for the overlay (FaceModel.evaluate)": lambda it: fitter.model.evaluate(shape, it[2][0]["exp"]),
         "overlay: whole frame, numpy blend (before)": lambda it: full_frame_overlay(

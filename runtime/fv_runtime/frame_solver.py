@@ -41,9 +41,11 @@ DEFAULT_ITERATIONS = {"gauss-newton": 2, "adam": 10}
 EPS = 1e-8  # the graph's (fv_export.fit_losses.EPS): T = sum(lm_weight) + EPS
 LAMBDA_START, LAMBDA_DOWN, LAMBDA_UP = 1e-3, 0.3, 10.0  # Marquardt damping: start, on success, on failure
 CONVERGED = 1e-7  # stop when an accepted step lowers the loss by less than this fraction
-#: rows per product in :func:`gram`: OpenBLAS runs a product of fewer than about 65536 x 4
-#: multiply-adds on one thread; one 1,468 x 70 product runs threaded, and threads waiting on
-#: cores that other work holds (the tracker's landmark thread, other jobs) made it 10x slower
+#: rows per product in :func:`normal_equations`: OpenBLAS runs a matrix product of fewer than
+#: 65536 x 4 multiply-adds (and a matrix-vector one of fewer than 2304 x 4) on one thread; one
+#: 1,468 x 70 product runs threaded, and threads waiting on cores that other work holds (the
+#: tracker's landmark thread, other jobs) made it up to 10x slower. The other products here
+#: avoid BLAS (``einsum``) or stay small.
 GRAM_ROWS = 48
 
 
@@ -61,13 +63,15 @@ def linear_landmarks(landmarks) -> tuple[np.ndarray, np.ndarray]:
     return neutral, np.ascontiguousarray(basis.transpose(1, 2, 0))
 
 
-def gram(j: np.ndarray) -> np.ndarray:
-    """``j.T @ j`` of ``j [k, n]`` (float64), summed over blocks of :data:`GRAM_ROWS` rows."""
-    h = np.zeros((j.shape[1], j.shape[1]))
+def normal_equations(j: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(j.T @ j [n, n], j.T @ r [n])`` of ``j [k, n]``, ``r [k]`` (float64), summed over blocks
+    of :data:`GRAM_ROWS` rows (each product on one thread)."""
+    h, g = np.zeros((j.shape[1], j.shape[1])), np.zeros(j.shape[1])
     for start in range(0, len(j), GRAM_ROWS):
         block = j[start:start + GRAM_ROWS]
         h += block.T @ block
-    return h
+        g += block.T @ r[start:start + GRAM_ROWS]
+    return h, g
 
 
 def euler_derivatives(angles: np.ndarray) -> np.ndarray:
@@ -107,7 +111,8 @@ class FrameObjective:
         self.depth_target = z - (z * w).sum() / total
         self.camera = np.asarray(feeds["camera"], np.float64)
         # [L, 3]: the residuals' scales, sqrt(w_lms w_i / T) for u and v, sqrt(w_depth w_i / T) for rel
-        self.scale = np.sqrt(np.stack([float(feeds["w_lms"]) * self.weight] * 2 + [float(feeds["w_depth"]) * self.weight], 1))
+        w_lms, w_depth = float(feeds["w_lms"]), float(feeds["w_depth"])
+        self.scale = np.sqrt(np.stack([w_lms * self.weight, w_lms * self.weight, w_depth * self.weight], 1))
         self.c = np.sqrt(float(feeds["w_exp"]))
         s = np.asarray(shape, np.float64)
         self.constant = float(feeds["w_shape"]) * float(s @ s)
@@ -116,7 +121,7 @@ class FrameObjective:
         """``(r [3L + n_exp], J [3L + n_exp, n_exp + 6] or None)`` at ``x`` (float64); the loss is
         ``|r|^2 +`` :attr:`constant`, its gradient ``2 J^T r``."""
         e, pose = x[:self.n_exp], x[self.n_exp:]
-        points = self.neutral + self.basis @ e  # [L, 3] model frame
+        points = self.neutral + np.einsum("lke,e->lk", self.basis, e)  # [L, 3] model frame
         rot = euler_to_matrix(pose[:3])
         cam = points @ rot.T + pose[3:]
         f, cx, cy = self.camera
@@ -152,7 +157,7 @@ class FrameObjective:
 
     def _mean_depth(self, d: np.ndarray) -> np.ndarray:
         """The graph's weighted mean over landmarks (axis 0), ``sum(w d) / (sum(w) + 1e-8)``."""
-        return np.tensordot(self.weight, d, axes=(0, 0))
+        return np.einsum("l,l...->...", self.weight, d)
 
     def loss(self, exp: np.ndarray, pose: np.ndarray) -> float:
         """The graph's loss at ``exp [n_exp]``, ``pose [6]``."""
@@ -168,11 +173,12 @@ class FrameObjective:
 
 def solve_frame(objective: FrameObjective, params: dict[str, np.ndarray], iterations: int) -> StageReport:
     """Levenberg-Marquardt over ``params["exp"]`` and ``params["pose"]`` (updated in place, float32)
-    from their values: each of the ``iterations`` evaluates one candidate (residuals and Jacobian)
-    and keeps it when it lowers the loss (the damping falls), else raises the damping and solves
-    again from the best point; it stops early when an accepted step lowers the loss by less than
-    :data:`CONVERGED` of it. Returns the report (``name`` the graph whose objective it
-    minimises; ``history`` the loss of every evaluated point, the start first)."""
+    from their values: each of the ``iterations`` evaluates one candidate (residuals, and the
+    Jacobian unless it is the last) and keeps it when it lowers the loss (the damping falls),
+    else raises the damping and solves again from the best point; it stops early when an
+    accepted step lowers the loss by less than :data:`CONVERGED` of it. Returns the report
+    (``name`` the graph whose objective it minimises; ``history`` the loss of every evaluated
+    point, the start first)."""
     t0 = time.perf_counter()
     n = objective.n_exp
     x = np.concatenate([params["exp"], params["pose"]]).astype(np.float64)
@@ -183,7 +189,7 @@ def solve_frame(objective: FrameObjective, params: dict[str, np.ndarray], iterat
         stopped = "non-finite loss or Jacobian at the start"
     lam = LAMBDA_START
     while not stopped and len(history) <= iterations:
-        h, g = gram(j), j.T @ r
+        h, g = normal_equations(j, r)
         damping = lam * (np.diag(h) + 1e-9 * np.trace(h) / len(h))
         try:
             step = np.linalg.solve(h + np.diag(damping), -g)
@@ -191,10 +197,11 @@ def solve_frame(objective: FrameObjective, params: dict[str, np.ndarray], iterat
             stopped = f"singular system at step {len(history)}"
             break
         x_new = x + step
-        r_new, j_new = objective.residuals(x_new)
+        last = len(history) == iterations  # no step follows: its Jacobian is not needed
+        r_new, j_new = objective.residuals(x_new, jacobian=not last)
         loss_new = float(r_new @ r_new) + objective.constant
         history.append(loss_new)
-        if np.isfinite(loss_new) and np.isfinite(j_new).all() and loss_new < loss:
+        if np.isfinite(loss_new) and (last or np.isfinite(j_new).all()) and loss_new < loss:
             gain = (loss - loss_new) / max(loss, 1e-30)
             x, r, j, loss, best_step = x_new, r_new, j_new, loss_new, len(history) - 1
             lam *= LAMBDA_DOWN

@@ -15,7 +15,7 @@ from fv_runtime.camera import model_to_screen
 from fv_runtime.config import ConfigError
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter
-from fv_runtime.frame_solver import DEFAULT_ITERATIONS, FrameObjective, gram, linear_landmarks, solve_frame
+from fv_runtime.frame_solver import DEFAULT_ITERATIONS, FrameObjective, linear_landmarks, normal_equations, solve_frame
 from fv_runtime.track import IdentityLandmarks, fit_frame
 from fv_runtime.track_config import TrackConfig
 from fv_training.synth.talking_video import make_talking_video
@@ -90,14 +90,17 @@ def test_jacobian_matches_finite_differences(fitter, rng):
         r, j = objective.residuals(x)
         assert j.shape == (len(r), len(x))
         h = 1e-6
-        fd = np.stack([(objective.residuals(x + h * np.eye(len(x))[k], False)[0]
-                        - objective.residuals(x - h * np.eye(len(x))[k], False)[0]) / (2 * h) for k in range(len(x))], 1)
+        steps = h * np.eye(len(x))
+        fd = np.stack([(objective.residuals(x + dx, False)[0] - objective.residuals(x - dx, False)[0]) / (2 * h)
+                       for dx in steps], 1)
         np.testing.assert_allclose(j, fd, rtol=1e-5, atol=1e-6 * np.abs(fd).max())
 
 
-def test_gram_is_the_product():
-    j = np.random.default_rng(3).normal(size=(1000, 70))
-    np.testing.assert_allclose(gram(j), j.T @ j, rtol=1e-12, atol=1e-10)
+def test_normal_equations_are_the_products(rng):
+    j, r = rng.normal(size=(1000, 70)), rng.normal(size=1000)
+    h, g = normal_equations(j, r)
+    np.testing.assert_allclose(h, j.T @ j, rtol=1e-12, atol=1e-10)
+    np.testing.assert_allclose(g, j.T @ r, rtol=1e-12, atol=1e-10)
 
 
 def test_exact_landmarks_give_back_the_truth(fitter, rng):
@@ -112,7 +115,8 @@ def test_exact_landmarks_give_back_the_truth(fitter, rng):
     objective = FrameObjective(*linear_landmarks(identity), exact, identity.shape)
     start = {"exp": np.zeros_like(exp), "pose": pose + np.r_[0.05, -0.05, 0.03, 0.5, -0.5, 2.0].astype(np.float32)}
     report = solve_frame(objective, start, 10)
-    assert report.loss_end - objective.constant < 1e-8 * (report.loss_start - objective.constant)  # the held shape's prior stays
+    # the held shape's prior stays in the loss
+    assert report.loss_end - objective.constant < 1e-8 * (report.loss_start - objective.constant)
     np.testing.assert_allclose(start["pose"], pose, atol=2e-3)
     np.testing.assert_allclose(start["exp"], exp, atol=2e-2)
 
