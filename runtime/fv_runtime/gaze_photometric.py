@@ -50,7 +50,7 @@ from .sh import sh_basis
 
 log = logging.getLogger(__name__)
 
-IRIS_EDGE_DEG = 33.0  # the texture's limbus angle (the exporter's IRIS_ANGLE_DEG, manifest texture_angles_deg)
+IRIS_EDGE_DEG = 33.0  # the texture's limbus where the provenance lacks eyes.texture_angles_deg
 TEXELS_PER_PX = 3.0  # texture texels per window pixel of a 48-pixel eye (the coarse stages' blur)
 IRIS_SOFT_DEG = 4.0  # width of the iris mask's soft step (the vertices are ~7 deg apart)
 
@@ -116,6 +116,7 @@ class EyeGeometry:
         triangles: ``[T, 3] int`` (outward winding); tri_uv: ``[T, 3] int`` into ``uv [m, 2]``.
         vertex_angle: ``[n]`` each rest vertex's angle from the eye's axis (degrees).
         texture: ``[S, S, 3] float64`` in [0, 1] (row 0 at v = 1).
+        iris_edge_deg: the texture's limbus, degrees off the axis.
         lever: ``[3]`` the rest iris point less the rest centre (what the gaze turns).
         pose: ``[6]`` head pose; camera: ``[3]`` ``(f, cx, cy)`` of the window (continuous pixels).
     """
@@ -128,6 +129,7 @@ class EyeGeometry:
     tri_uv: np.ndarray
     vertex_angle: np.ndarray
     texture: np.ndarray
+    iris_edge_deg: float
     lever: np.ndarray
     pose: np.ndarray
     camera: np.ndarray
@@ -237,7 +239,7 @@ def eye_appearance(geom: EyeGeometry, angles_deg, xy: np.ndarray, tri: np.ndarra
     d_colour = np.einsum("pcu,pua->pca", d_colour_uv, d_uv)
     ang = np.einsum("pk,pk->p", bary, geom.vertex_angle[t])
     d_ang = np.einsum("pka,pk->pa", d_bary, geom.vertex_angle[t])
-    s = (IRIS_EDGE_DEG - ang) / IRIS_SOFT_DEG + 0.5
+    s = (geom.iris_edge_deg - ang) / IRIS_SOFT_DEG + 0.5
     inside = (s > 0) & (s < 1)
     mask = np.clip(s, 0, 1)
     d_mask = np.where(inside[:, None], -d_ang / IRIS_SOFT_DEG, 0.0)
@@ -359,6 +361,8 @@ def eye_geometry(placed: PlacedEyes, e: int, model, pose: np.ndarray, camera: np
                        triangles=np.asarray(model.triangles[e], np.int32), uv=model.uv,
                        tri_uv=model.tri_uv if e == 0 else model.tri_uv[:, ::-1], vertex_angle=angle,
                        texture=np.asarray(model.texture, np.float64) / 255.0,
+                       iris_edge_deg=float(model.bundle.manifest.provenance.get("eyes", {}).get(
+                           "texture_angles_deg", {}).get("iris", IRIS_EDGE_DEG)),
                        lever=np.asarray(placed.iris[e], np.float64), pose=np.asarray(pose, np.float64),
                        camera=np.asarray(camera, np.float64))
     return geom
@@ -378,8 +382,9 @@ def observe_eye(image_rgb: np.ndarray, geom: EyeGeometry, face_camera: np.ndarra
         light: ``[27]`` the fit's SH light (camera-space normals), or ``None`` (unlit).
 
     Returns:
-        ``(geom in the window's camera, observation, the window [h, w, 3] float64)``, or ``None`` where the opening shows fewer
-        than 12 pixels of eyeball (a closed eye: the iris step's angles stand).
+        ``(geom in the window's camera, observation, the window [h, w, 3] float64)``, or ``None``
+        where the opening shows fewer than 12 pixels of eyeball (a closed eye: the iris step's
+        angles stand).
     """
     f, cx, cy = (float(c) for c in geom.camera)
     r, _, _ = _rotation_and_derivatives(start_deg)

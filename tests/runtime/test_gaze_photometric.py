@@ -53,14 +53,15 @@ def test_residual_jacobian_matches_finite_differences(eyes, rng):
         ii, jj = np.nonzero(tri_img >= 0)
         assert len(ii) > 100
         xy = np.stack([jj + 0.5, ii + 0.5], 1)
-        obs = EyeObservation(xy=xy, rgb=rng.uniform(0, 1, (len(xy), 3)), shade=rng.uniform(0.7, 1.3, (len(xy), 3)),
-                             iris_target=rng.normal(80, 10, 2), sigma_px=rng.uniform(0.5, 2), window_size=(160, 120))
+        obs = EyeObservation(xy=xy, rgb=rng.uniform(0, 1, (len(xy), 3)),
+                             shade=rng.uniform(0.7, 1.3, (len(xy), 3)), iris_target=rng.normal(80, 10, 2),
+                             sigma_px=rng.uniform(0.5, 2), window_size=(160, 120))
         tri = tri_img[ii, jj]
         config = PhotoGazeConfig()
         r, j = eye_residuals(x, geom, obs, tri, config)
         h = 1e-5
-        fd = np.stack([(eye_residuals(x + h * np.eye(8)[k], geom, obs, tri, config)[0]
-                        - eye_residuals(x - h * np.eye(8)[k], geom, obs, tri, config)[0]) / (2 * h) for k in range(8)], 1)
+        res = lambda y: eye_residuals(y, geom, obs, tri, config)[0]  # noqa: E731
+        fd = np.stack([(res(x + h * np.eye(8)[k]) - res(x - h * np.eye(8)[k])) / (2 * h) for k in range(8)], 1)
         assert np.abs(j[:, :2]).max() > 1e-2  # the angles move the colours
         # a pixel whose texture lookup crosses a texel centre within +-h has a kink: allow a handful
         bad = (np.abs(fd - j) > 1e-5 * np.abs(j).max() + 1e-4 * np.abs(fd)).any(1)
