@@ -1,19 +1,20 @@
-"""One fused graph against the chained graphs of a fitting phase-2 step (docs/design.md §4).
+"""The fused step graph of fitting phase 2 against the chained graphs (docs/design.md §4).
 
     python benchmarks/detail_graph_speed.py [--bundle DIR] [--pixels 6000] [--repeats 30]
 
 A phase-2 step needs the loss of the rendered UV-grid mesh and its gradients with respect to
-``z_detail`` and the noise maps. The runtime chains three graphs (``fv_runtime.detail_fit``):
-``g_detail_forward`` (the maps, which the rasterizer needs), ``fit_detail`` (loss and gradients
-with respect to the mesh's positions and albedo) and ``g_detail_vjp`` (those gradients, as map
-gradients, to z and the noise; it computes the maps again). The fused graph, traced here from
-the bundle's generator (rebuilt in torch) and the same loss, takes z, the noise and the pixels
-and returns the loss, its gradients and the maps in one run: with the pixels rasterized from the
-step before, a step is that one graph; with them rasterized from this step's maps, it needs the
-forward graph first as well. Rows: median seconds of each way over the same inputs, interleaved;
-the gradients of the fused graph are checked against the chain's (the same decompositions and
-kernels: they may agree to the bit) and the chain's against torch autograd. Rasterizing (the
-same for all) is left out. Not a test.
+``z_detail`` and the noise maps. The chain runs three graphs (``fv_runtime.detail_fit`` with
+``fused_detail_steps=False``): ``g_detail_forward`` (the maps, which the rasterizer needs),
+``fit_detail`` (loss and gradients with respect to the mesh's positions and albedo) and
+``g_detail_vjp`` (those gradients, as map gradients, to z and the noise; it computes the maps
+again). The bundle's fused graph ``g_detail_step`` (contract 1.5, ``fv-export detail
+--step-graphs``) takes z, the noise and the pixels and returns the loss, its gradients and the
+maps in one run: with the pixels rasterized from the step before (the runtime's default), a
+step is that one graph; with them rasterized from this step's maps it needs the forward graph
+first as well. Rows: median seconds of each way over the same inputs, interleaved, and of
+rasterizing the mesh (which every way adds once per step, or once per k steps with
+``detail_raster_every``). The fused graph's gradients are checked against the chain's and
+against torch autograd (``fv_export.detail_step_graphs.torch_step``). Not a test.
 """
 
 from __future__ import annotations
@@ -21,64 +22,20 @@ from __future__ import annotations
 import argparse
 import os
 import platform
-import tempfile
+import sys
 import time
-from pathlib import Path
 
 import numpy as np
-import onnx
 import onnxruntime as ort
 import torch
 from fv_export import detail_fit_graph
-from fv_export.decompositions import gradient_decompositions
 from fv_export.detail_bundle import generator_from_bundle
-from fv_export.onnx_graphs import OPSET, quiet_tracing
+from fv_export.detail_step_graphs import StepConstants, torch_step
 from fv_runtime.bundle import load_bundle
+from fv_runtime.camera import model_to_screen
 from fv_runtime.contract import DetailNames, Names
 from fv_runtime.detail_model import DetailModel
-from torch.fx.experimental.proxy_tensor import make_fx
-from torch.func import grad_and_value
-
-
-def fused_graph(bundle, d: DetailModel, condition: np.ndarray, features: list[np.ndarray], example: dict,
-                path: Path) -> tuple[list[str], object]:
-    """Trace ``(z, noise..., pixel data...) -> (loss, grad_z, grad_noise..., maps)`` of phase 2
-    (condition, features, weights and UV layout constant) to ``path``; returns its input names
-    and the torch function it was traced from (autograd: the reference)."""
-    g = generator_from_bundle(bundle, "detail")
-    mask = torch.from_numpy(d.mask)
-    cond = torch.from_numpy(condition)
-    feats = [torch.from_numpy(f) for f in features]
-    rows = torch.from_numpy(d.layout.texel[:, 0].astype(np.int64))
-    cols = torch.from_numpy(d.layout.texel[:, 1].astype(np.int64))
-    mean = torch.from_numpy(d.mean_geometry[0].copy())
-    scale = d.geometry_scale
-    n_noise = len(g.cfg.noise_shapes)
-    data_names = list(detail_fit_graph.STAGE.data)
-
-    def loss(z, *noise_and_data):
-        noise, data = noise_and_data[:n_noise], noise_and_data[n_noise:]
-        maps = g.synthesize_z(z, feats, list(noise), cond, mask)[0]
-        positions = (maps[:3] / scale + mean)[:, rows, cols].T
-        albedo = ((maps[3:6, rows, cols].T + 1.0) * 0.5).clamp(0.0, 1.0)
-        value = detail_fit_graph.detail_render_loss(positions, albedo, *data)[0]
-        return value, maps
-
-    def step(z, *noise_and_data):
-        grads, (value, maps) = grad_and_value(loss, argnums=tuple(range(1 + n_noise)), has_aux=True)(z, *noise_and_data)
-        return (value, *grads, maps)
-
-    latent = d.random_latent("detail", np.random.default_rng(0))
-    args = (torch.from_numpy(latent.z), *(torch.from_numpy(n) for n in latent.noise),
-            *(torch.from_numpy(np.asarray(example[k])) for k in data_names))
-    names = [DetailNames.z("detail"), *(DetailNames.noise(i) for i in range(n_noise)), *data_names]
-    outputs = ["loss", "grad_z", *(f"grad_noise_{i}" for i in range(n_noise)), "maps"]
-    with quiet_tracing():
-        gm = make_fx(step, decomposition_table=gradient_decompositions())(*args)
-        program = torch.onnx.export(gm, args, dynamo=True, optimize=False, opset_version=OPSET,
-                                    input_names=names, output_names=outputs)
-    onnx.save(program.model_proto, str(path))
-    return names, step
+from fv_runtime.raster import rasterize
 
 
 def main() -> None:
@@ -86,6 +43,7 @@ def main() -> None:
     p.add_argument("--bundle", default=None)
     p.add_argument("--pixels", type=int, default=6000, help="pixels per step (the fit's max_pixels)")
     p.add_argument("--repeats", type=int, default=30)
+    p.add_argument("--impl", default="egl", help="rasterizer of the raster row (egl or numpy)")
     args = p.parse_args()
     bundle = load_bundle(args.bundle)
     d = DetailModel(bundle)
@@ -99,6 +57,7 @@ def main() -> None:
     condition = d.detail_condition(mean_shape, colours)
     features = d.encode("detail", condition)
     latent = d.random_latent("detail", rng)
+    names_z = DetailNames.z("detail")
     rows, cols = d.layout.texel[:, 0], d.layout.texel[:, 1]
 
     def chained():
@@ -113,49 +72,55 @@ def main() -> None:
         _, gz, gn = d.vjp("detail", condition, features, latent, grad_maps)
         return float(value), gz, gn
 
-    with tempfile.TemporaryDirectory() as tmp:
-        t0 = time.perf_counter()
-        path = Path(tmp) / "fused.onnx"
-        names, torch_step = fused_graph(bundle, d, condition, features, example, path)
-        trace_s = time.perf_counter() - t0
-        opts = ort.SessionOptions()
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # as fv_runtime.bundle
-        fused = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
-        feeds = {names[0]: latent.z, **{DetailNames.noise(i): n for i, n in enumerate(latent.noise)}, **data}
+    if not d.has_step("detail"):
+        sys.exit(f"bundle {bundle.root} has no g_detail_step graph: fv-export detail --bundle DIR --step-graphs")
+    extra = np.zeros_like(d.mean_geometry[:, :3])  # no expression offset
+    feeds = {names_z: latent.z, "condition": condition, **{DetailNames.noise(i): n for i, n in enumerate(latent.noise)},
+             **{DetailNames.feature(s[1]): f for s, f in zip(d.generators["detail"]["feature_shapes"], features)},
+             "offset_map": extra, **data}
 
-        def fused_only():
-            return fused.run(None, feeds)
+    def fused_only():
+        return d.step("detail", condition, features, latent, extra, data)
 
-        def forward_then_fused():
-            d.generate("detail", condition, latent)
-            return fused.run(None, feeds)
+    def forward_then_fused():
+        d.generate("detail", condition, latent)
+        return d.step("detail", condition, features, latent, extra, data)
 
-        def rel(x, y):
-            return float(np.abs(x - y).max()) / max(float(np.abs(y).max()), 1e-12)
+    def raster():
+        maps = d.generate("detail", condition, latent)
+        screen = model_to_screen(d.texel_positions(maps[:, :3]), data["pose"], data["camera"])
+        t = time.perf_counter()
+        rasterize(screen, d.layout.triangles.astype(np.int32), 512, 512, impl=args.impl)
+        return time.perf_counter() - t
 
-        ref_loss, ref_gz, ref_gn = chained()
-        out = fused_only()
-        err = max(rel(x, y) for x, y in zip([out[1], *out[2:-1]], [ref_gz, *ref_gn]))
-        loss_err = abs(float(out[0]) - ref_loss) / abs(ref_loss)
-        auto = [t.detach().numpy() for t in torch_step(*(torch.from_numpy(np.asarray(feeds[n])) for n in names))]
-        auto_err = max(rel(x, y) for x, y in zip([ref_gz, *ref_gn], auto[1:-1]))
-        ways = {"chained: forward + fit_detail + vjp (the runtime)": chained,
-                "fused, pixels of this step: forward + fused": forward_then_fused,
-                "fused, pixels of the step before: fused": fused_only}
-        times = {k: [] for k in ways}
-        for _ in range(args.repeats):
-            for k, fn in ways.items():
-                t = time.perf_counter()
-                fn()
-                times[k].append(time.perf_counter() - t)
-        size_mb = path.stat().st_size / 1e6
+    def rel(x, y):
+        return float(np.abs(x - y).max()) / max(float(np.abs(y).max()), 1e-12)
+
+    ref_loss, ref_gz, ref_gn = chained()
+    loss, gz, gn, _ = fused_only()
+    err = max(rel(x, y) for x, y in zip([gz, *gn], [ref_gz, *ref_gn]))
+    loss_err = abs(loss - ref_loss) / abs(ref_loss)
+    c = StepConstants(d.layout, bundle.array(DetailNames.MEAN_GEOMETRY), d.geometry_scale)
+    auto = torch_step(generator_from_bundle(bundle, "detail"), "detail", c, feeds)
+    auto_err = max(rel(x, y) for x, y in zip([gz, *gn], auto[1:-1]))
+    ways = {"chained: forward + fit_detail + vjp": chained,
+            "fused, pixels of this step: forward + fused": forward_then_fused,
+            "fused, pixels of the step before: fused (the runtime)": fused_only}
+    times = {k: [] for k in ways}
+    raster_times = []
+    for _ in range(args.repeats):
+        for k, fn in ways.items():
+            t = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t)
+        raster_times.append(raster())
     print(f"machine   {platform.machine()}  {os.cpu_count()} cores, {platform.system()} {platform.release()}")
     print(f"versions  python {platform.python_version()}, numpy {np.__version__}, onnxruntime {ort.__version__}, "
           f"torch {torch.__version__}")
     print(f"bundle    {bundle.root}; R = {d.resolution}, {d.layout.n_texels} texels, {args.pixels} pixels, "
-          f"{args.repeats} repeats (interleaved); fused graph traced in {trace_s:.0f} s, {size_mb:.1f} MB with its weights")
+          f"{args.repeats} repeats (interleaved)")
     print(f"parity    fused against chained: gradients {err:.1e} (largest relative), loss {loss_err:.1e}; "
-          f"chained against torch autograd: gradients {auto_err:.1e}")
+          f"fused against torch autograd: gradients {auto_err:.1e}")
     print()
     base = float(np.median(times[next(iter(ways))]))
     print("| step | ms (median) | speed-up |")
@@ -163,6 +128,8 @@ def main() -> None:
     for k, v in times.items():
         med = float(np.median(v))
         print(f"| {k} | {med * 1000:.1f} | {base / med:.2f}x |")
+    print(f"| rasterizing the UV-grid mesh ({len(d.layout.triangles)} triangles, 512 px, {args.impl}) | "
+          f"{float(np.median(raster_times)) * 1000:.1f} | |")
 
 
 if __name__ == "__main__":

@@ -5,7 +5,11 @@ the same image and iterations, interleaved.
     python benchmarks/fit_speed.py [IMAGE] [--repeats 5] [--bundle DIR]
 
 With a bundle that has a detail model (``fv-export detail``) the fit runs phases 2 and 3 too, and
-a second table gives each stage's seconds for both fitters.
+a second table gives each stage's seconds for both fitters. Both run the same algorithm: with
+the bundle's fused step graphs (contract 1.5) the one-step-lagged fused steps
+(``FitConfig.fused_detail_steps``), the reference's step being autograd of the same torch
+function; ``--chain`` adds both fitters with the chained phases 2-3 (``fused_detail_steps``
+false) to the same interleaved run, and ``--raster-every K`` sets ``detail_raster_every``.
 
 Per fitter: wall time of the fit (landmark + photometric stages, after detection), Adam
 iterations per second, and the peak resident memory during the fit (Linux: VmHWM after resetting
@@ -31,6 +35,7 @@ import torch
 
 import fv_runtime
 from fv_runtime.bundle import load_bundle
+from fv_runtime.fit_config import FitConfig
 from fv_runtime.fit_outputs import write_fit_outputs
 from fv_runtime.fitting import Fitter
 from fv_runtime.image_io import read_image
@@ -60,10 +65,19 @@ def main() -> None:
     p.add_argument("image", nargs="?", default=str(EXAMPLE))
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--bundle", default=None)
+    p.add_argument("--chain", action="store_true", help="also both fitters with the chained phases 2-3")
+    p.add_argument("--raster-every", type=int, default=1, help="FitConfig.detail_raster_every (default 1)")
     args = p.parse_args()
     bundle = load_bundle(args.bundle)
     image = read_image(args.image)
-    fitters = {"fv runtime (onnxruntime)": Fitter(bundle), "torch reference (autograd)": reference_fitter(bundle)}
+    fused = FitConfig(detail_raster_every=args.raster_every)
+    fitters = {"fv runtime (onnxruntime)": Fitter(bundle, fused),
+               "torch reference (autograd)": reference_fitter(bundle, fused)}
+    pairs = [("fv runtime (onnxruntime)", "torch reference (autograd)")]
+    if args.chain:
+        chain = FitConfig(fused_detail_steps=False)
+        fitters.update({"fv runtime, chained": Fitter(bundle, chain), "torch reference, chained": reference_fitter(bundle, chain)})
+        pairs.append(("fv runtime, chained", "torch reference, chained"))
     face = fitters["fv runtime (onnxruntime)"].find_faces(image)[0]
     stats = {k: {"fit": [], "iters": [], "rss": [], "stages": []} for k in fitters}
     whole = []
@@ -108,11 +122,13 @@ def main() -> None:
     print(f"\nwhole fv-runtime fit path (read, detect, fit, write outputs): median {np.median(whole):.3f} s, "
           f"min {np.min(whole):.3f} s (goal < 1.5 s for the base fit, < 15 s with phases 2 and 3)")
     names = list(stats["fv runtime (onnxruntime)"]["stages"][0])
-    print("\n| stage | " + " | ".join(f"{k} s (median)" for k in stats) + " | speed-up |")
-    print("|---|" + "---|" * (len(stats) + 1))
-    for stage in names:
-        med = [float(np.median([r[stage] for r in s["stages"]])) for s in stats.values()]
-        print(f"| {stage} | " + " | ".join(f"{m:.3f}" for m in med) + f" | {med[-1] / med[0]:.2f}x |")
+    for pair in pairs:
+        print("\n| stage | " + " | ".join(f"{k} s (median)" for k in pair) + " | speed-up |")
+        print("|---|---|---|---|")
+        for stage in names + ["all stages"]:
+            med = [float(np.median([sum(r.values()) if stage == "all stages" else r[stage] for r in stats[k]["stages"]]))
+                   for k in pair]
+            print(f"| {stage} | " + " | ".join(f"{m:.3f}" for m in med) + f" | {med[1] / med[0]:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -72,6 +72,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the parity checks against torch (default 0)")
     p.add_argument("--remove", action="store_true",
                    help="take the detail model out of the bundle instead (a base-model-only bundle, about 10 MB smaller)")
+    p.add_argument("--step-graphs", action="store_true",
+                   help="only trace the fused phase-2/3 step graphs (contract 1.5) from the generators already in the "
+                        "bundle (for a bundle exported before them)")
     p = sub.add_parser("arkit", help="add the ARKit blendshape readout (ICT FaceKit's ARKit-named expression shapes "
                                      "in the bundle's expression space) to a bundle")
     p.add_argument("--bundle", type=Path, required=True, help="bundle directory to add it to (in place)")
@@ -109,9 +112,14 @@ def _cmd_arkit(args: argparse.Namespace) -> int:
 
 
 def _cmd_detail(args: argparse.Namespace) -> int:
-    from .detail_bundle import add_detail_model, remove_detail_model
+    from .detail_bundle import add_detail_model, add_step_graphs, remove_detail_model
 
     files = {k: v for k, v in (("detail", args.detail), ("exp", args.exp)) if v is not None}
+    if args.step_graphs:
+        if files or args.remove:
+            raise ExportError("--step-graphs takes no generators and no --remove")
+        add_step_graphs(args.bundle, seed=args.seed)  # logs what it added and the parity errors
+        return 0
     if args.remove:
         if files:
             raise ExportError("--remove takes no generators")

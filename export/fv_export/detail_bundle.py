@@ -52,6 +52,7 @@ from .detail_graphs import (
     weights_to_external,
 )
 from .detail_networks import ConditionalGenerator, load_generator
+from .detail_step_graphs import build_step_graph
 from .fit_bundle import GRAD_TOLERANCE, autograd_reference, grad_graph_spec
 from .grad_graphs import trace_stage
 from .onnx_graphs import ExportError, export_versions, finish_graph
@@ -131,12 +132,17 @@ def check_generator_graphs(g: ConditionalGenerator, kind: str, mask: torch.Tenso
     return worst
 
 
+def _fit_arrays(bundle) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The mean shape and the landmark embedding: what the fitting graphs' random inputs need."""
+    a = bundle.array
+    return a(Names.MEAN_SHAPE), a(Names.LM_VERTICES), a(Names.LM_BARY)
+
+
 def _add_fit_detail(folder: Path, bundle, layout, rng: np.random.Generator) -> tuple[GraphSpec, float]:
     """Trace :data:`fv_export.detail_fit_graph.STAGE` for ``layout`` into ``folder`` and check it
     against torch autograd on fresh inputs; returns its spec and the largest relative error."""
     stage = detail_fit_graph.STAGE
-    a = bundle.array
-    arrays = (a(Names.MEAN_SHAPE), a(Names.LM_VERTICES), a(Names.LM_BARY))
+    arrays = _fit_arrays(bundle)
     example = {k: torch.from_numpy(v) for k, v in detail_fit_graph.realistic_inputs(layout, *arrays, rng, 64).items()}
     path = folder / f"{stage.name}.onnx"
     finish_graph(trace_stage(stage, example), stage.name, path)
@@ -238,6 +244,12 @@ def add_detail_model(bundle_dir: Path | str, generator_files: dict[str, Path | s
                 role = "vjp" if name.endswith("_vjp") else "forward"
                 graphs[name] = GraphSpec(f"{name}.onnx", role, tuple(specs[i] for i in ins), tuple(specs[o] for o in outs))
             errors.update({f"{kind}_{k}": v for k, v in check_generator_graphs(g, kind, mask, paths, rng).items()})
+            if Names.LM_VERTICES in m.arrays:  # the fused step of phases 2-3 (contract 1.5)
+                spec, step_errors = build_step_graph(work, g, kind, layout, mean_geometry, info["maps"]["geometry_scale"],
+                                                     (rel, work / rel), _fit_arrays(bundle), specs, rng)
+                graphs[DetailNames.graph(kind, "step")] = spec
+                new_files.append(spec.file)
+                errors.update({f"{kind}_step_{k}": v for k, v in step_errors.items()})
             cfg = g.cfg
             generators[kind] = {"z_dim": cfg.z_dim, "in_channels": cfg.in_channels, "out_channels": cfg.out_channels,
                                 "noise_shapes": [list(s) for s in cfg.noise_shapes],
@@ -277,7 +289,7 @@ def remove_detail_model(bundle_dir: Path | str) -> list[str]:
     root, m = bundle.root, bundle.manifest
     if "detail" not in m.model:
         return []
-    graph_names_ = {DetailNames.graph(k, w) for k in DetailNames.KINDS for w in ("encoder", "forward", "vjp")}
+    graph_names_ = {DetailNames.graph(k, w) for k in DetailNames.KINDS for w in ("encoder", "forward", "vjp", "step")}
     graph_names_.add(detail_fit_graph.NAME)
     array_names = {DetailNames.MASK, DetailNames.MEAN_GEOMETRY, *(DetailNames.weights(k) for k in DetailNames.KINDS)}
     gone = sorted({g.file for n, g in m.graphs.items() if n in graph_names_}
@@ -309,3 +321,52 @@ def generator_from_bundle(bundle, kind: str) -> ConditionalGenerator:
              for name, (off, shape) in table.items()}
     g.load_state_dict(state)
     return g.eval().requires_grad_(False)
+
+
+def add_step_graphs(bundle_dir: Path | str, seed: int = 0) -> dict:
+    """Put the fused step graphs of phases 2 and 3 (``g_<kind>_step``, contract 1.5:
+    :mod:`fv_export.detail_step_graphs`) into a bundle that has a detail model and a landmark
+    embedding, traced from the generators' weights in the bundle (its other files are left as
+    they are; the manifest gains the graphs and says contract 1.5). Returns the parity errors.
+
+    Raises:
+        ExportError: the bundle has no detail model or no landmark embedding, or a graph differs
+            from torch autograd (the bundle is then left as it was).
+    """
+    bundle = load_bundle(bundle_dir)
+    root, m = bundle.root, bundle.manifest
+    detail = m.model.get("detail", {})
+    if not detail.get("generators"):
+        raise ExportError(f"bundle {root} has no detail model (fv-export detail --detail ... first)")
+    if Names.LM_VERTICES not in m.arrays:
+        raise ExportError(f"bundle {root} has no landmark embedding: phases 2-3 do not fit without one")
+    layout = bundle_layout(bundle, int(detail["resolution"]))
+    mean_geometry = np.asarray(bundle.array(DetailNames.MEAN_GEOMETRY), np.float32)
+    rng = np.random.default_rng(seed)
+    work = Path(tempfile.mkdtemp(prefix=f".{root.name}.steps.", dir=root.parent))
+    try:
+        graphs, errors = {}, {}
+        for kind, info in detail["generators"].items():
+            g = generator_from_bundle(bundle, kind)
+            rel = m.arrays[DetailNames.weights(kind)].file
+            (work / rel).parent.mkdir(parents=True, exist_ok=True)
+            shutil.copyfile(root / rel, work / rel)  # the graph's external data while it is checked here
+            spec, step_errors = build_step_graph(work, g, kind, layout, mean_geometry,
+                                                 float(detail["map_units"]["geometry_scale"]), (rel, work / rel),
+                                                 _fit_arrays(bundle), _tensor_specs(g, kind), rng)
+            graphs[DetailNames.graph(kind, "step")] = spec
+            errors.update({f"{kind}_step_{k}": v for k, v in step_errors.items()})
+        files = {spec.file: sha256_file(work / spec.file) for spec in graphs.values()}
+        prov = dict(m.provenance.get("detail_model", {}))
+        prov["step_graphs"] = {"errors": errors, "versions": export_versions()}
+        manifest = Manifest(CONTRACT_VERSION, m.model, m.dims, m.arrays, {**m.graphs, **graphs}, {**m.files, **files},
+                            m.licences, {**m.provenance, "detail_model": prov})
+        for spec in graphs.values():
+            os.replace(work / spec.file, root / spec.file)
+        write_text_atomic(root / MANIFEST_NAME, manifest.to_json())
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+    load_bundle(root).check_graphs()
+    log.info("added the step graphs %s to %s (parity %s)", ", ".join(graphs), root,
+             ", ".join(f"{k} {v:.1e}" for k, v in errors.items()))
+    return errors

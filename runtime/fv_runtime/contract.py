@@ -15,9 +15,11 @@ graphs with dynamic dims) and the landmark embedding arrays; 1.2 adds the detail
 role ``vjp``, the generators' weights, the UV mask and mean geometry map, ``model["detail"]``;
 :class:`DetailNames`); 1.3 adds the optional ARKit readout (the ``arkit_shapes`` array, dims ``n_arkit``,
 ``model["arkit"]``; :class:`ArkitNames`); 1.4 adds the optional eyes (the ``iris_landmarks`` graph,
-MediaPipe's iris model, and the eyeball part: ``eye_*`` arrays, ``model["eyes"]``; :class:`EyeNames`).
-A runtime of 1.4 reads 1.0 to 1.3 bundles: they have no detail model before 1.2, no ARKit readout
-before 1.3 and no eyes before 1.4.
+MediaPipe's iris model, and the eyeball part: ``eye_*`` arrays, ``model["eyes"]``; :class:`EyeNames`);
+1.5 adds the optional fused step graphs of fitting phases 2 and 3 (``g_<kind>_step``, role
+``grad``; :meth:`DetailNames.graph`). A runtime of 1.5 reads 1.0 to 1.4 bundles: they have no
+detail model before 1.2, no ARKit readout before 1.3, no eyes before 1.4 and no step graphs
+before 1.5 (phases 2-3 then chain the forward, ``fit_detail`` and VJP graphs).
 
 The manifest declares the arrays a bundle has; none is required by name. ``landmarks_68`` in
 particular is absent from a bundle whose source model has no 68 Multi-PIE points (a FaceVerse
@@ -32,7 +34,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import PurePosixPath
 from typing import Any
 
-CONTRACT_VERSION = "1.4"
+CONTRACT_VERSION = "1.5"
 MANIFEST_NAME = "manifest.json"
 #: ``forward``: maps inputs to outputs; ``grad``: returns a loss and its gradients; ``vjp``: returns
 #: outputs and the vector-Jacobian product with a given output gradient (``grad_<output>`` in)
@@ -321,7 +323,8 @@ class DetailNames:
 
     @staticmethod
     def graph(kind: str, what: str) -> str:
-        """``g_<kind>_<what>``; ``what`` is ``encoder``, ``forward`` or ``vjp``."""
+        """``g_<kind>_<what>``; ``what`` is ``encoder``, ``forward``, ``vjp`` or (optional, 1.5)
+        ``step``, the fused fitting step (``fv_export.detail_step_graphs``)."""
         return f"g_{kind}_{what}"
 
     @staticmethod

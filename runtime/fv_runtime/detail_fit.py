@@ -14,6 +14,13 @@ result; the mesh is its output ``S_refine``, with phase 2's albedo.
 
 Both start from random latents (seeded by the fit's seed) and, like phase 1, return the best
 step they evaluated (:func:`~fv_runtime.fitting.run_stage`).
+
+With a bundle's fused step graphs (``g_detail_step``, ``g_exp_step``; contract 1.5) and
+``FitConfig.fused_detail_steps`` (the default), a step is one graph run (the maps, the loss and
+its gradients with respect to ``z`` and the noise) instead of the three above, which run the
+generator twice; it renders over the pixel-triangle pairs rasterized from the mesh of the step
+before (a one-step lag: the rasterizer needs maps that the fused graph only returns), or of
+every ``detail_raster_every``-th step. Measured in docs/detail_model.md.
 """
 
 from __future__ import annotations
@@ -109,10 +116,19 @@ class DetailFitter:
         """``[m, 3] float32`` sRGB albedo at the texels of a map's texture channels."""
         return np.clip((maps[0, 3:6, self.rows, self.cols] + 1.0) * 0.5, 0.0, 1.0).astype(np.float32)  # [m, 3]
 
-    def _render_step(self, positions, albedo, context, rng) -> tuple[float, np.ndarray, np.ndarray]:
-        """``(loss, grad_positions [m, 3], grad_albedo [m, 3])`` of the ``fit_detail`` graph for
-        the UV-grid mesh at ``positions`` with ``albedo``; raises StageStop when too few face
-        pixels are covered."""
+    def _fixed_feeds(self, context) -> dict[str, np.ndarray]:
+        """The ``fit_detail`` inputs that stay the same for a whole phase."""
+        cfg = self.fitter.config
+        return {"pose": context["pose"], "light": context["light"], "camera": context["camera"],
+                "grid_triangles": self.grid_triangles, "lm_target": context["target"], "lm_weight": self.lm_weight,
+                "lm_depth": context["depth"], "lm_grid_vertices": self.lm_corners, "lm_grid_bary": self.lm_bary,
+                "w_photo": np.array(cfg.w_photo, np.float32), "w_lms": np.array(cfg.w_lms_photo, np.float32),
+                "w_depth": np.array(cfg.w_depth * cfg.w_lms_photo, np.float32)}
+
+    def _pixels(self, positions, context, rng) -> dict[str, np.ndarray]:
+        """The pixel inputs of ``fit_detail`` (``pixel_xy``, ``pixel_tri``, ``pixel_rgb``,
+        ``pixel_weight``) of the UV-grid mesh at ``positions [m, 3]`` rasterized in the fit's crop;
+        raises StageStop when too few face pixels are covered."""
         from .fitting import covered_pixels
 
         cfg = self.fitter.config
@@ -120,16 +136,16 @@ class DetailFitter:
         tri_id = rasterize(model_to_screen(positions, context["pose"], context["camera"]), self.grid_triangles,
                            size, size, impl=cfg.impl).tri_id
         ii, jj = covered_pixels(tri_id, context["face_mask"], cfg.max_pixels, rng, "the detailed mesh")
+        return {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": context["rgb"][ii, jj],
+                "pixel_weight": np.ones(len(ii), np.float32)}
+
+    def _render_step(self, positions, albedo, context, rng) -> tuple[float, np.ndarray, np.ndarray]:
+        """``(loss, grad_positions [m, 3], grad_albedo [m, 3])`` of the ``fit_detail`` graph for
+        the UV-grid mesh at ``positions`` with ``albedo``; raises StageStop when too few face
+        pixels are covered."""
         feeds = {"texel_positions": positions.astype(np.float32), "texel_albedo": albedo.astype(np.float32),
-                 "pose": context["pose"], "light": context["light"], "camera": context["camera"],
-                 "grid_triangles": self.grid_triangles,
-                 "pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
-                 "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": context["rgb"][ii, jj],
-                 "pixel_weight": np.ones(len(ii), np.float32), "lm_target": context["target"],
-                 "lm_weight": self.lm_weight, "lm_depth": context["depth"],
-                 "lm_grid_vertices": self.lm_corners, "lm_grid_bary": self.lm_bary,
-                 "w_photo": np.array(cfg.w_photo, np.float32), "w_lms": np.array(cfg.w_lms_photo, np.float32),
-                 "w_depth": np.array(cfg.w_depth * cfg.w_lms_photo, np.float32)}
+                 **self._fixed_feeds(context), **self._pixels(positions, context, rng)}
         out = self.fitter.backend("fit_detail", feeds)
         return float(out[0]), out[1], out[2]
 
@@ -191,6 +207,43 @@ class DetailFitter:
             return loss + self._noise_term(latent)[0], self._latent_grads("exp", cond_e, feats_e, latent, grad_maps), ()
         return step
 
+    def _fused_step(self, kind, cond, feats, extra, mesh_of, start: Latent, context, rng) -> Callable:
+        """``step(params, it) -> (loss, grads, ())`` of phase 2 (``kind == "detail"``, ``extra`` the
+        expression's offset map) or 3 (``"exp"``, ``extra`` phase 2's albedo) through the fused
+        graph ``g_<kind>_step``: one graph run gives the loss, the gradients and the maps. A step
+        renders over the pixel-triangle pairs rasterized from the mesh (``mesh_of(maps) ->
+        positions [m, 3]``) of an earlier step's maps: the step before, or with
+        ``detail_raster_every = k`` the last of every k-th (before the first step: the maps of
+        ``start``, the starting latents). A rasterization that covers too few pixels stops the
+        phase at the next step, as the chain's would."""
+        d, every = self.details, self.fitter.config.detail_raster_every
+        fixed = self._fixed_feeds(context)
+        state = {}
+
+        def rasterize_maps(maps):
+            from .fitting import StageStop
+
+            try:
+                state["pixels"] = self._pixels(mesh_of(maps), context, rng)
+            except StageStop as exc:  # raised by the step that would use them
+                state["pixels"] = exc
+
+        rasterize_maps(d.generate(kind, cond, start))
+
+        def step(p, it):
+            if isinstance(state["pixels"], Exception):
+                raise state["pixels"]
+            latent = self._latent(p)
+            loss, gz, gn, maps = d.step(kind, cond, feats, latent, extra, {**fixed, **state["pixels"]})
+            if (it + 1) % every == 0:
+                rasterize_maps(maps)  # for the next step
+            noise_loss, g_reg = self._noise_term(latent)
+            return loss + noise_loss, {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}, ()
+        return step
+
+    def _uses_fused(self, kind: str) -> bool:
+        return self.fitter.config.fused_detail_steps and self.details.has_step(kind)
+
     # ------------------------------------------------------------------ phases
     def fit(self, params: dict[str, np.ndarray], context: dict, stages: str = "exp",
             progress: Callable | None = None) -> DetailFit:
@@ -216,9 +269,13 @@ class DetailFitter:
 
         cond = d.detail_condition(neutral.vertices, neutral.colours)
         feats = d.encode("detail", cond)
-        p2 = self._params(d.random_latent("detail", rng))
-        report, _ = run_stage("fit_detail", self._detail_step(cond, feats, e_map, context, rng), p2, self._lr(p2),
-                              cfg.detail_iterations, cfg.divergence_factor, progress=progress)
+        start = d.random_latent("detail", rng)
+        p2 = self._params(start)
+        step = (self._fused_step("detail", cond, feats, e_map, lambda maps: d.texel_positions(maps[:, :3] + e_map),
+                                 start, context, rng) if self._uses_fused("detail")
+                else self._detail_step(cond, feats, e_map, context, rng))
+        report, _ = run_stage("fit_detail", step, p2, self._lr(p2), cfg.detail_iterations, cfg.divergence_factor,
+                              progress=progress)
         reports.append(report)
         latents = {"detail": self._latent(p2)}
         detail_maps = d.generate("detail", cond, latents["detail"])
@@ -227,8 +284,11 @@ class DetailFitter:
         if stages == "exp" and d.has("exp") and cfg.exp_iterations:
             cond_e = d.exp_condition(detail_maps[:, :3], exp_offset)
             feats_e = d.encode("exp", cond_e)
-            p3 = self._params(d.random_latent("exp", rng))
-            step = self._exp_step(cond_e, feats_e, self._albedo(detail_maps), context, rng)
+            start = d.random_latent("exp", rng)
+            p3 = self._params(start)
+            albedo = self._albedo(detail_maps)
+            step = (self._fused_step("exp", cond_e, feats_e, albedo, d.texel_positions, start, context, rng)
+                    if self._uses_fused("exp") else self._exp_step(cond_e, feats_e, albedo, context, rng))
             report, _ = run_stage("fit_exp", step, p3, self._lr(p3), cfg.exp_iterations, cfg.divergence_factor,
                                   progress=progress)
             reports.append(report)

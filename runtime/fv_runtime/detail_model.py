@@ -156,6 +156,25 @@ class DetailModel:
         out = self.engine(DetailNames.graph(kind, "vjp"), feeds)
         return out[0], out[1], tuple(out[2:])
 
+    def has_step(self, kind: str) -> bool:
+        """Whether the bundle has the fused step graph ``g_<kind>_step`` (contract 1.5)."""
+        return kind in self.generators and DetailNames.graph(kind, "step") in self.bundle.manifest.graphs
+
+    def step(self, kind: str, condition: np.ndarray, features: list[np.ndarray], latent: Latent, extra: np.ndarray,
+             data: dict[str, np.ndarray]) -> tuple[float, np.ndarray, tuple[np.ndarray, ...], np.ndarray]:
+        """``(loss, grad_z, grad_noise, maps)`` of one fused fitting step (``g_<kind>_step``):
+        the render loss of the UV-grid mesh of the generator's maps at ``latent`` and its
+        gradients; ``extra`` is the ``offset_map [1, 3, R, R]`` (``detail``) or the
+        ``texel_albedo [n_texels, 3]`` (``exp``), ``data`` the ``fit_detail`` graph's per-call
+        inputs (pose, light, camera, triangles, pixels, landmarks, weights)."""
+        spec = self._spec(kind)
+        feeds = {DetailNames.z(kind): latent.z, "condition": condition,
+                 **{DetailNames.noise(i): n for i, n in enumerate(latent.noise)},
+                 **{DetailNames.feature(s[1]): f for s, f in zip(spec["feature_shapes"], features)},
+                 ("offset_map" if kind == "detail" else "texel_albedo"): extra.astype(np.float32), **data}
+        out = self.engine(DetailNames.graph(kind, "step"), feeds)
+        return float(out[0]), out[1], tuple(out[2:-1]), out[-1]
+
     def _spec(self, kind: str) -> dict:
         if kind not in self.generators:
             raise BundleError(f"bundle {self.bundle.root} has no {kind} generator (it has {', '.join(self.kinds)})")

@@ -48,6 +48,12 @@ class FitConfig:
         stages: how far to fit: ``"base"`` (phase 1), ``"detail"`` (+ phase 2, ``G_detail``) or
             ``"exp"`` (+ phase 3, ``G_exp``); the phases a bundle has no generators for are skipped.
         detail_iterations, exp_iterations: Adam steps of phases 2 and 3.
+        fused_detail_steps: run phases 2-3 through the bundle's fused step graphs (contract 1.5,
+            when it has them), each step rendering over the pixel-triangle pairs rasterized from
+            the mesh of the step before (:mod:`fv_runtime.detail_fit`); false: the chained graphs,
+            rasterizing each step's own mesh.
+        detail_raster_every: with the fused steps, rasterize the detailed mesh every this many
+            steps (the pixels are reused in between).
         lr_z, lr_noise: Adam step sizes of the latent codes and of the noise maps.
         w_noise: weight of the noise maps' L2 regulariser (``sum of mean(noise^2)``).
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
@@ -83,6 +89,8 @@ class FitConfig:
     stages: str = "exp"
     detail_iterations: int = 30
     exp_iterations: int = 20
+    fused_detail_steps: bool = True
+    detail_raster_every: int = 1
     lr_z: float = 0.05
     lr_noise: float = 0.05
     w_noise: float = 1e-4
@@ -92,7 +100,8 @@ class FitConfig:
     def __post_init__(self) -> None:
         ints = {"seed": (0, 2**32 - 1), "landmark_iterations": (1, 100000), "rigid_iterations": (0, 100000),
                 "photo_iterations": (0, 100000), "render_size": (32, 2048), "max_pixels": (100, 10**7),
-                "texture_size": (16, 8192), "detail_iterations": (0, 100000), "exp_iterations": (0, 100000)}
+                "texture_size": (16, 8192), "detail_iterations": (0, 100000), "exp_iterations": (0, 100000),
+                "detail_raster_every": (1, 100000)}
         for name, (lo, hi) in ints.items():
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
@@ -113,6 +122,8 @@ class FitConfig:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):
             raise ConfigError(f"refine-landmarks must be true or false, got {self.refine_landmarks!r}")
+        if not isinstance(self.fused_detail_steps, bool):
+            raise ConfigError(f"fused-detail-steps must be true or false, got {self.fused_detail_steps!r}")
         if not isinstance(self.gaze_photometric, bool):
             raise ConfigError(f"gaze-photometric must be true or false, got {self.gaze_photometric!r}")
         if self.stages not in STAGES:

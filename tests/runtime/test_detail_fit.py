@@ -135,3 +135,90 @@ def test_detail_fitter_needs_a_detail_model(base_only_bundle_dir):
 
     with pytest.raises(BundleError, match="has no detail model"):
         DetailFitter(Fitter(base_only_bundle_dir, FitConfig(**FAST)))
+
+
+def _record_graphs(monkeypatch, details_cls=DetailModel):
+    """The names and feeds of the detail graphs a fit runs (the bundle's sessions still run them)."""
+    calls = []
+    init = details_cls.__init__
+
+    def wrapped_init(self, bundle, engine=None):
+        init(self, bundle, engine)
+        inner = self.engine
+
+        def engine_(name, feeds):
+            out = inner(name, feeds)
+            calls.append((name, dict(feeds), out))
+            return out
+        self.engine = engine_
+    monkeypatch.setattr(details_cls, "__init__", wrapped_init)
+    return calls
+
+
+def test_fused_steps_run_one_graph_a_step_over_the_pixels_of_the_step_before(default_detail_bundle_dir, monkeypatch):
+    calls = _record_graphs(monkeypatch)
+    config = FitConfig(**{**FAST, "max_pixels": 10**7})  # every covered pixel: the rasterization decides them alone
+    f = Fitter(default_detail_bundle_dir, config)
+    scene = exact_scene(f, 36)
+    result = f.fit_face(scene["image"], scene["face"])
+    assert [s.name for s in result.stages][2:] == ["fit_detail", "fit_exp"]
+    names = [c[0] for c in calls]
+    assert not any(n.endswith("_vjp") for n in names)
+    assert names.count("g_detail_step") == 6 and names.count("g_exp_step") == 4
+    df = DetailFitter(f)
+    d = df.details
+    steps = [c for c in calls if c[0] == "g_detail_step"]
+    e_map = steps[0][1]["offset_map"]
+    context = {"pose": steps[0][1]["pose"], "camera": steps[0][1]["camera"], "rgb": None}
+    for before, now in zip(steps, steps[1:]):  # a step's pixels are the rasterization of the maps before
+        maps = before[2][-1]
+        positions = d.texel_positions(maps[:, :3] + e_map)
+        from fv_runtime.camera import model_to_screen
+        from fv_runtime.raster import rasterize
+
+        tri_id = rasterize(model_to_screen(positions, context["pose"], context["camera"]), df.grid_triangles,
+                           config.render_size, config.render_size, impl=config.impl).tri_id
+        xy = now[1]["pixel_xy"]
+        np.testing.assert_array_equal(tri_id[(xy[:, 1] - 0.5).astype(int), (xy[:, 0] - 0.5).astype(int)],
+                                      now[1]["pixel_tri"])
+        assert not np.array_equal(maps, now[2][-1])  # and the latents moved
+    for s in result.stages[2:]:
+        assert np.isfinite(s.loss_end) and s.loss_end <= s.loss_start
+
+
+def test_chained_steps_without_step_graphs_or_when_asked(default_detail_bundle_dir, monkeypatch):
+    calls = _record_graphs(monkeypatch)
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "fused_detail_steps": False}))
+    scene = exact_scene(f, 37)
+    chained = f.fit_face(scene["image"], scene["face"])
+    names = [c[0] for c in calls]
+    assert names.count("g_detail_vjp") == 6 and names.count("g_exp_vjp") == 4 and not any("step" in n for n in names)
+    calls.clear()
+    monkeypatch.setattr(DetailModel, "has_step", lambda self, kind: False)  # as a bundle of contract 1.4
+    again = Fitter(default_detail_bundle_dir, FitConfig(**FAST)).fit_face(scene["image"], scene["face"])
+    assert [s.history for s in again.stages] == [s.history for s in chained.stages]
+    assert not any("step" in c[0] for c in calls)
+
+
+def test_rasterizing_every_k_steps_reuses_the_pixels(default_detail_bundle_dir, monkeypatch):
+    import fv_runtime.detail_fit as detail_fit
+
+    calls = _record_graphs(monkeypatch)
+    rasterized, real = [], detail_fit.rasterize
+    monkeypatch.setattr(detail_fit, "rasterize", lambda *a, **k: (rasterized.append(1), real(*a, **k))[1])
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_raster_every": 3}))
+    scene = exact_scene(f, 38)
+    f.fit_face(scene["image"], scene["face"])
+    pixels = [c[1]["pixel_xy"] for c in calls if c[0] == "g_detail_step"]
+    assert all(np.array_equal(pixels[i], pixels[i + 1]) for i in (0, 1, 3, 4))
+    # phase 2: the start's maps, after steps 3 and 6; phase 3: the start's, after step 3
+    assert len(rasterized) == 5
+
+
+def test_fused_step_settings_are_checked():
+    from fv_runtime.fit_config import ConfigError
+
+    with pytest.raises(ConfigError, match="detail-raster-every"):
+        FitConfig(detail_raster_every=0)
+    with pytest.raises(ConfigError, match="fused-detail-steps"):
+        FitConfig(fused_detail_steps="yes")

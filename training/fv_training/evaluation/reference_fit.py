@@ -46,7 +46,7 @@ class TorchBackend:
 
 class TorchDetailEngine:
     """``engine(graph_name, feeds) -> outputs`` of the detail generators' graphs (``g_<kind>_encoder``,
-    ``_forward``, ``_vjp``) in torch: the bundle's generators rebuilt as modules
+    ``_forward``, ``_vjp``, ``_step``) in torch: the bundle's generators rebuilt as modules
     (:func:`fv_export.detail_bundle.generator_from_bundle`), the VJP by autograd."""
 
     def __init__(self, bundle: Bundle):
@@ -55,10 +55,22 @@ class TorchDetailEngine:
         detail = bundle.manifest.model.get("detail", {})
         self.generators = {k: generator_from_bundle(bundle, k) for k in detail.get("generators", {})}
         self.mask = torch.from_numpy(np.asarray(bundle.array(DetailNames.MASK), np.float32))[None, None]
+        self.constants = None
+        if self.generators:  # the fused step graphs' constants (fv_export.detail_step_graphs)
+            from fv_export.detail_step_graphs import StepConstants
+            from fv_runtime.uv_maps import bundle_layout
+
+            self.constants = StepConstants(bundle_layout(bundle, int(detail["resolution"])),
+                                           bundle.array(DetailNames.MEAN_GEOMETRY),
+                                           float(detail["map_units"]["geometry_scale"]))
 
     def __call__(self, name: str, feeds: dict[str, np.ndarray]) -> list[np.ndarray]:
         _, kind, what = name.split("_", 2)
         g = self.generators[kind]
+        if what == "step":  # the fused step: the same torch function the graph was traced from, by autograd
+            from fv_export.detail_step_graphs import torch_step
+
+            return torch_step(g, kind, self.constants, feeds)
         t = {k: torch.from_numpy(np.asarray(v)) for k, v in feeds.items()}
         noise = [t[DetailNames.noise(i)] for i in range(len(g.cfg.noise_shapes))] if DetailNames.noise(0) in t else []
         if what == "encoder":
