@@ -2,7 +2,7 @@
 
     python benchmarks/multi_view.py [--people 6] [--photos 8] [--seed 5000] [--ict DIR]
                                     [--bundle DIR] [--size 512] [--iterations N] [--lr-scale S]
-                                    [--w-shape W] [--out results.json]
+                                    [--w-shape W] [--w-tex W] [--out results.json]
 
 Person ``p`` is drawn from ``default_rng(seed + p)`` (seeds training and fit_accuracy.py never
 use): a random ICT identity and a procedural albedo, then ``--photos`` photos, each with its own
@@ -35,6 +35,7 @@ from pathlib import Path
 
 import numpy as np
 from fv_runtime import FitConfig, Fitter
+from fv_runtime.config import ConfigError
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.multi_view import JointConfig, SamePersonError, fit_same_person, joint_gradient
 from fv_training.evaluation.face_metric import face_error_mm
@@ -123,7 +124,8 @@ def main() -> None:
     p.add_argument("--impl", choices=("egl", "numpy"), default="egl", help="renderer of the photos")
     p.add_argument("--iterations", type=int, default=None, help="joint-stage steps (default JointConfig's)")
     p.add_argument("--lr-scale", type=float, default=None, help="joint-stage step-size factor (default JointConfig's)")
-    p.add_argument("--w-shape", type=float, default=None, help="joint-stage shape regulariser (default the fit's)")
+    p.add_argument("--w-shape", type=float, default=None, help="joint-stage shape regulariser (default JointConfig's)")
+    p.add_argument("--w-tex", type=float, default=None, help="joint-stage albedo regulariser (default JointConfig's)")
     p.add_argument("--out", type=Path, default=None, help="write per-person records and the summary as JSON")
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
@@ -133,9 +135,12 @@ def main() -> None:
     fitter = Fitter(args.bundle, FitConfig(stages="base"))
     model = fitter.model
     joint_options = {k: v for k, v in (("iterations", args.iterations), ("lr_scale", args.lr_scale),
-                                                              ("w_shape", args.w_shape)) if v is not None}
-    configs = {"joint, landmarks only": JointConfig(photometric=False, **joint_options),
-               "joint, landmarks + photometric": JointConfig(**joint_options)}
+                                       ("w_shape", args.w_shape), ("w_tex", args.w_tex)) if v is not None}
+    try:
+        configs = {"joint, landmarks only": JointConfig(photometric=False, **joint_options),
+                   "joint, landmarks + photometric": JointConfig(**joint_options)}
+    except ConfigError as exc:
+        sys.exit(f"bad joint-stage option: {exc}")
     mean_face = model.evaluate().vertices
     same_topology = len(mean_face) == prior.n_vertices
     region = np.ones(prior.n_vertices, bool)

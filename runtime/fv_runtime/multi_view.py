@@ -64,6 +64,7 @@ class JointConfig:
             defaults ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102; the
             benchmarks (benchmarks/multi_view.py, identity_views.py) score neither
             (docs/multi_view.md).
+        w_exp: weight of every view's expression regulariser (``None``: the fit config's).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
         lms_scale: with ``photometric``, the landmark terms' weights (2-D and depth) of every
             view are multiplied by this (their error is largely shared by the views of one
@@ -90,6 +91,7 @@ class JointConfig:
     photometric: bool = True
     w_shape: float | None = 0.003
     w_tex: float | None = None
+    w_exp: float | None = None
     lr_scale: float = 1.0
     lms_scale: float = 0.3
     oval_falloff: float = 0.0
@@ -109,9 +111,9 @@ class JointConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
-        for name in ("w_shape", "w_tex", "lr_scale", "lms_scale", "oval_falloff", "mask_grow", "w_contour"):
+        for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "oval_falloff", "mask_grow", "w_contour"):
             v = getattr(self, name)
-            if v is None and name in ("w_shape", "w_tex"):
+            if v is None and name in ("w_shape", "w_tex", "w_exp"):
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0 or (
                     name == "lr_scale" and v == 0):
@@ -200,7 +202,7 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
                    per_view: Sequence[dict[str, np.ndarray]], rngs: Sequence[np.random.Generator] | None = None,
                    photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None,
                    lm_weights: Sequence[np.ndarray] | None = None, lms_scale: float = 1.0,
-                   data_weights: Sequence[float] | None = None
+                   data_weights: Sequence[float] | None = None, w_exp: float | None = None
                    ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
     """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
 
@@ -217,6 +219,8 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
         lm_weights: per view, ``[468] float32`` landmark weights (default the embedding's).
         lms_scale: multiplies the landmark terms' weights (2-D and depth) of every view.
         data_weights: per view, a factor on its data terms (landmarks and photometric; default 1).
+        w_exp: the weight of every view's expression regulariser ``w_exp |exp_k|^2`` (default the
+            config's; each view has its own expression, so it is not shared out).
 
     Returns:
         ``(loss, shared gradients, per-view gradients, per-view losses)``; the shared gradients
@@ -237,6 +241,8 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
             feeds = fitter.photo_feeds(view.target, view.depth, view.camera, w_shape=ws, w_tex=wt)
         else:
             feeds = fitter.landmark_feeds(view.target, view.depth, view.camera, w_shape=ws)
+        if w_exp is not None:
+            feeds["w_exp"] = np.asarray(w_exp, np.float32)
         scale = 1.0 if data_weights is None else float(data_weights[k])
         for name in ("w_lms", "w_depth"):
             feeds[name] = np.asarray(feeds[name] * (lms_scale * scale), np.float32)
@@ -383,7 +389,8 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         start = joint_gradient(runner, views, {name: params[name] for name in shared_names},
                                [{name: params[f"{name}/{k}"] for name in own_names} for k in range(len(views))],
                                [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))],
-                               photometric, config.w_shape, config.w_tex, lm_weights, lms_scale)[3]
+                               photometric, config.w_shape, config.w_tex, lm_weights, lms_scale,
+                               w_exp=config.w_exp)[3]
         losses = np.asarray(start, np.float64)
         data_weights = np.minimum(1.0, np.median(losses) / np.maximum(losses, 1e-12)).tolist()
     lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
@@ -401,7 +408,7 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
         loss, g_shared, g_views, losses = joint_gradient(runner, views, shared, own, rngs, photometric,
                                                          config.w_shape, config.w_tex, lm_weights, lms_scale,
-                                                         data_weights)
+                                                         data_weights, config.w_exp)
         grads = dict(g_shared)
         for k, g in enumerate(g_views):
             grads.update({f"{name}/{k}": v for name, v in g.items()})

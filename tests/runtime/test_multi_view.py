@@ -84,7 +84,8 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
     options = {}
     if weighted:
         options = {"lm_weights": [rng.uniform(0, 1, len(fitter.lm_weight)).astype(np.float32) for _ in views],
-                   "lms_scale": float(rng.uniform(0.1, 2)), "data_weights": rng.uniform(0.2, 1, len(views)).tolist()}
+                   "lms_scale": float(rng.uniform(0.1, 2)), "data_weights": rng.uniform(0.2, 1, len(views)).tolist(),
+                   "w_exp": float(rng.uniform(0.1, 1))}
     recorder = Recorder(fitter.bundle)
     fitter.backend, inner = recorder, fitter.backend
     try:
@@ -100,6 +101,7 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
         np.testing.assert_allclose(feeds["w_lms"], w_lms, rtol=1e-6)
         np.testing.assert_allclose(feeds["w_depth"], w_lms * cfg.w_depth, rtol=1e-6)
         np.testing.assert_array_equal(feeds["lm_weight"], options["lm_weights"][k] if weighted else fitter.lm_weight)
+        np.testing.assert_allclose(feeds["w_exp"], options["w_exp"] if weighted else cfg.w_exp, rtol=1e-6)
         if photometric:
             np.testing.assert_allclose(feeds["w_photo"], cfg.w_photo * dw, rtol=1e-6)
 
@@ -261,7 +263,7 @@ def test_joint_stage_options_run_and_lower_the_loss(fitter, person):
 
 
 @pytest.mark.parametrize("field,value,message", [
-    ("lms_scale", -1.0, "joint lms-scale must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
+    ("lms_scale", -1.0, "joint lms-scale must be"), ("w_exp", -0.5, "joint w-exp must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
     ("max_pixels", 10.5, "joint max-pixels must be an integer")])
