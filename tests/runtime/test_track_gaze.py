@@ -5,6 +5,8 @@ the eyelid opening, and the overlay's eyeballs."""
 
 import csv
 import json
+import logging
+import shutil
 
 import numpy as np
 import pytest
@@ -172,3 +174,35 @@ def test_gaze_settings_are_validated():
                 {"blink_openness": float("nan")}):
         with pytest.raises(ConfigError):
             TrackConfig(**bad)
+
+
+def test_a_bundle_without_the_iris_model_tracks_without_gaze_and_says_so_once(fitter, tmp_path, caplog):
+    """The default bundle less its iris model (the manifest rewritten without the graph, as
+    ``fv-export detail --remove`` does for the detail model)."""
+    from fv_runtime import default_bundle_path
+    from fv_runtime.bundle import load_bundle
+    from fv_runtime.contract import MANIFEST_NAME, Manifest, Names
+    from fv_runtime.track import Tracker
+    from fv_runtime.video_io import open_frames
+
+    root = tmp_path / "bundle"
+    shutil.copytree(default_bundle_path(), root)
+    m = load_bundle(root).manifest
+    gone = m.graphs[Names.IRIS_LANDMARKS].file
+    (root / MANIFEST_NAME).write_text(Manifest(
+        m.contract_version, m.model, m.dims, m.arrays, {n: g for n, g in m.graphs.items() if n != Names.IRIS_LANDMARKS},
+        {f: h for f, h in m.files.items() if f != gone}, m.licences, m.provenance).to_json())
+    (root / gone).unlink()
+    no_iris = Fitter(root, FitConfig(stages="base"))
+    assert eye_model_of(no_iris.bundle) is not None  # eyes, but no iris model
+    video = make_talking_video(no_iris.model, 4, W, H, seed=45, still_from=1.0, eyes=True, noise=2.0)
+    write_video(video, tmp_path / "clip.mp4")
+    with caplog.at_level(logging.WARNING, logger="fv_runtime.track"):
+        Tracker(no_iris, TrackConfig(frame_iterations=3, keyframes=1, keyframe_window=1, overlay=False)).run(
+            open_frames(tmp_path / "clip.mp4"), tmp_path / "out")
+    said = [r for r in caplog.records if "no iris model" in r.getMessage()]
+    assert len(said) == 1
+    records = [json.loads(line) for line in (tmp_path / "out" / "params.jsonl").read_text().splitlines()]
+    assert len(records) == 4 and all(r["face"] and "gaze" not in r for r in records)
+    with open(tmp_path / "out" / "arkit.csv", newline="") as f:
+        assert all(row[c] == "0" for row in csv.DictReader(f) for c in EYE_COLUMNS)
