@@ -108,6 +108,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-overlay", dest="overlay", action="store_false", default=None, help="do not write overlay.mp4")
     p.add_argument("--no-gaze", dest="gaze", action="store_false", default=None,
                    help="do not fit the gaze (params.jsonl without gaze, arkit.csv's eye angles 0)")
+    p.add_argument("--gaze-photometric", dest="gaze_photometric", action="store_true", default=None,
+                   help="refine each frame's gaze photometrically as fit does (more accurate, about 50 ms a frame)")
     p.add_argument("--no-refine", dest="refine_landmarks", action="store_false", default=None,
                    help="track MediaPipe's landmarks as they are, without the bundle's landmark refiner")
     p.add_argument("--impl", choices=IMPLS, default=None, help="rasterizer: egl (default) or numpy")
@@ -263,6 +265,7 @@ def _cmd_track(args: argparse.Namespace) -> int:
     from .video_io import open_frames
 
     config = TrackConfig.from_options(smooth=args.smooth, overlay=args.overlay, gaze=args.gaze,
+                                      gaze_photometric=args.gaze_photometric,
                                       **{f[2:].replace("-", "_"): getattr(args, f[2:].replace("-", "_"))
                                          for f, *_ in TRACK_OPTIONS})
     fitter = Fitter(args.bundle, FitConfig.from_options(stages="base", impl=args.impl,

@@ -48,7 +48,8 @@ from .image_io import as_rgb_image
 from .one_euro import OneEuroFilter
 from .quality import assess_quality
 from .track_config import TrackConfig
-from .track_gaze import EyeLandmarkTracker, GazeTracker, gaze_available, gaze_record
+from .gaze_photometric import refine_gaze
+from .track_gaze import TRACK_PHOTO_CONFIG, EyeLandmarkTracker, GazeTracker, gaze_available, gaze_record
 from .track_outputs import IDENTITY_DIR, TrackFiles, eye_vertex_colours, frame_record, overlay_frame
 from .video_io import FrameSource, VideoError
 
@@ -324,7 +325,15 @@ class Tracker:
                                                 source.size)
                     arkit = None if coefficients is None else self.readout.as_dict(
                         self.readout.weights(exp_out, coefficients=coefficients))
-                    gaze = None if gazes is None else gazes(face.eyes, pose, camera, seconds)
+                    vertices = None
+                    if c.overlay or (gazes is not None and c.gaze_photometric):
+                        vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
+                    refine = None
+                    if gazes is not None and c.gaze_photometric:
+                        def refine(iris_step, rgb=rgb, vertices=vertices, pose=pose):
+                            return refine_gaze(fitter.bundle, rgb, iris_step, vertices, fitter.model.triangles, pose,
+                                               camera, identity.light, config=TRACK_PHOTO_CONFIG, impl=fitter.config.impl)
+                    gaze = None if gazes is None else gazes(face.eyes, pose, camera, seconds, refine)
                     if gaze is not None:
                         arkit = with_eye_look(arkit, gaze[0])
                     record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
@@ -332,7 +341,6 @@ class Tracker:
                                           None if gaze is None else gaze_record(*gaze, c.blink_openness))
                     overlay = None
                     if c.overlay:
-                        vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
                         eyes = None if gaze is None else (gaze[0].placed.vertices(gaze[0].angles), *eyes_overlay)
                         overlay = overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl,
                                                 eyes=eyes)

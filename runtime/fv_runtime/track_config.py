@@ -50,6 +50,8 @@ class TrackConfig:
         gaze_min_cutoff, gaze_beta: the gaze's One-Euro filter (Hz; Hz per degree/s).
         blink: what a closed eye's gaze does: ``"hold"`` its previous angles, or ``"rest"``.
         blink_openness: an eye whose lid opening over its width is under this is closed.
+        gaze_photometric: refine each frame's gaze photometrically as ``fit`` does (from its iris step,
+            fewer iterations: about 50 ms a frame; :mod:`fv_runtime.track_gaze`).
     """
 
     detect_every: int = 0
@@ -75,6 +77,7 @@ class TrackConfig:
     gaze_beta: float = 0.0
     blink: str = "hold"
     blink_openness: float = 0.12
+    gaze_photometric: bool = False
 
     def __post_init__(self) -> None:
         ints = {"detect_every": (0, 10**6), "keyframes": (1, 64), "keyframe_window": (1, 10**6),
@@ -111,7 +114,7 @@ class TrackConfig:
                                   f"number, got {v!r}")
         if self.blink not in ("hold", "rest"):
             raise ConfigError(f"blink must be 'hold' or 'rest', got {self.blink!r}")
-        for name in ("smooth", "overlay", "gaze"):
+        for name in ("smooth", "overlay", "gaze", "gaze_photometric"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"{name} must be true or false, got {getattr(self, name)!r}")
 

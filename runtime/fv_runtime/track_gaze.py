@@ -14,6 +14,12 @@ angles per eye, as ``fit`` fits them (:mod:`fv_runtime.gaze`), in two halves:
    ``blink_openness`` is *closed*: the iris model's centre is then wherever the eyelid is, so the
    eye keeps its previous smoothed angles (``blink = "hold"``) or goes to the rest gaze
    (``"rest"``) until it opens again (docs/tracking.md measures both).
+
+With ``gaze_photometric`` (off by default: about 50 ms a frame) each open eye's angles are then
+refined photometrically (:func:`fv_runtime.gaze_photometric.refine_gaze`, as ``fit`` does, with
+:data:`TRACK_PHOTO_CONFIG`: fewer iterations, from the frame's iris step) before the filter.
+Starting it from the previous frame's refined angles instead gave the same error and four times
+the still gaze's jitter (docs/tracking.md).
 """
 
 from __future__ import annotations
@@ -28,6 +34,7 @@ from .detect import FaceLandmarks
 from .eyes import N_EYES, eye_model_of
 from .gaze import PIXEL_SIGMA_IRIS, GazeFit, fit_eye, iris_residuals
 from .iris import EyeLandmarks, available as iris_available, eye_landmarks
+from .gaze_photometric import PhotoGazeConfig
 from .one_euro import OneEuroFilter
 
 log = logging.getLogger(__name__)
@@ -36,6 +43,8 @@ log = logging.getLogger(__name__)
 #: 160, 159, 158 and lower lid 144, 145, 153 of the face mesh; the corners 33 and 133
 LID_PAIRS = ((11, 3), (12, 4), (13, 5))
 CORNERS = (0, 8)
+#: the photometric refinement per frame: 3 iterations per stage (``fit``'s 10)
+TRACK_PHOTO_CONFIG = PhotoGazeConfig(iterations=3)
 
 
 def eye_openness(eye: EyeLandmarks) -> float:
@@ -117,28 +126,40 @@ class GazeTracker:
         self._last = np.zeros((N_EYES, 2))
 
     def __call__(self, eyes: tuple[EyeLandmarks, EyeLandmarks], pose: np.ndarray, camera: np.ndarray,
-                 seconds: float) -> tuple[GazeFit, np.ndarray]:
+                 seconds: float, refine=None) -> tuple[GazeFit, np.ndarray]:
         """The gaze of one frame: ``(GazeFit with the smoothed angles, openness [2])`` from its
         eyes (the iris model's points), the frame's smoothed head ``pose [6]`` and ``camera [3]``
-        at time ``seconds``."""
+        at time ``seconds``; ``refine``: see :meth:`update`."""
         target = np.array([e.centre + 0.5 for e in eyes])  # OpenCV indices -> continuous pixels
         radius = np.array([e.radius for e in eyes])
         openness = np.array([eye_openness(e) for e in eyes])
-        return self.update(target, radius, openness, pose, camera, seconds, eyes), openness
+        return self.update(target, radius, openness, pose, camera, seconds, eyes, refine), openness
 
     def update(self, target: np.ndarray, radius: np.ndarray, openness: np.ndarray, pose: np.ndarray,
-               camera: np.ndarray, seconds: float, eyes=None) -> GazeFit:
+               camera: np.ndarray, seconds: float, eyes=None, refine=None) -> GazeFit:
         """:meth:`__call__` from the iris model's centres ``target [2, 2]`` (continuous pixels),
         iris radii ``radius [2]`` (pixels) and :func:`eye_openness` ``[2]`` (what
-        ``params.jsonl`` records, so a track's gaze can be replayed with other settings)."""
+        ``params.jsonl`` records, so a track's gaze can be replayed with other settings).
+        ``refine``: ``None``, or ``refine(GazeFit) -> GazeFit`` (the photometric refinement of
+        this frame), given the iris step's fit; its angles replace the iris step's (of the open
+        eyes) before the filter."""
         p = self.placed
         target = np.asarray(target, np.float64)
         radius = np.maximum(np.asarray(radius, np.float64), 0.5)
+        is_open = np.asarray(openness) >= self.blink_openness
+        raw = np.zeros((N_EYES, 2))
+        for e in range(N_EYES):
+            if is_open[e]:
+                raw[e] = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e],
+                                 PIXEL_SIGMA_IRIS * radius[e])
+        if refine is not None and is_open.any():
+            iris_step = GazeFit(angles=raw, iris_target=target, iris_fitted=target, iris_radius=radius,
+                                eyes=None if eyes is None else tuple(eyes), placed=p)
+            raw = np.where(is_open[:, None], np.asarray(refine(iris_step).angles, np.float64), raw)
         angles = np.zeros((N_EYES, 2))
         for e in range(N_EYES):
-            if openness[e] >= self.blink_openness:
-                raw = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e], PIXEL_SIGMA_IRIS * radius[e])
-                angles[e] = self.filters[e](raw, seconds) if self.smooth else raw
+            if is_open[e]:
+                angles[e] = self.filters[e](raw[e], seconds) if self.smooth else raw[e]
             else:
                 self.closed_frames[e] += 1
                 if self.blink == "rest":

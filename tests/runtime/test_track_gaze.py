@@ -4,6 +4,7 @@ per-frame gaze tracker (a known gaze recovered, the filter, a closed eye held or
 the eyelid opening, and the overlay's eyeballs."""
 
 import csv
+import dataclasses
 import json
 import logging
 import shutil
@@ -44,7 +45,7 @@ def tracks(fitter, tmp_path_factory):
     video = make_talking_video(fitter.model, N_FRAMES, W, H, seed=44, still_from=1.0, eyes=True, noise=2.0)
     write_video(video, root / "clip.mp4")
     out = {}
-    for name, extra in (("gaze", []), ("no_gaze", ["--no-gaze"])):
+    for name, extra in (("gaze", []), ("no_gaze", ["--no-gaze"]), ("photometric", ["--gaze-photometric"])):
         assert main(["-q", "track", str(root / "clip.mp4"), "-o", str(root / name), *FAST, *extra]) == 0
         records = [json.loads(line) for line in (root / name / "params.jsonl").read_text().splitlines()]
         with open(root / name / "arkit.csv", newline="") as f:
@@ -76,6 +77,19 @@ def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
             assert r["arkit"][k] == pytest.approx(v, abs=1e-3)
             assert float(row[k[0].upper() + k[1:]]) == pytest.approx(v, abs=2e-5)
     assert np.abs(np.array(moved)).max() > 0  # the eye cells are filled, not left at 0
+
+
+def test_gaze_photometric_refines_the_same_frames_gaze(tracks):
+    records, rows = tracks["photometric"]
+    iris_only, _ = tracks["gaze"]
+    moved = 0.0
+    for r, row, q in zip(records, rows, iris_only):
+        np.testing.assert_allclose(r["pose"], q["pose"], atol=1e-6)  # the same fit, another gaze
+        np.testing.assert_allclose([float(row[c]) for c in EYE_COLUMNS], eye_angles_rad(r["gaze"]), atol=2e-6)
+        for n in ("left", "right"):
+            assert r["gaze"][n]["iris_px"] == q["gaze"][n]["iris_px"]
+            moved = max(moved, abs(r["gaze"][n]["yaw"] - q["gaze"][n]["yaw"]), abs(r["gaze"][n]["pitch"] - q["gaze"][n]["pitch"]))
+    assert moved > 0.1
 
 
 def test_no_gaze_leaves_the_outputs_as_before(tracks):
@@ -139,6 +153,22 @@ def test_gaze_tracker_fits_filters_and_holds_or_rests_a_closed_eye(fitter, rng):
     held, openness = tracker(eyes_at(rng.uniform(-20, 20, (2, 2)), openness=0.02), pose, camera, 2 / 30)
     assert (openness < tracker.blink_openness).all() and tracker.closed_frames.tolist() == [1, 1]
     np.testing.assert_array_equal(held.angles, second.angles)
+    # a refinement replaces the open eyes' iris-step angles before the filter, never a closed eye's
+    seen = []
+
+    def refine(iris_step):
+        seen.append(iris_step.angles.copy())
+        return dataclasses.replace(iris_step, angles=iris_step.angles + 3.0)
+
+    plain = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False)
+    refined = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False)
+    a, _ = plain(eyes_at(truth), pose, camera, 0.0)
+    b, _ = refined(eyes_at(truth), pose, camera, 0.0, refine)
+    np.testing.assert_allclose(seen[0], a.angles, atol=1e-9)
+    np.testing.assert_allclose(b.angles, a.angles + 3.0, atol=1e-9)
+    c, _ = refined(eyes_at(truth, openness=0.02), pose, camera, 1 / 30, refine)
+    assert len(seen) == 1  # both eyes closed: no refinement
+    np.testing.assert_allclose(c.angles, b.angles)
     rest = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, blink="rest")
     rest(eyes_at(truth), pose, camera, 0.0)
     closed, _ = rest(eyes_at(truth, openness=0.02), pose, camera, 1 / 30)
