@@ -33,7 +33,8 @@ Measured, per video and over all of them:
 5. Gaze (videos with eyes): per eye and frame the angle between the tracked and the true gaze
    directions (degrees) on the frames whose eye is open in the truth (ARKit ``eyeBlink`` under
    0.3), median and 95th percentile, against the single-photo fit's gaze on the same frames (and
-   the rest gaze); frames per second of ``track --no-gaze`` beside ``track`` in the same run.
+   the rest gaze), and of ``track --gaze-photometric``; frames per second of ``track --no-gaze``
+   and ``--gaze-photometric`` beside ``track`` in the same run.
 
 Not a test. Prints Markdown tables (machine and versions first); ``--out`` writes JSON.
 """
@@ -236,6 +237,7 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
     runs = {"track": {"overlay": False}, "track_adam": {"overlay": False, "frame_solver": "adam"}}
     if eyes:
         runs["track_no_gaze"] = {"overlay": False, "gaze": False}
+        runs["track_photometric"] = {"overlay": False, "gaze_photometric": True}
     if more_iterations:
         runs["track_more"] = {"overlay": False, "frame_solver": "adam", "frame_iterations": more_iterations}
     errors = {}
@@ -264,6 +266,8 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
         rest = gaze_error_deg(np.zeros((len(g_both), 2, 2)), video.gaze[g_both])
         row["gaze"] = {"track": [v for vals in errors["track"]["gaze"].values() for v in vals],
                        "track_on_single": [v for i in g_both for v in errors["track"]["gaze"][i]],
+                       "photometric": [v for vals in errors["track_photometric"]["gaze"].values() for v in vals],
+                       "photometric_on_single": [v for i in g_both for v in errors["track_photometric"]["gaze"][i]],
                        "single": s_err[open_].tolist(), "rest_on_single": rest[open_].tolist(),
                        "rest": gaze_error_deg(np.zeros((len(video.gaze), 2, 2)), video.gaze)[
                            open_eyes(m, np.arange(len(video.gaze)))].tolist()}
@@ -298,6 +302,7 @@ def print_tables(info: dict, rows: list[dict]) -> None:
              "track_adam": f"`track --no-overlay --frame-solver adam` ({DEFAULT_ITERATIONS['adam']} steps)"}
     if "track_no_gaze" in rows[0]:
         label["track_no_gaze"] = "`track --no-overlay --no-gaze`"
+        label["track_photometric"] = "`track --no-overlay --gaze-photometric`"
     if "track_more" in rows[0]:
         label["track_more"] = (f"`track --no-overlay --frame-solver adam --frame-iterations "
                                f"{rows[0]['track_more']['frame_iterations_used']}`")
@@ -333,6 +338,9 @@ def print_tables(info: dict, rows: list[dict]) -> None:
         print("|---|---|---|")
         print(f"| `track` | all {len(cat('gaze', 'track'))} | {med_p95('track')} |")
         print(f"| `track` | the single fit's {len(cat('gaze', 'single'))} | {med_p95('track_on_single')} |")
+        print(f"| `track --gaze-photometric` | all {len(cat('gaze', 'photometric'))} | {med_p95('photometric')} |")
+        print(f"| `track --gaze-photometric` | the single fit's {len(cat('gaze', 'single'))} | "
+              f"{med_p95('photometric_on_single')} |")
         print(f"| single-photo fit (`fit`) per frame | the same {len(cat('gaze', 'single'))} | {med_p95('single')} |")
         print(f"| the rest gaze (0, 0) | the same | {med_p95('rest_on_single')} |")
         print(f"| the rest gaze (0, 0) | all | {med_p95('rest')} |")
