@@ -1,6 +1,6 @@
 """Speed of ``fv-runtime track``'s per-frame pass with each per-frame solver, run alternately.
 
-    python benchmarks/frame_solver_speed.py [--frames 150] [--repeat 2] [--solvers adam,gauss-newton]
+    python benchmarks/frame_solver_speed.py [--frames 150] [--repeat 2] [--solvers adam,gauss-newton] [--no-gaze]
 
 One held-out talking head (:func:`fv_training.synth.talking_video.make_talking_video`, seed
 1000, 640 x 480, as ``benchmarks/track_eval.py``'s first video), written as MPEG-4; then
@@ -8,7 +8,8 @@ One held-out talking head (:func:`fv_training.synth.talking_video.make_talking_v
 shared machine's load falls on both alike. Reported per run: the per-frame pass's frames per
 second (wall clock) and its CPU time per frame (the process's, every thread: the landmark
 thread, onnxruntime's and BLAS's threads included), which other jobs' load changes far less than
-the wall clock; the per-frame pass is timed from its first frame to its last.
+the wall clock; the per-frame pass is timed from its first frame to its last. ``--no-gaze``:
+without the per-frame gaze (the iris model on every frame's eye crops), as ``track --no-gaze``.
 
 Not a test. Prints a Markdown table.
 """
@@ -56,6 +57,7 @@ def main() -> int:
     ap.add_argument("--frames", type=int, default=150)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--solvers", default="adam,gauss-newton")
+    ap.add_argument("--no-gaze", dest="gaze", action="store_false", help="track without the per-frame gaze")
     args = ap.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     fitter = Fitter(config=FitConfig(stages="base"))
@@ -66,14 +68,15 @@ def main() -> int:
         for round_ in range(args.repeat):
             for solver in args.solvers.split(","):
                 clock = PassClock()
-                Tracker(fitter, TrackConfig(overlay=False, frame_solver=solver), clock).run(
+                Tracker(fitter, TrackConfig(overlay=False, frame_solver=solver, gaze=args.gaze), clock).run(
                     open_frames(path), Path(tmp) / f"{solver}{round_}")
                 n = clock.frames - 1  # frames after the first tick
                 wall, cpu = (b - a for a, b in zip(clock.first, clock.last))
                 rows.append((round_ + 1, solver, n / wall, 1e3 * cpu / n))
     info = machine_info()
     print(f"{info['machine']}, {info['cpus']} CPUs shared with other jobs; numpy {info['numpy']}, onnxruntime "
-          f"{info['onnxruntime']}; seed {EVAL_SEED}, {args.frames} frames, 640 x 480, `--no-overlay`\n")
+          f"{info['onnxruntime']}; seed {EVAL_SEED}, {args.frames} frames, 640 x 480, `--no-overlay`"
+          f"{'' if args.gaze else ' --no-gaze'}\n")
     print("| round | per-frame solver | frames/s (per-frame pass) | CPU ms per frame (all threads) |")
     print("|---|---|---|---|")
     for round_, solver, fps, cpu in rows:
