@@ -161,3 +161,15 @@ def test_the_solver_is_an_option_with_clear_errors(fitter, clip):
     with pytest.raises(ConfigError, match="frame-solver"):
         fit_frame(fitter, faces[0], (W, H), IdentityLandmarks(fitter, video.shape), np.zeros(64, np.float32), 2,
                   solver="lbfgs")
+
+
+def test_an_unknown_solver_on_the_command_line_is_a_one_line_error(tmp_path, caplog):
+    from pathlib import Path
+
+    from fv_runtime.cli import main
+
+    out, clip = tmp_path / "out", Path(__file__).resolve().parents[2] / "examples" / "track.mp4"
+    assert main(["track", str(clip), "-o", str(out), "--frame-solver", "newton"]) == 1
+    [line] = [r.getMessage() for r in caplog.records if r.levelname == "ERROR"]
+    assert "frame-solver must be one of gauss-newton, adam, got 'newton'" in line
+    assert "Traceback" not in caplog.text and not out.exists()
