@@ -14,8 +14,9 @@ points and their rows of the expression basis, :func:`linear_landmarks`),
 - ``sqrt(w_exp) exp``: the expression prior;
 
 plus the constant ``w_shape |shape|^2`` of the held identity. The Jacobian is analytic (the
-Euler angles' rotation derivatives, the pinhole's); a test checks the loss and ``2 J^T r``
-against the graph's loss and gradient, and the Jacobian against finite differences.
+Euler angles' rotation derivatives, the pinhole's); tests check the loss and ``2 J^T r``
+against the graph's loss and gradient (onnxruntime) and torch autograd of the graph's own loss
+function, and the Jacobian against finite differences.
 
 Because the landmark points are linear in the expression and the pose is a 6-vector, one
 Gauss-Newton step is a ``70 x 70`` solve: a few steps reach the minimum that Adam's fixed-size
@@ -41,10 +42,10 @@ DEFAULT_ITERATIONS = {"gauss-newton": 2, "adam": 10}
 EPS = 1e-8  # the graph's (fv_export.fit_losses.EPS): T = sum(lm_weight) + EPS
 LAMBDA_START, LAMBDA_DOWN, LAMBDA_UP = 1e-3, 0.3, 10.0  # Marquardt damping: start, on success, on failure
 CONVERGED = 1e-7  # stop when an accepted step lowers the loss by less than this fraction
-#: rows per product in :func:`normal_equations`: OpenBLAS runs a matrix product of fewer than
-#: 65536 x 4 multiply-adds (and a matrix-vector one of fewer than 2304 x 4) on one thread; one
-#: 1,468 x 70 product runs threaded, and threads waiting on cores that other work holds (the
-#: tracker's landmark thread, other jobs) made it up to 10x slower. The other products here
+#: rows per product in :func:`normal_equations`: OpenBLAS runs small products on one thread and
+#: larger ones threaded (here J^T J of 64-row blocks ran as fast as on one thread, of 96 rows
+#: and of the whole 1,468 rows 6-10x slower on loaded cores: its threads wait for cores that
+#: other work holds, the tracker's landmark thread or other jobs). The other products here
 #: avoid BLAS (``einsum``) or stay small.
 GRAM_ROWS = 48
 
