@@ -3,9 +3,9 @@
 The identity fit on the keyframes uses the command's :class:`~fv_runtime.fit_config.FitConfig`
 (its landmark and photometric steps); the per-frame fits minimise the landmark stage's objective
 over expression and pose with the identity held (``frame_solver``: Levenberg-Marquardt,
-:mod:`fv_runtime.frame_solver`, or Adam). Smoothing: a One-Euro filter (:mod:`fv_runtime.one_euro`) per group of
-parameters, ``beta`` in Hz per (unit / s) of that group (radians, model units, unit-variance
-coefficients).
+:mod:`fv_runtime.frame_solver`, or Adam). Smoothing: a One-Euro filter
+(:mod:`fv_runtime.one_euro`) per group of parameters, ``beta`` in Hz per (unit / s) of that
+group (radians, model units, unit-variance coefficients).
 """
 
 from __future__ import annotations
