@@ -358,13 +358,19 @@ def _joint_fitter(fitter: Fitter, config: JointConfig) -> Fitter:
 
 
 def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict[str, np.ndarray]],
-                config: JointConfig, progress: Progress | None = None
+                config: JointConfig, progress: Progress | None = None, hold: Sequence[str] = ()
                 ) -> tuple[dict[str, np.ndarray], StageReport, dict[str, list[float]]]:
     """The joint stage from the phase-1 results ``bases`` of ``views`` (:func:`phase_one`).
+
+    ``hold``: parameter groups (``shape``, ``tex``, ``exp``, ``pose``, ``light``) kept at their
+    start, not optimised (a diagnostic: benchmarks/joint_from_truth.py holds factors at the truth).
 
     Returns ``(params, report, view_losses)``: ``params`` holds ``shape``, ``tex`` and per view
     ``k`` ``exp/k``, ``pose/k``, ``light/k`` (float32); ``view_losses`` each view's loss at the
     stage's start and end."""
+    unknown = set(hold) - {"shape", "tex", "exp", "pose", "light"}
+    if unknown:
+        raise ConfigError(f"joint stage: cannot hold {sorted(unknown)} (shape, tex, exp, pose, light)")
     photometric = config.photometric
     shared_names = ("shape", "tex") if photometric else ("shape",)
     own_names = ("exp", "pose", "light") if photometric else ("exp", "pose")
@@ -428,9 +434,10 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         return loss, grads, (losses,)
 
     sub = {key: params[key] for key in keys}
+    held = tuple(key for key in keys if key.split("/")[0] in hold)
     if config.iterations:
         joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
-                               progress=progress)
+                               frozen=lambda it: held, progress=progress)
         view_losses["end"] = list(aux[0]) if aux else []
     else:
         joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)

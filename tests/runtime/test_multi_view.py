@@ -262,6 +262,20 @@ def test_joint_stage_options_run_and_lower_the_loss(fitter, person):
     assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
 
 
+def test_joint_stage_hold_keeps_the_held_groups_at_their_start(fitter, person):
+    photos = [(img, fitter.find_faces(img)[0]) for img in person[:2]]
+    views, bases, _ = phase_one(fitter, photos)
+    params, report, _ = joint_stage(fitter, views, bases, JointConfig(iterations=6), hold=("pose", "tex"))
+    assert report.iterations == 6 and report.loss_end < report.loss_start
+    for k, b in enumerate(bases):
+        assert np.array_equal(params[f"pose/{k}"], b["pose"])
+        assert not np.array_equal(params[f"light/{k}"], b["light"])
+    assert np.array_equal(params["tex"], np.mean([b["tex"] for b in bases], 0).astype(np.float32))
+    assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
+    with pytest.raises(ConfigError, match="cannot hold"):
+        joint_stage(fitter, views, bases, JointConfig(iterations=2), hold=("lms",))
+
+
 @pytest.mark.parametrize("field,value,message", [
     ("lms_scale", -1.0, "joint lms-scale must be"), ("w_exp", -0.5, "joint w-exp must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
