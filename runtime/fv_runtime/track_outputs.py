@@ -49,29 +49,39 @@ def timecode(seconds: float, fps: float) -> str:
 
 def csv_row(record: dict, fps: float) -> list[str]:
     """The ``arkit.csv`` row of a :func:`frame_record`: blendshape cells empty where the bundle has
-    no ARKit readout; every value cell empty on a frame without a face; head angles in radians
-    (``HeadYaw`` = ry, ``HeadPitch`` = rx, ``HeadRoll`` = rz of the fitted pose, docs/fitting.md's
-    conventions); the eye angles (:func:`eye_angles_rad`) from the record's ``gaze``, 0 without
-    one."""
+    no ARKit readout; every value cell empty on a frame without a face; the head angles
+    (:func:`head_angles_rad`) and the eye angles (:func:`eye_angles_rad`, 0 without a ``gaze``) in
+    Live Link Face's conventions (docs/tracking.md)."""
     row = [timecode(record["time"], fps), str(len(LIVE_LINK_COLUMNS))]
     if not record["face"]:
         return row + [""] * len(LIVE_LINK_COLUMNS)
     arkit = record.get("arkit")
     row += [f"{arkit[n]:.5f}" for n in ArkitNames.ALL] if arkit else [""] * len(ArkitNames.ALL)
-    rx, ry, rz = record["pose"][:3]
     gaze = record.get("gaze")
     eyes = ["0"] * 6 if gaze is None else [f"{v:.6f}" for v in eye_angles_rad(gaze)]
-    return row + [f"{ry:.6f}", f"{rx:.6f}", f"{rz:.6f}"] + eyes
+    return row + [f"{v:.6f}" for v in head_angles_rad(record["pose"])] + eyes
+
+
+def head_angles_rad(pose) -> list[float]:
+    """``arkit.csv``'s ``HeadYaw, HeadPitch, HeadRoll`` of a fitted ``pose [6]`` (docs/fitting.md:
+    ``ry > 0`` turns the face towards the subject's left, ``rx > 0`` down, ``rz > 0`` tilts it
+    towards the subject's right shoulder), radians in Live Link Face's signs: yaw and roll negated,
+    pitch as it is (``HeadYaw < 0`` towards the subject's left, as the app's eye yaws are in its
+    recordings; docs/tracking.md)."""
+    rx, ry, rz = (float(v) for v in pose[:3])
+    return [-ry, rx, -rz]
 
 
 def eye_angles_rad(gaze: dict) -> list[float]:
     """``arkit.csv``'s six eye cells (``LeftEyeYaw, LeftEyePitch, LeftEyeRoll, RightEye...``) of
-    a ``params.jsonl`` ``gaze``, in radians with the head columns' signs (docs/tracking.md): yaw
-    the gaze's yaw (> 0 towards the subject's left, as ``HeadYaw`` = ry), pitch the gaze's pitch
-    negated (> 0 down, as ``HeadPitch`` = rx), roll 0 (the eyeballs do not roll)."""
+    a ``params.jsonl`` ``gaze`` (degrees, yaw > 0 towards the subject's left, pitch > 0 up), as
+    Live Link Face's recordings relate them to the same row's eyeLook weights (docs/tracking.md):
+    radians, yaw < 0 towards the subject's left, pitch > 0 down, roll 0 (the eyeballs do not
+    roll); the app's ``LeftEye*`` cells go with the ``*Right`` blendshapes, so they are the
+    subject's right eye's and ``RightEye*`` the left eye's."""
     out = []
-    for name in ("left", "right"):
-        out += [float(np.radians(gaze[name]["yaw"])), float(-np.radians(gaze[name]["pitch"])), 0.0]
+    for name in ("right", "left"):
+        out += [float(-np.radians(gaze[name]["yaw"])), float(-np.radians(gaze[name]["pitch"])), 0.0]
     return out
 
 

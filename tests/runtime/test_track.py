@@ -81,7 +81,8 @@ def test_arkit_csv_has_live_link_faces_layout(tracked):
     for r, row in zip(records, rows[1:]):
         assert row[0] == timecode(r["time"], 30.0) and row[1] == "61"
         if r["face"]:
-            assert float(row[54]) == pytest.approx(r["pose"][1], abs=1e-5)
+            head = [float(v) for v in row[54:57]]
+            assert head == pytest.approx([-r["pose"][1], r["pose"][0], -r["pose"][2]], abs=1e-5)
             if r["arkit"] is not None:
                 weights = np.array(row[2:54], float)
                 assert weights.min() >= 0 and weights.max() <= 1

@@ -67,8 +67,10 @@ def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
             assert abs(g[name]["yaw"]) <= 50 and abs(g[name]["pitch"]) <= 50
         cells = [float(row[c]) for c in EYE_COLUMNS]
         np.testing.assert_allclose(cells, eye_angles_rad(g), atol=2e-6)
-        np.testing.assert_allclose(cells[0], np.radians(g["left"]["yaw"]), atol=2e-6)
-        np.testing.assert_allclose(cells[1], -np.radians(g["left"]["pitch"]), atol=2e-6)
+        # Live Link Face's LeftEye* cells are the subject's right eye's, yaw < 0 towards its left
+        np.testing.assert_allclose(cells[0], -np.radians(g["right"]["yaw"]), atol=2e-6)
+        np.testing.assert_allclose(cells[1], -np.radians(g["right"]["pitch"]), atol=2e-6)
+        np.testing.assert_allclose(cells[3], -np.radians(g["left"]["yaw"]), atol=2e-6)
         assert cells[2] == cells[5] == 0.0
         moved.append(cells)
         # the eyeLook weights are the gaze's, in params.jsonl and arkit.csv alike
@@ -236,3 +238,38 @@ def test_a_bundle_without_the_iris_model_tracks_without_gaze_and_says_so_once(fi
     assert len(records) == 4 and all(r["face"] and "gaze" not in r for r in records)
     with open(tmp_path / "out" / "arkit.csv", newline="") as f:
         assert all(row[c] == "0" for row in csv.DictReader(f) for c in EYE_COLUMNS)
+
+
+#: Live Link Face recordings (iPhone, public LiveLinkFace CSV files): each row's eyeLook weights
+#: and eye angles, ``(EyeLookInLeft, EyeLookOutLeft, EyeLookInRight, EyeLookOutRight,
+#: EyeLookDownRight, EyeLookUpRight, LeftEyeYaw, LeftEyePitch, RightEyeYaw)``: both eyes turned
+#: towards the subject's right (converging, the first), towards its left and up (the second)
+LIVE_LINK_ROWS = ((0.0557, 0.0, 0.0519, 0.0, 0.2803, 0.0, -0.0313, 0.1713, 0.0335),
+                  (0.0, 0.4657, 0.5624, 0.0, 0.0, 0.3529, -0.3393, -0.1634, -0.2809))
+
+
+@pytest.mark.parametrize("recorded", LIVE_LINK_ROWS)
+def test_eye_cells_relate_to_the_eye_look_weights_as_in_live_link_face_recordings(recorded):
+    """The gaze that gives a recorded row's eyeLook weights (fv's 1.0 at EYE_LOOK_FULL_DEG) is
+    written with that row's eye-angle signs, each eye in the app's column, in radians (the
+    recordings put about 0.029 weight per degree of eye rotation, fv 1/30)."""
+    from fv_runtime.gaze import EYE_LOOK_FULL_DEG
+
+    in_l, out_l, in_r, out_r, down_r, up_r, left_yaw, left_pitch, right_yaw = recorded
+    full = EYE_LOOK_FULL_DEG
+    # fv's yaw > 0 towards the subject's left: the left eye looks out, the right eye in
+    yaw_left, yaw_right = (out_l - in_l) * full, (in_r - out_r) * full
+    pitch = (up_r - down_r) * full
+    gaze = {"left": {"yaw": yaw_left, "pitch": pitch}, "right": {"yaw": yaw_right, "pitch": pitch}}
+    angles = np.array([[yaw_left, pitch], [yaw_right, pitch]])
+    weights = eye_look_weights(angles)
+    assert weights["eyeLookInRight"] == pytest.approx(in_r, abs=1e-3)
+    assert weights["eyeLookOutLeft"] == pytest.approx(out_l, abs=1e-3)
+    cells = eye_angles_rad(gaze)
+    assert np.sign(cells[0]) == np.sign(left_yaw) and np.sign(cells[3]) == np.sign(right_yaw)
+    assert np.sign(cells[1]) == np.sign(left_pitch)
+    # the app's LeftEyeYaw goes with the *Right weights: in proportion to them, not to the *Left
+    ratio = abs(left_yaw) / max(in_r, out_r)
+    assert abs(right_yaw) / max(in_l, out_l) == pytest.approx(ratio, rel=0.15)
+    assert abs(cells[0]) / max(in_r, out_r) == pytest.approx(np.radians(full), rel=1e-3)
+    assert np.degrees(ratio) == pytest.approx(full, rel=0.25)  # radians, not degrees / 180
