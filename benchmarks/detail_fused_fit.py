@@ -48,7 +48,7 @@ def fit_with(bundle, config: FitConfig, image, face) -> tuple[object, dict]:
 
 def fresh_losses(captured: dict, result) -> dict[str, float]:
     """Each phase's result's loss as a chained step evaluates it (fixed pixel draw)."""
-    df, params, d = captured["fitter"], captured["params"], captured["fitter"].details
+    df, params = captured["fitter"], captured["params"]
     context = {**captured["context"], "pose": np.asarray(params["pose"], np.float32),
                "light": np.asarray(params["light"], np.float32)}
     detail = result.detail
@@ -67,35 +67,44 @@ def main() -> None:
     p.add_argument("image", nargs="?", default=str(EXAMPLE))
     p.add_argument("--bundle", default=None)
     p.add_argument("--raster-every", default="1,2,4", help="the fused ways' detail_raster_every values")
+    p.add_argument("--seeds", default="0", help="FitConfig seeds (pixel draws and starting latents), comma separated")
     args = p.parse_args()
     bundle = load_bundle(args.bundle)
     image = read_image(args.image)
     face = Fitter(bundle).find_faces(image)[0]
-    ways = {"chain (this step's pixels)": FitConfig(fused_detail_steps=False)}
+    seeds = [int(v) for v in args.seeds.split(",")]
+    ways = {"chain (this step's pixels)": {}}
     for k in (int(v) for v in args.raster_every.split(",")):
-        ways[f"fused, rasterized every {k} step(s)" if k > 1 else "fused, pixels of the step before"] = \
-            FitConfig(detail_raster_every=k)
-    rows, chain = [], None
-    for name, config in ways.items():
-        result, captured = fit_with(bundle, config, image, face)
-        fresh = fresh_losses(captured, result)
-        stages = {s.name: s for s in result.stages}
-        d = result.detail
-        if chain is None:
-            chain = d
-        mesh = np.linalg.norm(d.positions - chain.positions, axis=1) * 10.0  # cm -> mm
-        tex = np.abs(d.detail_maps[:, 3:6] - chain.detail_maps[:, 3:6]).sum() / (3 * len(d.positions)) * 0.5 * 255
-        rows.append((name, fresh, stages, mesh, tex))
-    print(f"image {args.image}; bundle {bundle.root}; default FitConfig but for the ways below")
+        ways[f"fused, rasterized every {k} steps" if k > 1 else "fused, pixels of the step before"] = \
+            {"detail_raster_every": k}
+    rows = {name: [] for name in ways}
+    for seed in seeds:
+        chain = None
+        for name, settings in ways.items():
+            config = FitConfig(seed=seed, fused_detail_steps=bool(settings), **settings)
+            result, captured = fit_with(bundle, config, image, face)
+            fresh = fresh_losses(captured, result)
+            stages = {s.name: s for s in result.stages}
+            d = result.detail
+            chain = d if chain is None else chain
+            mesh = np.linalg.norm(d.positions - chain.positions, axis=1) * 10.0  # cm -> mm
+            tex = np.abs(d.detail_maps[:, 3:6] - chain.detail_maps[:, 3:6]).sum() / (3 * len(d.positions)) * 0.5 * 255
+            rows[name].append([fresh["fit_detail"], fresh["fit_exp"], stages["fit_detail"].loss_end,
+                               stages["fit_exp"].loss_end, stages["fit_detail"].seconds, stages["fit_exp"].seconds,
+                               mesh.mean(), mesh.max(), tex])
+    print(f"image {args.image}; bundle {bundle.root}; default FitConfig but for the ways below; seeds {seeds} "
+          f"(means over them)")
     print("\n| way | phase 2 loss (fresh) | phase 3 loss (fresh) | phase 2 best logged | phase 3 best logged | "
           "phase 2 s | phase 3 s | final mesh vs chain mm (mean / max) | texture vs chain /255 |")
     print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
-    for name, fresh, stages, mesh, tex in rows:
-        print(f"| {name} | {fresh.get('fit_detail', float('nan')):.5f} | {fresh.get('fit_exp', float('nan')):.5f} | "
-              f"{stages['fit_detail'].loss_end:.5f} | {stages['fit_exp'].loss_end:.5f} | "
-              f"{stages['fit_detail'].seconds:.2f} | {stages['fit_exp'].seconds:.2f} | "
-              f"{mesh.mean():.4f} / {mesh.max():.3f} | {tex:.3f} |")
-
+    for name, r in rows.items():
+        m = np.mean(r, axis=0)
+        print(f"| {name} | {m[0]:.5f} | {m[1]:.5f} | {m[2]:.5f} | {m[3]:.5f} | {m[4]:.2f} | {m[5]:.2f} | "
+              f"{m[6]:.4f} / {m[7]:.3f} | {m[8]:.3f} |")
+    if len(seeds) > 1:
+        print("\nper seed, fresh phase 2 / phase 3 loss:")
+        for name, r in rows.items():
+            print(f"  {name}: " + ", ".join(f"{x[0]:.4f} / {x[1]:.4f}" for x in r))
 
 if __name__ == "__main__":
     main()

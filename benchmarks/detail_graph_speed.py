@@ -11,7 +11,8 @@ again). The bundle's fused graph ``g_detail_step`` (contract 1.5, ``fv-export de
 --step-graphs``) takes z, the noise and the pixels and returns the loss, its gradients and the
 maps in one run: with the pixels rasterized from the step before (the runtime's default), a
 step is that one graph; with them rasterized from this step's maps it needs the forward graph
-first as well. Rows: median seconds of each way over the same inputs, interleaved, and of
+first as well; the torch reference fitter runs autograd of the same torch function
+(``torch_step``). Rows: median seconds of each way over the same inputs, interleaved, and of
 rasterizing the mesh (which every way adds once per step, or once per k steps with
 ``detail_raster_every``). The fused graph's gradients are checked against the chain's and
 against torch autograd (``fv_export.detail_step_graphs.torch_step``). Not a test.
@@ -101,11 +102,17 @@ def main() -> None:
     err = max(rel(x, y) for x, y in zip([gz, *gn], [ref_gz, *ref_gn]))
     loss_err = abs(loss - ref_loss) / abs(ref_loss)
     c = StepConstants(d.layout, bundle.array(DetailNames.MEAN_GEOMETRY), d.geometry_scale)
-    auto = torch_step(generator_from_bundle(bundle, "detail"), "detail", c, feeds)
+    g = generator_from_bundle(bundle, "detail")
+    auto = torch_step(g, "detail", c, feeds)
     auto_err = max(rel(x, y) for x, y in zip([gz, *gn], auto[1:-1]))
+
+    def torch_fused():
+        return torch_step(g, "detail", c, feeds)
+
     ways = {"chained: forward + fit_detail + vjp": chained,
             "fused, pixels of this step: forward + fused": forward_then_fused,
-            "fused, pixels of the step before: fused (the runtime)": fused_only}
+            "fused, pixels of the step before: fused (the runtime)": fused_only,
+            "torch reference of the fused step (autograd, the reference fitter's)": torch_fused}
     times = {k: [] for k in ways}
     raster_times = []
     for _ in range(args.repeats):
