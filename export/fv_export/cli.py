@@ -71,7 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--exp", type=Path, default=None, metavar="GENERATOR", help="G_exp: generator.pt of an fv-train exp run")
     p.add_argument("--seed", type=int, default=0, help="seed of the parity checks against torch (default 0)")
     p.add_argument("--remove", action="store_true",
-                   help="take the detail model out of the bundle instead (a base-model-only bundle, about 10 MB smaller)")
+                   help="take the detail model out of the bundle instead (a base-model-only bundle, about 14.5 MB smaller)")
     p.add_argument("--step-graphs", action="store_true",
                    help="only trace the fused phase-2/3 step graphs (contract 1.5) from the generators already in the "
                         "bundle (for a bundle exported before them)")

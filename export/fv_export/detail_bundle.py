@@ -9,7 +9,9 @@ on at least half of them, relative: see :data:`~fv_export.detail_graphs.VJP_QUAN
 kinks of the leaky ReLUs). Shared by both: the UV mask and the mean face's geometry map at the
 generators' resolution, computed from the bundle's own topology (:mod:`fv_runtime.uv_maps`), and, for a
 bundle with a landmark embedding, the ``fit_detail`` gradient graph of fitting phases 2 and 3
-(:mod:`fv_export.detail_fit_graph`), checked against torch autograd. Everything is built and
+(:mod:`fv_export.detail_fit_graph`), checked against torch autograd, and per generator the fused
+step graph ``g_<kind>_step`` of contract 1.5 (:mod:`fv_export.detail_step_graphs`;
+:func:`add_step_graphs` adds it alone to a bundle exported before). Everything is built and
 checked in a scratch folder beside the bundle, then moved in, the manifest last: a failed export
 leaves the bundle as it was.
 """

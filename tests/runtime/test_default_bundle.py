@@ -20,7 +20,7 @@ def test_default_bundle_is_valid_and_small(model):
     assert b.root == default_bundle_path()
     total = sum(p.stat().st_size for p in b.root.rglob("*") if p.is_file())
     # the installed package's budget is 60 MB in all (the three packages' code is under 1 MB); the
-    # bundle: detail model 10 MB, refiner 3, iris model 2.7, ARKit shapes 2.9 (docs/bundle.md)
+    # bundle: detail model 14.5 MB (4.4 of it the fused step graphs), refiner 3, iris model 2.7, ARKit shapes 2.9 (docs/bundle.md)
     assert total <= 52e6
     packages = [Path(importlib.util.find_spec(n).submodule_search_locations[0])  # found, not imported
                 for n in ("fv_runtime", "fv_export", "fv_training")]
