@@ -51,7 +51,7 @@ def parse_variant(text: str) -> tuple[str, JointConfig]:
     field's type (``none`` for ``None``)."""
     name, _, spec = text.partition("=")
     types = {f.name: type(f.default) for f in dataclasses.fields(JointConfig)}
-    types.update(w_shape=float, w_tex=float, w_exp=float, render_size=int, max_pixels=int)
+    types.update(w_shape=float, w_tex=float, w_exp=float, lms_final=float, render_size=int, max_pixels=int)
     changes = {}
     for item in filter(None, spec.split(",")):
         key, sep, value = item.partition(":")

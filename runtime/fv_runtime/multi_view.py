@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 JOINT_STAGE = "fit_same_person"
 CONTOUR_EVERY = 10  # steps between the contour term's matches of silhouette vertices to edges
+LIGHT_BAND2 = np.array([9 * c + i for c in range(3) for i in range(4, 9)])  # band-2 entries of light [27]
 
 
 class SamePersonError(NoFaceError):
@@ -65,10 +66,16 @@ class JointConfig:
             benchmarks (benchmarks/multi_view.py, identity_views.py) score neither
             (docs/multi_view.md).
         w_exp: weight of every view's expression regulariser (``None``: the fit config's).
+        w_light2: with ``photometric``, weight of every view's ``|band-2 SH light coefficients|^2``
+            (0: none). The per-view light's freedom trades with the shape (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
         lms_scale: with ``photometric``, the landmark terms' weights (2-D and depth) of every
             view are multiplied by this (their error is largely shared by the views of one
             person, the photometric term's is not); landmarks alone keep their weights.
+        lms_final: with ``photometric``, the landmark scale falls linearly from ``lms_scale`` at
+            the first step to this at the last (``None``: constant). The detector's landmarks
+            pull the joint minimum off the true identity (docs/multi_view.md); early steps
+            need them to place the face, late ones need them less.
         oval_falloff: the face-oval landmarks of a turned view are weighted by ``(c / c0) **
             oval_falloff`` (clipped to [0, 1]; 1 where ``c >= c0``), ``c`` the cosine between the surface normal at the
             landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
@@ -92,8 +99,10 @@ class JointConfig:
     w_shape: float | None = 0.003
     w_tex: float | None = None
     w_exp: float | None = None
+    w_light2: float = 0.0
     lr_scale: float = 1.0
     lms_scale: float = 0.3
+    lms_final: float | None = None
     oval_falloff: float = 0.0
     robust_views: bool = False
     w_contour: float = 0.0
@@ -111,9 +120,10 @@ class JointConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
-        for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "oval_falloff", "mask_grow", "w_contour"):
+        for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "lms_final", "oval_falloff", "mask_grow",
+                     "w_contour", "w_light2"):
             v = getattr(self, name)
-            if v is None and name in ("w_shape", "w_tex", "w_exp"):
+            if v is None and name in ("w_shape", "w_tex", "w_exp", "lms_final"):
                 continue
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not np.isfinite(v) or v < 0 or (
                     name == "lr_scale" and v == 0):
@@ -202,7 +212,8 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
                    per_view: Sequence[dict[str, np.ndarray]], rngs: Sequence[np.random.Generator] | None = None,
                    photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None,
                    lm_weights: Sequence[np.ndarray] | None = None, lms_scale: float = 1.0,
-                   data_weights: Sequence[float] | None = None, w_exp: float | None = None
+                   data_weights: Sequence[float] | None = None, w_exp: float | None = None,
+                   w_light2: float = 0.0
                    ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
     """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
 
@@ -221,6 +232,8 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
         data_weights: per view, a factor on its data terms (landmarks and photometric; default 1).
         w_exp: the weight of every view's expression regulariser ``w_exp |exp_k|^2`` (default the
             config's; each view has its own expression, so it is not shared out).
+        w_light2: with ``photometric``, ``w_light2 |light_k[band 2]|^2`` is added to every view's
+            loss (:data:`LIGHT_BAND2`; computed here, not in the graph).
 
     Returns:
         ``(loss, shared gradients, per-view gradients, per-view losses)``; the shared gradients
@@ -255,6 +268,12 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
                                                    what=f"the mesh in {view.image.name}")
         else:
             loss, grads, _ = fitter.landmark_gradient(feeds, p)
+        if photometric and w_light2:
+            band2 = np.asarray(p["light"], np.float64)[LIGHT_BAND2]
+            loss = float(loss) + w_light2 * float(band2 @ band2)
+            grads = dict(grads)
+            grads["light"] = np.asarray(grads["light"], np.float32).copy()
+            grads["light"][LIGHT_BAND2] += (2.0 * w_light2 * band2).astype(np.float32)
         total += loss
         losses.append(loss)
         for name in g_shared:
@@ -396,7 +415,7 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
                                [{name: params[f"{name}/{k}"] for name in own_names} for k in range(len(views))],
                                [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))],
                                photometric, config.w_shape, config.w_tex, lm_weights, lms_scale,
-                               w_exp=config.w_exp)[3]
+                               w_exp=config.w_exp, w_light2=config.w_light2)[3]
         losses = np.asarray(start, np.float64)
         data_weights = np.minimum(1.0, np.median(losses) / np.maximum(losses, 1e-12)).tolist()
     lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
@@ -409,12 +428,18 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
 
         contour = ContourTerm(runner)
 
+    def scale_at(it):  # the landmark scale of step ``it``
+        if not photometric or config.lms_final is None or config.iterations < 2:
+            return lms_scale
+        t = it / (config.iterations - 1)
+        return ((1 - t) * config.lms_scale + t * config.lms_final) * px_scale
+
     def step(p, it):
         shared = {name: p[name] for name in shared_names}
         own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
         loss, g_shared, g_views, losses = joint_gradient(runner, views, shared, own, rngs, photometric,
-                                                         config.w_shape, config.w_tex, lm_weights, lms_scale,
-                                                         data_weights, config.w_exp)
+                                                         config.w_shape, config.w_tex, lm_weights, scale_at(it),
+                                                         data_weights, config.w_exp, config.w_light2)
         grads = dict(g_shared)
         for k, g in enumerate(g_views):
             grads.update({f"{name}/{k}": v for name, v in g.items()})

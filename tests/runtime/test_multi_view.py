@@ -18,7 +18,7 @@ from fv_runtime.fit_result import FitResult
 from fv_runtime.fitting import Fitter, OnnxBackend
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.detect import FACE_OVAL
-from fv_runtime.multi_view import (JOINT_STAGE, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
+from fv_runtime.multi_view import (JOINT_STAGE, LIGHT_BAND2, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
                                    grown_face_mask, joint_gradient, joint_stage, oval_weights, phase_one)
 from fv_training.models.landmark_embedding import render_view
 
@@ -86,6 +86,8 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
         options = {"lm_weights": [rng.uniform(0, 1, len(fitter.lm_weight)).astype(np.float32) for _ in views],
                    "lms_scale": float(rng.uniform(0.1, 2)), "data_weights": rng.uniform(0.2, 1, len(views)).tolist(),
                    "w_exp": float(rng.uniform(0.1, 1))}
+        if photometric:
+            options["w_light2"] = float(rng.uniform(0.1, 2))
     recorder = Recorder(fitter.bundle)
     fitter.backend, inner = recorder, fitter.backend
     try:
@@ -123,6 +125,8 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
         else:
             view_loss, _ = landmarks_loss(t["shape"], p["exp"], p["pose"], **data, **arrays)
         total = total + view_loss
+        if "w_light2" in options:  # each view's band-2 light regulariser
+            total = total + options["w_light2"] * (p["light"][torch.from_numpy(LIGHT_BAND2)] ** 2).sum()
     total.backward()
     assert np.isclose(loss, total.item(), rtol=1e-4)
     for name, g in g_shared.items():
@@ -274,6 +278,23 @@ def test_joint_stage_hold_keeps_the_held_groups_at_their_start(fitter, person):
     assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
     with pytest.raises(ConfigError, match="cannot hold"):
         joint_stage(fitter, views, bases, JointConfig(iterations=2), hold=("lms",))
+
+
+def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
+    bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
+              "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
+              "light": np.tile(np.float32([1.13] + [0] * 8), 3)} for v in views[:2]]
+    recorder = Recorder(fitter.bundle)
+    fitter.backend, inner = recorder, fitter.backend
+    try:
+        joint_stage(fitter, views[:2], bases, JointConfig(iterations=3, lms_scale=0.3, lms_final=0.05, mask_grow=0.0))
+    finally:
+        fitter.backend = inner
+    w = [float(feeds["w_lms"]) for name, feeds in recorder.calls]
+    assert len(w) == 6 and w[0] == w[1] and w[4] == w[5]
+    assert np.allclose([w[0], w[2], w[4]], np.array([0.3, 0.175, 0.05]) * CONFIG.w_lms_photo, rtol=1e-5)
+    with pytest.raises(ConfigError, match="joint lms-final must be"):
+        JointConfig(lms_final=-0.1)
 
 
 @pytest.mark.parametrize("field,value,message", [
