@@ -17,7 +17,11 @@ of the true iris disc's centre (pixels, and in true iris radii). Eyes the expres
 
 Each fit's gaze is scored twice, side by side: the iris step alone (``fit_gaze``) and refined
 photometrically (:func:`fv_runtime.gaze_photometric.refine_gaze` on the same fit, its time per
-fit reported). The photos' eyes carry the bundle's own eyeball texture, which flatters the
+fit reported), for three variants of both steps on the same fits: each eye alone on the
+identity's eyeball placement (``alone``: before the binocular prior, docs/eyes.md), alone on
+the eyeballs anchored to the iris model's eye contour (``anchored``, off by default), and both
+eyes jointly under the binocular prior on the default placement (the library's default; its
+scales ``--sigma-vergence``/``--sigma-disparity``). The unlabelled rows are the default's. The photos' eyes carry the bundle's own eyeball texture, which flatters the
 photometric term; ``--iris-tint T`` recolours each photo's iris by per-channel factors
 ``exp(N(0, T))`` (drawn apart, so the faces and gazes stay those of the seeds).
 """
@@ -113,6 +117,10 @@ def main(argv=None) -> int:
     p.add_argument("--iris-tint", type=float, default=0.0, help="recolour the photos' irises (log-normal sigma)")
     p.add_argument("--impl", default="egl", choices=("egl", "numpy"))
     p.add_argument("--picture", type=Path, default=None, help="write the first 4 faces' eye regions and fits here")
+    p.add_argument("--sigma-vergence", type=float, default=None,
+                   help="the binocular prior's in both steps (default: each step's own)")
+    p.add_argument("--sigma-disparity", type=float, default=None,
+                   help="the binocular prior's in both steps (default: each step's own)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.WARNING)
 
@@ -120,7 +128,9 @@ def main(argv=None) -> int:
     from fv_runtime.eyes import eye_model_of
     from fv_runtime.fit_config import FitConfig
     from fv_runtime.fitting import Fitter
-    from fv_runtime.gaze_photometric import refine_gaze
+    from fv_runtime.gaze import (PIXEL_SIGMA_IRIS, SIGMA_DISPARITY_DEG, SIGMA_VERGENCE_DEG, fit_eyes, fit_gaze,
+                                 fixation_angles, iris_residuals)
+    from fv_runtime.gaze_photometric import PhotoGazeConfig, refine_gaze
     from fv_training.models.ict_prior import load_face_prior
     from fv_training.synth.synthetic_faces import make_test_face
 
@@ -131,7 +141,12 @@ def main(argv=None) -> int:
     if eye_model is None:
         sys.exit(f"bundle {bundle.root} has no eyes (fv-export eyes)")
     fitter = Fitter(bundle, FitConfig(stages="base", gaze_photometric=False))
-    rows, failures, pictures, refine_s = [], [], [], []
+    sv = SIGMA_VERGENCE_DEG if args.sigma_vergence is None else args.sigma_vergence
+    sd = SIGMA_DISPARITY_DEG if args.sigma_disparity is None else args.sigma_disparity
+    joint_photo = PhotoGazeConfig() if args.sigma_vergence is None and args.sigma_disparity is None else (
+        PhotoGazeConfig(sigma_vergence=sv, sigma_disparity=sd))
+    photo_config = {False: PhotoGazeConfig(binocular=False), True: joint_photo}
+    rows, failures, pictures, refine_s, pairs = [], [], [], [], []
     t0 = time.perf_counter()
     for i in range(args.n):
         rng = np.random.default_rng(args.seed + i)
@@ -147,24 +162,47 @@ def main(argv=None) -> int:
         except Exception as exc:  # noqa: BLE001 (a failed face is counted and listed)
             failures.append((i, str(exc)[:80]))
             continue
-        g = result.gaze
-        t1 = time.perf_counter()
-        refined = refine_gaze(bundle, image, g, result.vertices, fitter.model.triangles, result.params["pose"],
-                              result.camera, result.params["light"], impl=args.impl)
-        refine_s.append(time.perf_counter() - t1)
+        pose, cam = np.asarray(result.params["pose"], np.float64), np.asarray(result.camera, np.float64)
+        neutral = fitter.model.evaluate(result.params["shape"]).vertices
+        lms = result.landmarks_mediapipe - np.float32(0.5)  # the landmarks the fit's gaze had (pixel indices)
+        g_alone = fit_gaze(bundle, image, lms, neutral, pose, cam, binocular=False, anchor=False)
+        g_anchored = fit_gaze(bundle, image, lms, neutral, pose, cam, binocular=False, face_vertices=result.vertices,
+                              anchor=True)
+        g_default = fit_gaze(bundle, image, lms, neutral, pose, cam, binocular=False, face_vertices=result.vertices)
+        both = fit_eyes(g_default.placed, pose, cam, g_default.iris_target,
+                        PIXEL_SIGMA_IRIS * g_default.iris_radius, sigma_vergence=sv, sigma_disparity=sd)
+        g_both = dataclasses.replace(g_default, angles=both, iris_fitted=g_default.iris_target + np.array([
+            iris_residuals(both[e], g_default.placed.centres[e], g_default.placed.scales[e],
+                           g_default.placed.iris[e], pose, cam, g_default.iris_target[e])[0] for e in range(2)]))
+        steps = {"alone": g_alone, "anchored": g_anchored, "joint": g_both}
+        refined = {}
+        for k, g in steps.items():
+            t1 = time.perf_counter()
+            refined[k] = refine_gaze(bundle, image, g, result.vertices, fitter.model.triangles, pose, cam,
+                                     result.params["light"], config=photo_config[k == "joint"], impl=args.impl)
+            if k == "joint":
+                refine_s.append(time.perf_counter() - t1)
+        pairs.append({"fixation": np.r_[np.subtract(*fixation_angles(g_both.placed.centres, pose))],
+                      **{k: np.subtract(*g.angles) for k, g in steps.items()},
+                      **{f"{k}_photo": np.subtract(*g.angles) for k, g in refined.items()}})
+        g = g_both
         for e in range(2):
             closed = float(face.exp_weights[blink[e]]) > BLINK_LIMIT
             rows.append({"face": i, "eye": e, "closed": closed, "error": angle_between(g.angles[e], gaze),
-                         "photo": angle_between(refined.angles[e], gaze),
-                         "photo_yaw": abs(refined.angles[e, 0] - gaze[0]),
-                         "photo_pitch": abs(refined.angles[e, 1] - gaze[1]),
+                         "photo": angle_between(refined["joint"].angles[e], gaze),
+                         "alone": angle_between(g_alone.angles[e], gaze),
+                         "alone_photo": angle_between(refined["alone"].angles[e], gaze),
+                         "anchored": angle_between(g_anchored.angles[e], gaze),
+                         "anchored_photo": angle_between(refined["anchored"].angles[e], gaze),
+                         "photo_yaw": abs(refined["joint"].angles[e, 0] - gaze[0]),
+                         "photo_pitch": abs(refined["joint"].angles[e, 1] - gaze[1]),
                          "rest": angle_between(np.zeros(2), gaze), "yaw": abs(g.angles[e, 0] - gaze[0]),
                          "pitch": abs(g.angles[e, 1] - gaze[1]),
                          "iris_px": float(np.linalg.norm(g.iris_target[e] - iris_true[e])),
                          "iris_rel": float(np.linalg.norm(g.iris_target[e] - iris_true[e]) / iris_radius[e]),
                          "head_yaw": float(np.degrees(face.pose[1]))})
         if args.picture is not None and len(pictures) < 4:
-            pictures.append((image, dataclasses.replace(result, gaze=refined), iris_true))
+            pictures.append((image, dataclasses.replace(result, gaze=refined["joint"]), iris_true))
     wall = time.perf_counter() - t0
 
     def table(sel, what):
@@ -174,7 +212,11 @@ def main(argv=None) -> int:
         col = lambda k: np.array([r[k] for r in sel])  # noqa: E731
         print(f"{what}: {len(sel)} eyes")
         print("| quantity | median | mean | 90th pct | 95th pct |\n|---|---|---|---|---|")
-        for k, name in (("error", "gaze error, iris step (deg)"), ("photo", "gaze error, photometric (deg)"),
+        for k, name in (("alone", "gaze error, iris step, eyes alone (deg)"),
+                        ("alone_photo", "gaze error, photometric, eyes alone (deg)"),
+                        ("anchored", "gaze error, iris step, anchored, eyes alone (deg)"),
+                        ("anchored_photo", "gaze error, photometric, anchored, eyes alone (deg)"),
+                        ("error", "gaze error, iris step (deg)"), ("photo", "gaze error, photometric (deg)"),
                         ("rest", "gaze error, rest gaze (deg)"),
                         ("yaw", "yaw error, iris step (deg)"), ("photo_yaw", "yaw error, photometric (deg)"),
                         ("pitch", "pitch error, iris step (deg)"), ("photo_pitch", "pitch error, photometric (deg)"),
@@ -186,9 +228,16 @@ def main(argv=None) -> int:
     print(f"{args.n} faces ({args.size} px, gaze uniform in +-{args.max_gaze:g} deg, seeds {args.seed}..."
           f"{args.seed + args.n - 1}, iris tint {args.iris_tint:g}), {len(failures)} failed, {wall:.0f} s; "
           f"photometric refinement {1000 * np.mean(refine_s) if refine_s else float('nan'):.0f} ms per fit "
-          f"(median {1000 * np.median(refine_s) if refine_s else float('nan'):.0f})")
+          f"(median {1000 * np.median(refine_s) if refine_s else float('nan'):.0f}); binocular prior sigmas "
+          f"(vergence, disparity) {sv:g}, {sd:g} deg (iris step), {joint_photo.sigma_vergence:g}, "
+          f"{joint_photo.sigma_disparity:g} deg (photometric)")
     table([r for r in rows if not r["closed"]], "open eyes")
     table([r for r in rows if r["closed"]], f"closed eyes (eyeBlink > {BLINK_LIMIT})")
+    if pairs:  # the truth turns both eyes alike: vergence and disparity 0
+        print("left less right eye (deg; truth 0): median |yaw diff|, |pitch diff|; mean yaw diff")
+        for k in ("fixation", "alone", "alone_photo", "anchored", "anchored_photo", "joint", "joint_photo"):
+            d = np.array([p[k] for p in pairs])
+            print(f"| {k} | {np.median(np.abs(d[:, 0])):.2f} | {np.median(np.abs(d[:, 1])):.2f} | {d[:, 0].mean():.2f} |")
     for i, msg in failures:
         print(f"face {i} failed: {msg}")
     if pictures:

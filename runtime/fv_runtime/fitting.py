@@ -394,7 +394,7 @@ class Fitter:
             return None
         t0 = time.perf_counter()
         neutral = self.model.evaluate(params["shape"]).vertices
-        gaze = fit_gaze(self.bundle, rgb, landmarks, neutral, params["pose"], cam_img)
+        gaze = fit_gaze(self.bundle, rgb, landmarks, neutral, params["pose"], cam_img, face_vertices=vertices)
         if gaze is not None and self.config.gaze_photometric and vertices is not None:
             from .gaze_photometric import refine_gaze
 

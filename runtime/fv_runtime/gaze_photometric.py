@@ -28,6 +28,11 @@ continuous in the angles across triangle edges). The iris edge is about a pixel 
 Gauss-Newton step sees only a pixel or two around it: the fit runs coarse to fine
 (:attr:`PhotoGazeConfig.coarse_blur`), first with the photo and the texture blurred (a wider basin),
 then as they are.
+
+With :attr:`PhotoGazeConfig.binocular` both open eyes are refined in one Levenberg-Marquardt
+over their 16 unknowns, the energy the two eyes' sum plus the binocular prior of
+:func:`fv_runtime.gaze.binocular_residuals` (:func:`joint_residuals`); an eye whose opening shows
+too little keeps the iris step's angles and enters the prior as a constant.
 """
 
 from __future__ import annotations
@@ -42,7 +47,8 @@ import numpy as np
 from .camera import euler_to_matrix
 from .config import ConfigError
 from .eyes import N_EYES, PlacedEyes, eye_model_of
-from .gaze import GAZE_LIMIT_DEG, PIXEL_SIGMA_IRIS, PRIOR_DEG, GazeFit, iris_residuals
+from .gaze import (BINOCULAR, GAZE_LIMIT_DEG, PIXEL_SIGMA_IRIS, PRIOR_DEG, GazeFit, binocular_residuals,
+                   fixation_angles, iris_residuals)
 from .iris import ROI_SCALE
 from .raster import rasterize
 from .render import vertex_normals
@@ -71,6 +77,9 @@ class PhotoGazeConfig:
         shading: light the texture with the fit's SH light (else unlit).
         coarse_blur: coarse stages before the final one: the photo blurred by a Gaussian of
             this many window pixels and the texture by as much (:data:`TEXELS_PER_PX`).
+        binocular: refine both eyes jointly with the binocular prior (:func:`joint_residuals`).
+        sigma_vergence, sigma_disparity: its scales, degrees (:func:`fv_runtime.gaze.binocular_residuals`;
+            weaker than the iris step's: tuned on seeds 5000-5023, docs/eyes.md).
     """
 
     iterations: int = 10
@@ -83,6 +92,9 @@ class PhotoGazeConfig:
     erode: int = 1
     shading: bool = True
     coarse_blur: tuple[float, ...] = (1.5,)
+    binocular: bool = BINOCULAR
+    sigma_vergence: float = 3.0
+    sigma_disparity: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("iterations", "max_eye_px", "erode"):
@@ -90,7 +102,7 @@ class PhotoGazeConfig:
             lo = 0 if name == "erode" else 1
             if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= 10000:
                 raise ConfigError(f"gaze photometric {name} must be an integer in [{lo}, 10000], got {v!r}")
-        for name in ("w_photo", "sigma_photo", "w_iris", "sigma_gain", "window"):
+        for name in ("w_photo", "sigma_photo", "w_iris", "sigma_gain", "window", "sigma_vergence", "sigma_disparity"):
             v = getattr(self, name)
             may_be_zero = name in ("w_photo", "w_iris")
             if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or v < 0 or (
@@ -102,8 +114,9 @@ class PhotoGazeConfig:
                 for b in self.coarse_blur):
             raise ConfigError(f"gaze photometric coarse_blur must be a tuple of at most 8 numbers in [0, 20], "
                               f"got {self.coarse_blur!r}")
-        if not isinstance(self.shading, bool):
-            raise ConfigError(f"gaze photometric shading must be true or false, got {self.shading!r}")
+        for name in ("shading", "binocular"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"gaze photometric {name} must be true or false, got {getattr(self, name)!r}")
 
 
 @dataclass(frozen=True)
@@ -278,6 +291,78 @@ def eye_residuals(x: np.ndarray, geom: EyeGeometry, obs: EyeObservation, tri: np
     j_ang = np.zeros((2, 8))
     j_ang[:, :2] = ki * j_iris
     return r, np.concatenate([k * j_photo.reshape(-1, 8), j_ang, j_prior, j_gain])
+
+
+def joint_residuals(x: np.ndarray, geoms: list, obss: list, tris: list, config: PhotoGazeConfig,
+                    fixation: np.ndarray, held: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Both eyes' weighted residuals with the binocular prior, ``x [8 k]`` the :func:`eye_residuals`
+    unknowns of the ``k`` open eyes (those whose ``geoms[e]`` is not ``None``, in eye order) and
+    ``held [2, 2]`` the angles of the others; ``fixation [2, 2]`` :func:`fv_runtime.gaze.fixation_angles`.
+    Returns ``(r, J [len(r), 8 k])``: the open eyes' :func:`eye_residuals` stacked, then the prior's 2."""
+    x = np.asarray(x, np.float64)
+    open_eyes = [e for e in range(N_EYES) if geoms[e] is not None]
+    angles = np.array(held, np.float64)
+    rs, js = [], []
+    for k, e in enumerate(open_eyes):
+        xe = x[8 * k:8 * k + 8]
+        angles[e] = xe[:2]
+        r, j = eye_residuals(xe, geoms[e], obss[e], tris[e], config)
+        block = np.zeros((len(r), len(x)))
+        block[:, 8 * k:8 * k + 8] = j
+        rs.append(r)
+        js.append(block)
+    rb, jb = binocular_residuals(angles, fixation, config.sigma_vergence, config.sigma_disparity)
+    j_bin = np.zeros((2, len(x)))
+    for k, e in enumerate(open_eyes):
+        j_bin[:, 8 * k:8 * k + 2] = jb[:, 2 * e:2 * e + 2]
+    return np.concatenate(rs + [rb]), np.concatenate(js + [j_bin])
+
+
+def refine_eyes(geoms: list, obss: list, start_deg: np.ndarray, config: PhotoGazeConfig, fixation: np.ndarray,
+                impl: str = "egl") -> np.ndarray:
+    """``[2, 2]`` both eyes' angles by one Levenberg-Marquardt on :func:`joint_residuals` from
+    ``start_deg [2, 2]`` (an eye whose ``geoms[e]`` is ``None`` held at its start)."""
+    start = np.array(start_deg, np.float64)
+    open_eyes = [e for e in range(N_EYES) if geoms[e] is not None]
+    if not open_eyes:
+        return start
+    ijs = [None if geoms[e] is None else np.floor(obss[e].xy).astype(np.int64) for e in range(N_EYES)]
+
+    def triangles_at(x):
+        tris = [None] * N_EYES
+        for k, e in enumerate(open_eyes):
+            w, h = obss[e].window_size
+            tris[e] = rasterize_eye(geoms[e], x[8 * k:8 * k + 2], w, h, impl)[ijs[e][:, 1], ijs[e][:, 0]]
+        return tris
+
+    x = np.concatenate([np.r_[start[e], np.ones(6)] for e in open_eyes])
+    tris = triangles_at(x)
+    for k, e in enumerate(open_eyes):
+        x[8 * k + 2:8 * k + 8] = initial_gains(geoms[e], obss[e], start[e], tris[e])
+    r, j = joint_residuals(x, geoms, obss, tris, config, fixation, start)
+    cost, lam = r @ r, 1e-3
+    angle_idx = np.concatenate([[8 * k, 8 * k + 1] for k in range(len(open_eyes))])
+    for _ in range(config.iterations):
+        hess, grad = j.T @ j, j.T @ r
+        improved = False
+        for _ in range(6):
+            step = np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-9), -grad)
+            x_new = x + step
+            x_new[angle_idx] = np.clip(x_new[angle_idx], -GAZE_LIMIT_DEG, GAZE_LIMIT_DEG)
+            tris_new = triangles_at(x_new)
+            r_new, j_new = joint_residuals(x_new, geoms, obss, tris_new, config, fixation, start)
+            if r_new @ r_new < cost:
+                x, tris, r, j, cost = x_new, tris_new, r_new, j_new, r_new @ r_new
+                lam = max(lam / 10, 1e-7)
+                improved = True
+                break
+            lam *= 10
+        if not improved or np.abs(step[angle_idx]).max() < 1e-3:
+            break
+    out = start.copy()
+    for k, e in enumerate(open_eyes):
+        out[e] = x[8 * k:8 * k + 2]
+    return out
 
 
 def initial_gains(geom: EyeGeometry, obs: EyeObservation, angles_deg, tri: np.ndarray) -> np.ndarray:
@@ -456,6 +541,8 @@ def refine_gaze(bundle, image_rgb: np.ndarray, gaze: GazeFit, face_vertices: np.
     pose = np.asarray(pose, np.float64)
     face_camera = np.asarray(face_vertices, np.float64) @ euler_to_matrix(pose[:3]).T + pose[3:]
     angles = np.array(gaze.angles, np.float64)
+    blurs = (*config.coarse_blur, 0.0)  # coarse to fine
+    stages = [[None] * N_EYES for _ in blurs]  # per stage, per eye: (geom, obs) or None
     for e in range(N_EYES):
         geom = eye_geometry(gaze.placed, e, model, pose, camera)
         eye_px = gaze.eyes[e].crop_side / ROI_SCALE if gaze.eyes[e] is not None else 8 * float(gaze.iris_radius[e])
@@ -464,13 +551,22 @@ def refine_gaze(bundle, image_rgb: np.ndarray, gaze: GazeFit, face_vertices: np.
         if seen is None:
             log.debug("eye %d: the opening shows too little eyeball; the iris step's gaze stands", e)
             continue
-        stages = [_blurred(*seen, blur) for blur in (*config.coarse_blur, 0.0)]  # coarse to fine
-        for g_b, o_b in stages:
-            angles[e], _ = refine_eye(g_b, o_b, angles[e], config, impl)
+        for k, blur in enumerate(blurs):
+            stages[k][e] = _blurred(*seen, blur)
+    if config.binocular:
+        fixation = fixation_angles(gaze.placed.centres, pose)
+        for stage in stages:
+            angles = refine_eyes([s and s[0] for s in stage], [s and s[1] for s in stage], angles, config, fixation,
+                                 impl)
+    else:
+        for e in range(N_EYES):
+            for stage in stages:
+                if stage[e] is not None:
+                    angles[e], _ = refine_eye(*stage[e], angles[e], config, impl)
     fitted = np.array([iris_residuals(angles[e], gaze.placed.centres[e], gaze.placed.scales[e], gaze.placed.iris[e],
                                       pose, camera, gaze.iris_target[e])[0] for e in range(N_EYES)]) + gaze.iris_target
     return replace(gaze, angles=angles, iris_fitted=fitted)
 
 
 __all__ = ["EyeGeometry", "EyeObservation", "PhotoGazeConfig", "eye_appearance", "eye_geometry", "eye_residuals",
-           "eye_screen", "observe_eye", "refine_eye", "refine_gaze", "sample_texture"]
+           "eye_screen", "joint_residuals", "observe_eye", "refine_eye", "refine_eyes", "refine_gaze", "sample_texture"]

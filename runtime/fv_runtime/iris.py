@@ -29,6 +29,10 @@ ROI_SCALE = 2.3
 EYE_CORNERS = ((362, 263), (33, 133))
 FLIPPED = (True, False)
 N_IRIS, N_CONTOUR = 5, 71
+#: the face-mesh landmarks (of the 468) that the first 16 eye-contour points of each eye stand for, in
+#: their order (MediaPipe's iris-to-face-mesh refinement): corners at 0 (outer) and 8 (inner)
+CONTOUR_LANDMARKS = ((263, 249, 390, 373, 374, 380, 381, 382, 362, 466, 388, 387, 386, 385, 384, 398),
+                     (33, 7, 163, 144, 145, 153, 154, 155, 133, 246, 161, 160, 159, 158, 157, 173))
 
 
 @dataclass(frozen=True)

@@ -1,5 +1,6 @@
-"""fv_runtime.gaze_photometric: the residuals' Jacobian against central finite differences on
-fresh random eyes, poses and cameras; a known gaze recovered from a render of the default
+"""fv_runtime.gaze_photometric: the residuals' Jacobian (one eye's, and both eyes' with the
+binocular prior, one eye open or two) against central finite differences on fresh random eyes,
+poses and cameras; a known gaze recovered from a render of the default
 bundle's eyeballs seen through eyelid openings when the iris target misleads; the settings'
 validation; the fit path with the refinement on; and the preview's detail row showing the eyes."""
 
@@ -19,8 +20,9 @@ from fv_runtime.contract import Names
 from fv_runtime.eyes import eye_model_of
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.gaze import GazeFit, iris_residuals
-from fv_runtime.gaze_photometric import (EyeObservation, PhotoGazeConfig, eye_geometry, eye_residuals, rasterize_eye,
-                                         refine_gaze)
+from fv_runtime.gaze import fixation_angles
+from fv_runtime.gaze_photometric import (EyeObservation, PhotoGazeConfig, eye_geometry, eye_residuals, joint_residuals,
+                                         rasterize_eye, refine_gaze)
 from fv_runtime.render import render_texture
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "face.jpg"
@@ -66,6 +68,41 @@ def test_residual_jacobian_matches_finite_differences(eyes, rng):
         # a pixel whose texture lookup crosses a texel centre within +-h has a kink: allow a handful
         bad = (np.abs(fd - j) > 1e-5 * np.abs(j).max() + 1e-4 * np.abs(fd)).any(1)
         assert bad.sum() <= 3, (bad.sum(), np.abs(fd - j).max())
+
+
+def _random_observation(geom, x, rng, size=(160, 120)):
+    tri_img = rasterize_eye(geom, x[:2], *size, impl="numpy")
+    ii, jj = np.nonzero(tri_img >= 0)
+    assert len(ii) > 100
+    xy = np.stack([jj + 0.5, ii + 0.5], 1)
+    obs = EyeObservation(xy=xy, rgb=rng.uniform(0, 1, (len(xy), 3)), shade=rng.uniform(0.7, 1.3, (len(xy), 3)),
+                         iris_target=rng.normal(80, 10, 2), sigma_px=rng.uniform(0.5, 2), window_size=size)
+    return obs, tri_img[ii, jj]
+
+
+def test_joint_residual_jacobian_matches_finite_differences(eyes, rng):
+    bundle, model, placed = eyes
+    config = PhotoGazeConfig(sigma_vergence=rng.uniform(1, 4), sigma_disparity=rng.uniform(0.3, 2))
+    for open_eyes in ((0, 1), (int(rng.integers(2)),)):
+        pose, camera = _view(placed, rng, f=rng.uniform(600, 1200))
+        held = rng.uniform(-25, 25, (2, 2))
+        geoms, obss, tris, xs = [None, None], [None, None], [None, None], []
+        for e in open_eyes:
+            geoms[e] = eye_geometry(placed, e, model, pose, camera)
+            xs.append(np.r_[rng.uniform(-25, 25, 2), rng.uniform(0.6, 1.2, 6)])
+            obss[e], tris[e] = _random_observation(geoms[e], xs[-1], rng)
+        x = np.concatenate(xs)
+        fixation = fixation_angles(placed.centres, pose)
+        r, j = joint_residuals(x, geoms, obss, tris, config, fixation, held)
+        assert j.shape == (len(r), 8 * len(open_eyes))
+        h = 1e-5
+        res = lambda y: joint_residuals(y, geoms, obss, tris, config, fixation, held)[0]  # noqa: E731
+        fd = np.stack([(res(x + h * np.eye(len(x))[k]) - res(x - h * np.eye(len(x))[k])) / (2 * h)
+                       for k in range(len(x))], 1)
+        assert np.abs(j[-2:]).max() > 0.2  # the prior's rows
+        bad = (np.abs(fd - j) > 1e-5 * np.abs(j).max() + 1e-4 * np.abs(fd)).any(1)
+        assert bad.sum() <= 3 * len(open_eyes), (bad.sum(), np.abs(fd - j).max())
+        np.testing.assert_allclose(j[-2:], fd[-2:], atol=1e-8)
 
 
 def _occluder(placed, hole=(1.3, 0.55), outer=3.0, depth=2.0, n=32):
@@ -114,13 +151,25 @@ def test_a_known_gaze_is_recovered_where_the_iris_target_misleads(eyes, rng):
     corners = SimpleNamespace(crop_side=2.3 * 3.0 * camera[0] / 50.0)  # the eye corners ~3 cm apart
     gaze = GazeFit(angles=start, iris_target=target, iris_fitted=target, iris_radius=np.full(2, 8.0),
                    eyes=(corners, corners), placed=placed)
-    refined = refine_gaze(bundle, image, gaze, face_v, face_t, pose, camera, None, PhotoGazeConfig(w_iris=0.0),
-                          impl="numpy")
+    refined = refine_gaze(bundle, image, gaze, face_v, face_t, pose, camera, None,
+                          PhotoGazeConfig(w_iris=0.0, binocular=False), impl="numpy")
     np.testing.assert_allclose(refined.angles, truth, atol=1.0)
     assert np.abs(start - truth).max() > 5
     np.testing.assert_allclose(refined.iris_fitted, [
         iris_residuals(refined.angles[e], placed.centres[e], placed.scales[e], placed.iris[e], pose, camera,
                        np.zeros(2))[0] for e in range(2)], atol=1e-9)
+    # jointly with the binocular prior: a gaze fixating a point at the camera's distance is recovered
+    # (the prior's own vergence), from starts that disagree by 13 degrees in yaw and 1 in pitch
+    fixation = fixation_angles(placed.centres, pose)
+    truth_b = fixation + [8.0, -6.0]
+    image_b = _photo(placed, model, truth_b, pose, camera, face_v, face_t)
+    start_b = truth_b + [[7.0, 6.0], [-6.0, 5.0]]
+    target_b = np.array([iris_residuals(start_b[e], placed.centres[e], placed.scales[e], placed.iris[e], pose, camera,
+                                        np.zeros(2))[0] for e in range(2)])
+    gaze_b = replace(gaze, angles=start_b, iris_target=target_b, iris_fitted=target_b)
+    joint = refine_gaze(bundle, image_b, gaze_b, face_v, face_t, pose, camera, None, PhotoGazeConfig(w_iris=0.0),
+                        impl="numpy")
+    np.testing.assert_allclose(joint.angles, truth_b, atol=1.0)
     # a closed eye (the occluder without openings) keeps the iris step's angles
     shut_v, shut_t = _occluder(placed, hole=(0.01, 0.01))
     kept = refine_gaze(bundle, image, gaze, shut_v, shut_t, pose, camera, None, impl="numpy")
@@ -128,7 +177,8 @@ def test_a_known_gaze_is_recovered_where_the_iris_target_misleads(eyes, rng):
 
 
 @pytest.mark.parametrize("bad", [{"iterations": 0}, {"w_photo": -1.0}, {"sigma_photo": 0.0}, {"window": float("nan")},
-                                 {"erode": True}, {"shading": "yes"}, {"coarse_blur": [1.5]}, {"coarse_blur": (-1.0,)}])
+                                 {"erode": True}, {"shading": "yes"}, {"coarse_blur": [1.5]}, {"coarse_blur": (-1.0,)},
+                                 {"binocular": 1}, {"sigma_vergence": 0.0}, {"sigma_disparity": -1.0}])
 def test_settings_are_validated(bad):
     with pytest.raises(ConfigError, match=next(iter(bad))):
         PhotoGazeConfig(**bad)
@@ -196,3 +246,19 @@ def test_fit_cli_turns_the_refinement_off():
     parser = build_parser()
     assert fit_options(parser.parse_args(["fit", "x.jpg"]))[0].gaze_photometric is True
     assert fit_options(parser.parse_args(["fit", "x.jpg", "--no-gaze-photometric"]))[0].gaze_photometric is False
+
+
+def test_the_iris_models_contour_matches_the_face_landmarks(example_fits):
+    """The 16 eye-contour points the gaze's anchoring uses stand for CONTOUR_LANDMARKS of the 468, in
+    order: on the example photo each lies near its landmark, far nearer than the contour turned by 4."""
+    from fv_runtime.iris import CONTOUR_LANDMARKS
+
+    _, _, fits = example_fits
+    r = fits[True]
+    for e in range(2):
+        contour = r.gaze.eyes[e].contour[:16, :2] + 0.5
+        lms = r.landmarks_mediapipe[list(CONTOUR_LANDMARKS[e])]
+        width = np.linalg.norm(lms[0] - lms[8])
+        rms = lambda a, b: float(np.sqrt(((a - b) ** 2).sum(1).mean()))  # noqa: E731
+        assert rms(contour, lms) < 0.2 * width
+        assert rms(contour, lms) < 0.5 * rms(np.roll(contour, 4, axis=0), lms)
