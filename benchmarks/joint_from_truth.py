@@ -1,8 +1,9 @@
 """Where the joint stage's minimum lies: started from the phase-1 mean and from the true identity.
 
     python benchmarks/joint_from_truth.py [--seed 9107] [--people 1] [--photos 8] [--ict DIR]
-                                          [--no-expression] [--basis-albedo] [--start mean,truth]
-                                          [--variant NAME=KEY:VALUE,...]... [--out results.json]
+                                          [--no-expression] [--basis-albedo] [--no-clip] [--start mean,truth]
+                                          [--hold FACTOR,...]... [--variant NAME=KEY:VALUE,...]...
+                                          [--out results.json]
 
 A diagnostic for docs/multi_view.md ("Why the two sets of people differ"), not a test. Person
 ``p`` is benchmarks/multi_view.py's ``make_person`` from ``default_rng(seed + p)`` (default
@@ -16,7 +17,15 @@ tuning seeds, which no benchmark scores). Per person:
   the floor's coefficients (``truth``; the rest from phase 1).
 
 If a start at the truth ends as far from it as a start at the mean, the joint loss's minimum,
-not the optimiser, sets the error. ``--no-expression`` renders the same draws with every
+not the optimiser, sets the error. ``--hold`` (with the truth start) also starts and holds other
+factors at their truth, where the model can represent it: ``pose`` and ``light`` each photo's own
+(the renderer's SH light is the fitter's: :func:`fv_runtime.sh.shade`), ``exp`` each photo's
+expression offsets and ``tex`` the albedo projected onto the bundle's bases by least squares,
+``lms`` the embedding's surface points of the true mesh projected as the 2-D and depth targets
+(the photometric mask still from the detected outline), ``mask`` the photometric mask from that
+true outline; each ``--hold`` is one more run. Each person's line also gives the projections'
+residuals, the detector's landmark error against the true ones, and the share of clipped face
+vertices and saturated mask pixels. ``--no-expression`` renders the same draws with every
 expression weight 0; ``--basis-albedo`` replaces the procedural albedo by one from the bundle's
 own texture basis (coefficients ``0.7 N(0, 1)`` from the albedo's seed), so that the model can
 represent it. All errors: the 3-D error of docs/design.md §7 of the neutral face (mm).
