@@ -14,14 +14,17 @@ size.
 **Anchoring.** The eyeballs are placed by the fitted identity, whose eye openings follow the
 468 face landmarks; on real photos those can sit several pixels from the eye the iris model sees
 (glasses, small eyes), and the iris then reads as turned (both eyes towards the nose: crossed).
-The iris model also finds the eye's contour on its own crop: each eyeball is moved in the image
-plane, at its depth, by :data:`ANCHOR_WEIGHT` times the shift of the mean of its first 16 contour
-points from the fitted face's same 16 landmarks (:data:`fv_runtime.iris.CONTOUR_LANDMARKS`,
-projected), less the shift renders show between the two (:data:`CONTOUR_BIAS`), at most
-:data:`ANCHOR_MAX`, towards the opening the iris model sees (:func:`anchor_eyes`).
+The iris model also finds the eye's contour on its own crop. With ``anchor`` (off by default,
+:data:`ANCHOR`: it helps the real photos and costs the renders, docs/eyes.md) each eyeball is
+moved in the image plane, at its depth, by :data:`ANCHOR_WEIGHT` times the shift of the mean of
+its first 16 contour points from the fitted face's same 16 landmarks
+(:data:`fv_runtime.iris.CONTOUR_LANDMARKS`, projected), less the shift renders show between the
+two (:data:`CONTOUR_BIAS`), at most :data:`ANCHOR_MAX`, towards the opening the iris model sees
+(:func:`anchor_eyes`).
 
-Both eyes are solved jointly (:func:`fit_eyes`, the 4 angles) with a weak binocular prior: real
-eyes fixate one point, so the two gaze rays nearly meet. Its two terms (:func:`binocular_residuals`)
+By default both eyes are solved jointly (:func:`fit_eyes`, the 4 angles) with a binocular
+prior: real eyes fixate one point, so the two gaze rays nearly meet. Its two terms
+(:func:`binocular_residuals`)
 
     ((yaw_L - yaw_R) - v_yaw)^2 / sigma_vergence^2 + ((pitch_L - pitch_R) - v_pitch)^2 / sigma_disparity^2
 
