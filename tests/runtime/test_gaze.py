@@ -160,10 +160,10 @@ def test_the_joint_fit_recovers_a_fixation_and_holds_the_eyes_together(rng):
     target = _project_iris(placed, truth, pose, camera)
     got = fit_eyes(placed, pose, camera, target, sigma_px=np.full(2, 0.5), prior_deg=1e6, iterations=30)
     np.testing.assert_allclose(got, truth, atol=1e-3)
-    # each iris target 3 px off towards the nose and 1.5 px apart vertically (crossed, disagreeing
-    # eyes): alone the eyes follow them; jointly the vergence and disparity move towards the
-    # fixation's, all the way under a tight prior, not at all under a vanishing one
-    skewed = target + [[-3.0, 1.5], [3.0, -1.5]]
+    # iris targets of eyes crossed by 5 degrees each and 5 apart vertically (disagreeing eyes): alone
+    # the eyes follow them; jointly the vergence and disparity move towards the fixation's, all the
+    # way under a tight prior, not at all under a vanishing one
+    skewed = _project_iris(placed, truth + [[-5.0, 2.5], [5.0, -2.5]], pose, camera)
     alone = np.array([fit_eye(placed.centres[e], placed.scales[e], placed.iris[e], pose, camera, skewed[e], 0.5)
                       for e in range(2)])
     diff = lambda a: a[0] - a[1]  # noqa: E731
