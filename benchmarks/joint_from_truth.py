@@ -161,6 +161,8 @@ def main() -> None:
                         f"{', '.join(HOLDABLE)} (lms: the true 2-D landmarks and depth instead of the detector's, the photometric "
                         "mask still from the detected outline; mask: the mask from the true landmarks' outline), "
                         "or none (repeatable: one run each; default none)")
+    p.add_argument("--start-true", default="",
+                   help="with the truth start: factors (pose, light, exp, tex) started at their truth but left free")
     p.add_argument("--no-clip", action="store_true",
                    help="scale each photo's light so that no shaded face vertex is clipped at 1")
     p.add_argument("--variant", action="append", default=None,
@@ -183,6 +185,9 @@ def main() -> None:
         if set(names) - set(HOLDABLE):
             sys.exit(f"--hold takes none or {', '.join(HOLDABLE)}, got {spec!r}")
         holds.append(names)
+    start_true = tuple(h.strip() for h in args.start_true.split(",") if h.strip())
+    if set(start_true) - {"pose", "light", "exp", "tex"}:
+        sys.exit(f"--start-true takes pose, light, exp, tex, got {args.start_true!r}")
     prior = prior_or_exit(args.ict)
     fitter = Fitter(None, FitConfig(stages="base"))
     model = fitter.model
@@ -241,7 +246,12 @@ def main() -> None:
                         b.update({"light": t["light"].copy()} if "light" in hold else {})
                         b.update({"exp": true_exp[k].copy()} if "exp" in hold else {})
                         b.update({"tex": true_tex.copy()} if "tex" in hold else {})
-                label = start + ("+" + "+".join(hold) if hold else "")
+                        b.update({"pose": t["pose"].copy()} if "pose" in start_true else {})
+                        b.update({"light": t["light"].copy()} if "light" in start_true else {})
+                        b.update({"exp": true_exp[k].copy()} if "exp" in start_true else {})
+                        b.update({"tex": true_tex.copy()} if "tex" in start_true else {})
+                label = start + ("+" + "+".join(hold) if hold else "") + (
+                    f" (from true {'+'.join(start_true)})" if start == "truth" and start_true else "")
                 for name, config in variants.items():
                     if "lms" in hold or "mask" in hold:  # the mask from one outline, the targets from either
                         outline = [replace(v, target=t) for v, (t, _) in zip(views, true_lms)] if "mask" in hold else views

@@ -67,15 +67,18 @@ class JointConfig:
             (docs/multi_view.md).
         w_exp: weight of every view's expression regulariser (``None``: the fit config's).
         w_light2: with ``photometric``, weight of every view's ``|band-2 SH light coefficients|^2``
-            (0: none). The per-view light's freedom trades with the shape (docs/multi_view.md).
+            (0: none). Measured without a gain (docs/multi_view.md).
         lr_scale: the fit config's Adam step sizes are multiplied by this in the joint stage.
+        light_warmup: the first this many steps move only each view's light, expression and pose
+            (``shape`` and ``tex`` held): the phase-1 lights were fitted to each photo's own shape,
+            and a shape that moves while they are wrong absorbs their error; measured without a
+            gain (docs/multi_view.md).
         lms_scale: with ``photometric``, the landmark terms' weights (2-D and depth) of every
             view are multiplied by this (their error is largely shared by the views of one
             person, the photometric term's is not); landmarks alone keep their weights.
         lms_final: with ``photometric``, the landmark scale falls linearly from ``lms_scale`` at
-            the first step to this at the last (``None``: constant). The detector's landmarks
-            pull the joint minimum off the true identity (docs/multi_view.md); early steps
-            need them to place the face, late ones need them less.
+            the first step to this at the last (``None``: constant). Measured without a gain
+            (docs/multi_view.md).
         oval_falloff: the face-oval landmarks of a turned view are weighted by ``(c / c0) **
             oval_falloff`` (clipped to [0, 1]; 1 where ``c >= c0``), ``c`` the cosine between the surface normal at the
             landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
@@ -101,6 +104,7 @@ class JointConfig:
     w_exp: float | None = None
     w_light2: float = 0.0
     lr_scale: float = 1.0
+    light_warmup: int = 0
     lms_scale: float = 0.3
     lms_final: float | None = None
     oval_falloff: float = 0.0
@@ -113,6 +117,8 @@ class JointConfig:
     def __post_init__(self) -> None:
         if not isinstance(self.iterations, int) or isinstance(self.iterations, bool) or not 0 <= self.iterations <= 100000:
             raise ConfigError(f"joint iterations must be an integer in [0, 100000], got {self.iterations!r}")
+        if not isinstance(self.light_warmup, int) or isinstance(self.light_warmup, bool) or not 0 <= self.light_warmup <= 100000:
+            raise ConfigError(f"joint light-warmup must be an integer in [0, 100000], got {self.light_warmup!r}")
         for name in ("photometric", "robust_views"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be true or false, got {getattr(self, name)!r}")
@@ -460,9 +466,10 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
 
     sub = {key: params[key] for key in keys}
     held = tuple(key for key in keys if key.split("/")[0] in hold)
+    warm = tuple(dict.fromkeys(held + shared_names)) if photometric else held
     if config.iterations:
         joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
-                               frozen=lambda it: held, progress=progress)
+                               frozen=lambda it: warm if it < config.light_warmup else held, progress=progress)
         view_losses["end"] = list(aux[0]) if aux else []
     else:
         joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)

@@ -278,6 +278,14 @@ def test_joint_stage_hold_keeps_the_held_groups_at_their_start(fitter, person):
     assert not np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0))
     with pytest.raises(ConfigError, match="cannot hold"):
         joint_stage(fitter, views, bases, JointConfig(iterations=2), hold=("lms",))
+    # light_warmup: the shared identity waits while the lights (and poses, expressions) move
+    params, report, _ = joint_stage(fitter, views, bases, JointConfig(iterations=5, light_warmup=5))
+    assert report.iterations == 5 and report.loss_end < report.loss_start
+    assert np.array_equal(params["shape"], np.mean([b["shape"] for b in bases], 0).astype(np.float32))
+    assert np.array_equal(params["tex"], np.mean([b["tex"] for b in bases], 0).astype(np.float32))
+    assert all(not np.array_equal(params[f"light/{k}"], b["light"]) for k, b in enumerate(bases))
+    with pytest.raises(ConfigError, match="joint light-warmup must be"):
+        JointConfig(light_warmup=-1)
 
 
 def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
