@@ -93,8 +93,8 @@ class PhotoGazeConfig:
     shading: bool = True
     coarse_blur: tuple[float, ...] = (1.5,)
     binocular: bool = BINOCULAR
-    sigma_vergence: float = 3.0
-    sigma_disparity: float = 1.0
+    sigma_vergence: float = 1.0
+    sigma_disparity: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("iterations", "max_eye_px", "erode"):
