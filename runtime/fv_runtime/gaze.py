@@ -48,7 +48,7 @@ from .contract import Names
 from .eyes import EYE_NAMES, N_EYES, PlacedEyes, eye_model_of, gaze_rotation
 from .iris import CONTOUR_LANDMARKS, EyeLandmarks, available as iris_available, eye_landmarks
 
-EYE_LOOK_FULL_DEG = 30.0  # ARKit eyeLook* weight 1 at this angle (fv's choice, docs/eyes.md)
+EYE_LOOK_FULL_DEG = 34.5  # ARKit eyeLook* weight 1 at this angle (as ARKit's recordings relate them, docs/eyes.md)
 GAZE_LIMIT_DEG = 50.0  # the fitted angles are clipped to +-this
 PRIOR_DEG = 25.0  # sigma_deg of the weak prior towards the rest gaze
 PIXEL_SIGMA_IRIS = 0.1  # sigma_px as a fraction of the detected iris radius

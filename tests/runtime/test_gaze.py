@@ -50,7 +50,7 @@ def test_a_known_gaze_is_recovered(rng):
 def test_gaze_rotation_and_eye_look_mapping():
     np.testing.assert_allclose(gaze_rotation(90, 0) @ [0, 0, 1], [1, 0, 0], atol=1e-12)
     np.testing.assert_allclose(gaze_rotation(0, 90) @ [0, 0, 1], [0, 1, 0], atol=1e-12)
-    w = eye_look_weights(np.array([[15.0, 45.0], [15.0, -6.0]]))  # both turned towards +x (the face's left)
+    w = eye_look_weights(np.array([[17.25, 45.0], [17.25, -6.9]]))  # both turned towards +x (the face's left)
     assert w["eyeLookOutLeft"] == 0.5 and w["eyeLookInLeft"] == 0.0 and w["eyeLookUpLeft"] == 1.0
     assert w["eyeLookInRight"] == 0.5 and w["eyeLookOutRight"] == 0.0 and w["eyeLookDownRight"] == 0.2
     assert len(w) == 8
