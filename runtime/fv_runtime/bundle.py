@@ -23,11 +23,20 @@ from .contract import (
     META_GRAPH_NAME,
     BundleError,
     Manifest,
+    Names,
     TensorSpec,
     contract_major,
 )
 
 log = logging.getLogger(__name__)
+
+#: MediaPipe's small models run on one thread whatever ``Bundle.threads`` says: their runs take
+#: 2-5 ms, and splitting them costs more than it gains (2 cores, one run each: face landmarks
+#: 2.9 ms on 1 thread against 4.8 ms on 2, the iris model 4.1 against 5.4, the detector 1.8
+#: against 2.1); the video tracker runs them in its second thread beside the fit, where this took
+#: ``track`` from 23.8 to 26.5-28.2 frames/s (docs/tracking.md). The landmark refiner keeps the
+#: threads (10 ms on 2 threads against 16 on one; ``track`` ran slower with it on one).
+ONE_THREAD_GRAPHS = frozenset({Names.FACE_DETECTOR, Names.FACE_LANDMARKS, Names.IRIS_LANDMARKS})
 
 _ORT_DTYPES = {
     "tensor(float)": "float32",
@@ -105,7 +114,9 @@ class Bundle:
             # a fit alternates between several graphs and numpy: threads that spin after a run
             # take the cores from the next graph's threads (phases 2-3 ran 1.9x slower with it on)
             opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-            if self.threads is not None:
+            if name in ONE_THREAD_GRAPHS:
+                opts.intra_op_num_threads, opts.inter_op_num_threads = 1, 1
+            elif self.threads is not None:
                 opts.intra_op_num_threads, opts.inter_op_num_threads = int(self.threads), 1
             try:
                 sess = ort.InferenceSession(str(self.root / spec.file), opts, providers=["CPUExecutionProvider"])
