@@ -21,6 +21,20 @@ def euler_to_matrix(angles: np.ndarray) -> np.ndarray:
     return mz @ my @ mx
 
 
+def euler_derivatives(angles: np.ndarray) -> np.ndarray:
+    """``[3, 3, 3]``: the derivatives of :func:`~fv_runtime.camera.euler_to_matrix`
+    (``Rz @ Ry @ Rx``) with respect to ``rx``, ``ry`` and ``rz`` (float64)."""
+    rx, ry, rz = (float(a) for a in angles)
+    cx, cy, cz, sx, sy, sz = np.cos(rx), np.cos(ry), np.cos(rz), np.sin(rx), np.sin(ry), np.sin(rz)
+    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
+    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
+    dx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
+    dy = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
+    dz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
+    return np.stack([mz @ my @ dx, mz @ dy @ mx, dz @ my @ mx])
+
+
 def model_to_camera(vertices: np.ndarray, pose: np.ndarray) -> np.ndarray:
     """``[n, 3]`` model-frame points -> ``[n, 3]`` camera-frame points (float32)."""
     r = euler_to_matrix(pose[:3])

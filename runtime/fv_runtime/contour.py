@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from .camera import euler_to_matrix, model_to_screen
+from .camera import euler_derivatives, euler_to_matrix, model_to_screen
 from .detect import FACE_OVAL
 from .fitting import Fitter, PhotoView
 from .raster import rasterize
@@ -67,19 +67,6 @@ def outside_mesh(tri_id: np.ndarray) -> np.ndarray:
     count, labels = cv2.connectedComponents((tri_id < 0).astype(np.uint8), connectivity=4)
     border = np.unique(np.concatenate([labels[0], labels[-1], labels[:, 0], labels[:, -1]]))
     return np.isin(labels, border[border > 0])
-
-
-def _rotation_derivatives(angles: np.ndarray) -> list[np.ndarray]:
-    """``dR/d(rx, ry, rz)`` of ``R = Rz @ Ry @ Rx``: three ``[3, 3]`` float64."""
-    rx, ry, rz = (float(a) for a in angles)
-    cx, cy, cz, sx, sy, sz = np.cos(rx), np.cos(ry), np.cos(rz), np.sin(rx), np.sin(ry), np.sin(rz)
-    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    dx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
-    dy = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
-    dz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
-    return [mz @ my @ dx, mz @ dy @ mx, dz @ my @ mx]
 
 
 class ContourTerm:
@@ -189,7 +176,7 @@ class ContourTerm:
         g_v = g_x @ r  # d/dv of x = R v + t
         g_shape = np.einsum("mc,kmc->k", g_v, self._columns(self.shape_basis, match.vertices)) * self.shape_std
         g_exp = np.einsum("mc,kmc->k", g_v, self._columns(self.exp_basis, match.vertices)) * self.exp_std
-        g_angles = [float((g_x * (v @ dr.T)).sum()) for dr in _rotation_derivatives(angles)]
+        g_angles = [float((g_x * (v @ dr.T)).sum()) for dr in euler_derivatives(angles)]
         g_pose = np.concatenate([g_angles, g_x.sum(0)])
         return loss, {"shape": g_shape.astype(np.float32), "exp": g_exp.astype(np.float32),
                       "pose": g_pose.astype(np.float32)}

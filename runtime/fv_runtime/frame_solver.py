@@ -30,7 +30,7 @@ import time
 
 import numpy as np
 
-from .camera import euler_to_matrix
+from .camera import euler_derivatives, euler_to_matrix
 from .contract import Names
 from .fit_result import StageReport
 
@@ -73,20 +73,6 @@ def normal_equations(j: np.ndarray, r: np.ndarray) -> tuple[np.ndarray, np.ndarr
         h += block.T @ block
         g += block.T @ r[start:start + GRAM_ROWS]
     return h, g
-
-
-def euler_derivatives(angles: np.ndarray) -> np.ndarray:
-    """``[3, 3, 3]``: the derivatives of :func:`~fv_runtime.camera.euler_to_matrix`
-    (``Rz @ Ry @ Rx``) with respect to ``rx``, ``ry`` and ``rz`` (float64)."""
-    rx, ry, rz = (float(a) for a in angles)
-    cx, cy, cz, sx, sy, sz = np.cos(rx), np.cos(ry), np.cos(rz), np.sin(rx), np.sin(ry), np.sin(rz)
-    mx = np.array([[1, 0, 0], [0, cx, -sx], [0, sx, cx]])
-    my = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
-    mz = np.array([[cz, -sz, 0], [sz, cz, 0], [0, 0, 1]])
-    dx = np.array([[0, 0, 0], [0, -sx, -cx], [0, cx, -sx]])
-    dy = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
-    dz = np.array([[-sz, -cz, 0], [cz, -sz, 0], [0, 0, 0]])
-    return np.stack([mz @ my @ dx, mz @ dy @ mx, dz @ my @ mx])
 
 
 class FrameObjective:
