@@ -339,26 +339,11 @@ def refine_eyes(geoms: list, obss: list, start_deg: np.ndarray, config: PhotoGaz
     tris = triangles_at(x)
     for k, e in enumerate(open_eyes):
         x[8 * k + 2:8 * k + 8] = initial_gains(geoms[e], obss[e], start[e], tris[e])
-    r, j = joint_residuals(x, geoms, obss, tris, config, fixation, start)
-    cost, lam = r @ r, 1e-3
     angle_idx = np.concatenate([[8 * k, 8 * k + 1] for k in range(len(open_eyes))])
-    for _ in range(config.iterations):
-        hess, grad = j.T @ j, j.T @ r
-        improved = False
-        for _ in range(6):
-            step = np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-9), -grad)
-            x_new = x + step
-            x_new[angle_idx] = np.clip(x_new[angle_idx], -GAZE_LIMIT_DEG, GAZE_LIMIT_DEG)
-            tris_new = triangles_at(x_new)
-            r_new, j_new = joint_residuals(x_new, geoms, obss, tris_new, config, fixation, start)
-            if r_new @ r_new < cost:
-                x, tris, r, j, cost = x_new, tris_new, r_new, j_new, r_new @ r_new
-                lam = max(lam / 10, 1e-7)
-                improved = True
-                break
-            lam *= 10
-        if not improved or np.abs(step[angle_idx]).max() < 1e-3:
-            break
+    x = levenberg_marquardt(x, joint_residuals(x, geoms, obss, tris, config, fixation, start),
+                            lambda x_new: joint_residuals(x_new, geoms, obss, triangles_at(x_new), config, fixation,
+                                                          start),
+                            angle_idx, config.iterations)
     out = start.copy()
     for k, e in enumerate(open_eyes):
         out[e] = x[8 * k:8 * k + 2]
@@ -394,26 +379,36 @@ def refine_eye(geom: EyeGeometry, obs: EyeObservation, start_deg, config: PhotoG
     x = np.r_[np.asarray(start_deg, np.float64), np.ones(6)]
     tri = triangles_at(x[:2])
     x[2:] = initial_gains(geom, obs, x[:2], tri)
-    r, j = eye_residuals(x, geom, obs, tri, config)
+    x = levenberg_marquardt(x, eye_residuals(x, geom, obs, tri, config),
+                            lambda x_new: eye_residuals(x_new, geom, obs, triangles_at(x_new[:2]), config),
+                            np.arange(2), config.iterations)
+    return x[:2], x[2:]
+
+
+def levenberg_marquardt(x: np.ndarray, first, residuals, angle_idx: np.ndarray, iterations: int) -> np.ndarray:
+    """Levenberg-Marquardt from ``x [n]`` (``first = (r, J)`` its residuals and Jacobian) with
+    ``residuals(x) -> (r, J)``; the entries ``angle_idx`` (gaze angles, degrees) are clipped to
+    +-:data:`~fv_runtime.gaze.GAZE_LIMIT_DEG` after each step. Stops after ``iterations``, when no
+    damping lowers the cost, or when the angles move less than 1e-3 degrees. Returns the ``x``."""
+    r, j = first
     cost, lam = r @ r, 1e-3
-    for _ in range(config.iterations):
+    for _ in range(iterations):
         hess, grad = j.T @ j, j.T @ r
         improved = False
         for _ in range(6):
             step = np.linalg.solve(hess + lam * np.diag(np.diag(hess) + 1e-9), -grad)
             x_new = x + step
-            x_new[:2] = np.clip(x_new[:2], -GAZE_LIMIT_DEG, GAZE_LIMIT_DEG)
-            tri_new = triangles_at(x_new[:2])
-            r_new, j_new = eye_residuals(x_new, geom, obs, tri_new, config)
+            x_new[angle_idx] = np.clip(x_new[angle_idx], -GAZE_LIMIT_DEG, GAZE_LIMIT_DEG)
+            r_new, j_new = residuals(x_new)
             if r_new @ r_new < cost:
-                x, tri, r, j, cost = x_new, tri_new, r_new, j_new, r_new @ r_new
+                x, r, j, cost = x_new, r_new, j_new, r_new @ r_new
                 lam = max(lam / 10, 1e-7)
                 improved = True
                 break
             lam *= 10
-        if not improved or np.abs(step[:2]).max() < 1e-3:
+        if not improved or np.abs(step[angle_idx]).max() < 1e-3:
             break
-    return x[:2], x[2:]
+    return x
 
 
 def _window(image_rgb: np.ndarray, centre_px: np.ndarray, eye_px: float, config: PhotoGazeConfig):
