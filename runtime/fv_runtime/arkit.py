@@ -32,7 +32,7 @@ from .deformation_transfer import deformation_jacobians, transfer_offsets
 
 
 def bounded_least_squares(h: np.ndarray, g: np.ndarray, lower: float = 0.0, upper: float = 1.0,
-                          tol: float = 1e-12) -> np.ndarray:
+                          tol: float = 1e-12, start: np.ndarray | None = None) -> np.ndarray:
     """``argmin_{lower <= w <= upper} 0.5 w^T h w - g^T w`` for a symmetric positive definite
     ``h [k, k]`` and ``g [k]`` (float64): an active-set method (Lawson and Hanson's, with two
     bounds, as BVLS of Stark and Parker 1995), exact up to rounding. Returns ``[k] float64``.
@@ -42,6 +42,11 @@ def bounded_least_squares(h: np.ndarray, g: np.ndarray, lower: float = 0.0, uppe
     the box's edge and binds the variables that reach it. A variable freed and bound again at once
     without moving anything (rounding, at a degenerate optimum) is not tried again until something
     moves, so the method cannot cycle. ``tol`` is the KKT tolerance relative to ``max |g|``.
+
+    ``start [k]``: a warm start (the previous frame's weights of a track): clipped into the box,
+    its variables strictly inside are free, and the inner loop runs from it first. The optimum is
+    the same (the problem is strictly convex and the loop only returns at a KKT point); a start
+    near it saves most of the outer steps, each of which frees one variable from the bounds.
     """
     h, g = np.asarray(h, np.float64), np.asarray(g, np.float64)
     k = g.shape[0]
@@ -50,23 +55,17 @@ def bounded_least_squares(h: np.ndarray, g: np.ndarray, lower: float = 0.0, uppe
     blocked = np.zeros(k, bool)
     scale = tol * max(float(np.abs(g).max(initial=0.0)), 1e-300)
     slack = 1e-12 * (upper - lower)
-    for _ in range(10 * k + 20):
-        grad = h @ w - g
-        push = np.where(~free & (w <= lower), -grad, 0.0) + np.where(~free & (w >= upper), grad, 0.0)
-        push[blocked] = 0.0
-        j = int(np.argmax(push))
-        if push[j] <= scale:
-            return w
-        before = w.copy()
-        free[j] = True
+
+    def descend(w: np.ndarray, free: np.ndarray) -> np.ndarray:
+        """The inner loop: from the feasible ``w``, towards the free variables' optimum with the
+        others held, binding (in ``free``) the variables that reach a bound on the way."""
         for _ in range(k + 1):
             f = np.flatnonzero(free)
             z = w.copy()
             z[f] = np.linalg.solve(h[np.ix_(f, f)], g[f] - h[np.ix_(f, ~free)] @ w[~free])
             outside = (z[f] < lower - slack) | (z[f] > upper + slack)
             if not outside.any():
-                w = np.clip(z, lower, upper)
-                break
+                return np.clip(z, lower, upper)
             d = z[f] - w[f]
             with np.errstate(divide="ignore", invalid="ignore"):
                 reach = np.where(z[f] < lower - slack, (lower - w[f]) / d,
@@ -81,6 +80,28 @@ def bounded_least_squares(h: np.ndarray, g: np.ndarray, lower: float = 0.0, uppe
             free[hit] = False
             if not free.any():
                 break
+        return w
+
+    if start is not None:
+        start = np.asarray(start, np.float64)
+        if start.shape != (k,) or not np.isfinite(start).all():
+            raise ValueError(f"start must be {k} finite weights, got shape {start.shape}")
+        w = np.clip(start, lower, upper)
+        w[w - lower <= slack] = lower
+        w[upper - w <= slack] = upper
+        free = (w > lower) & (w < upper)
+        if free.any():
+            w = descend(w, free)
+    for _ in range(10 * k + 20):
+        grad = h @ w - g
+        push = np.where(~free & (w <= lower), -grad, 0.0) + np.where(~free & (w >= upper), grad, 0.0)
+        push[blocked] = 0.0
+        j = int(np.argmax(push))
+        if push[j] <= scale:
+            return w
+        before = w.copy()
+        free[j] = True
+        w = descend(w, free)
         if not free[j] and np.array_equal(w, before):
             blocked[j] = True  # freed and bound again without a move: skip it until something moves
         else:
@@ -146,18 +167,31 @@ class ArkitReadout:
         return out
 
     def weights(self, exp: np.ndarray, identity: np.ndarray | None = None,
-                coefficients: np.ndarray | None = None) -> np.ndarray:
+                coefficients: np.ndarray | None = None, start: np.ndarray | None = None) -> np.ndarray:
         """``[n_arkit] float32`` weights in [0, 1] of the expression coefficients ``exp [n_exp]`` on
         the neutral face ``identity`` (``None``: the mean face); ``coefficients``: the
-        :meth:`coefficients` of that face where the caller has them."""
+        :meth:`coefficients` of that face where the caller has them; ``start``: weights near the
+        answer (a track's previous frame), which only make the solve faster
+        (:func:`bounded_least_squares`)."""
         exp = np.asarray(exp, np.float64)
         if exp.shape != self._std.shape or not np.isfinite(exp).all():
             raise ValueError(f"exp must be {len(self._std)} finite coefficients, got shape {exp.shape}")
         c = self.coefficients(identity) if coefficients is None else coefficients
+        cm, h = self._normal_equations(np.asarray(c, np.float64))
+        return bounded_least_squares(h, cm @ exp, start=start).astype(np.float32)
+
+    def _normal_equations(self, c: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(c M [n_arkit, n_exp], h [n_arkit, n_arkit])`` of the readout's least squares for the
+        blendshape coefficients ``c``, kept for the last ``c`` (a track reads every frame out on
+        one identity)."""
+        last = getattr(self, "_normal", None)
+        if last is not None and last[0].shape == c.shape and np.array_equal(last[0], c):
+            return last[1], last[2]
         cm = c @ self._metric
         h = cm @ c.T
         h += self.RIDGE * max(float(np.trace(h)) / len(h), 1e-30) * np.eye(len(h))
-        return bounded_least_squares(h, cm @ exp).astype(np.float32)
+        self._normal = (c.copy(), cm, h)
+        return cm, h
 
     def expression(self, weights: np.ndarray, identity: np.ndarray | None = None) -> np.ndarray:
         """``[n_exp] float32`` the expression coefficients of ARKit ``weights [n_arkit]`` on the

@@ -42,6 +42,26 @@ def test_bounded_least_squares_reaches_both_bounds_from_inside(rng):
         assert cost(got) <= cost(want) * (1 + 1e-8) + 1e-10, (k, np.abs(got - want).max())
 
 
+
+def test_bounded_least_squares_warm_start_finds_the_same_optimum(rng):
+    """A start (a track's previous frame: near the answer, or anywhere, even outside the box) only
+    changes the path: the optimum is the cold solve's."""
+    for _ in range(200):
+        k = int(rng.integers(2, 53))
+        a = rng.normal(size=(k + int(rng.integers(0, 30)), k))
+        w = rng.uniform(0, 1, k) * (rng.uniform(size=k) < 0.6)
+        w[rng.integers(k, size=2)] = rng.choice([1.0, 1.6], size=2)
+        b = a @ w + 0.2 * rng.normal(size=len(a))
+        h, g = a.T @ a, a.T @ b
+        cold = bounded_least_squares(h, g)
+        near = np.clip(cold + rng.normal(0, 0.05, k) * (rng.uniform(size=k) < 0.5), 0, 1)
+        for start in (near, rng.uniform(-0.5, 1.5, k), cold):
+            warm = bounded_least_squares(h, g, start=start)
+            assert warm.min() >= 0 and warm.max() <= 1
+            np.testing.assert_allclose(warm, cold, atol=1e-7)
+    with pytest.raises(ValueError, match="start"):
+        bounded_least_squares(np.eye(3), np.ones(3), start=np.zeros(2))
+
 def test_tiny_bundle_reads_its_shapes_back(tiny_bundle_dir, rng):
     readout = ArkitReadout(load_bundle(tiny_bundle_dir))
     assert readout.names == ArkitNames.ALL
