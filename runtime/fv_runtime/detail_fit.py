@@ -12,7 +12,8 @@ regulariser of the noise, ``w_noise * sum over maps of mean(noise^2)``, is added
 Phase 3 (``fit_exp``): ``G_exp``'s condition is ``[S_detail + E_base, E_base]`` of phase 2's
 result; the mesh is its output ``S_refine``, with phase 2's albedo.
 
-Both start from random latents (seeded by the fit's seed) and, like phase 1, return the best
+Both start from random latents (seeded by the fit's seed; ``FitConfig.detail_start_scale``
+scales them, 0 starting at ``z = 0`` with zero noise) and, like phase 1, return the best
 step they evaluated (:func:`~fv_runtime.fitting.run_stage`).
 
 With a bundle's fused step graphs (``g_detail_step``, ``g_exp_step``; contract 1.5) and
@@ -155,6 +156,13 @@ class DetailFitter:
         return (float(sum(w * float((n.astype(np.float64) ** 2).mean()) for n in latent.noise)),
                 [(w * 2.0 / n.size * n).astype(np.float32) for n in latent.noise])
 
+    def _start(self, kind: str, rng: np.random.Generator) -> Latent:
+        """The starting latents of a phase: ``FitConfig.detail_start_scale`` times fresh N(0, 1)
+        draws (drawn at any scale, so that the rng's later draws do not depend on it)."""
+        s = np.float32(self.fitter.config.detail_start_scale)
+        draw = self.details.random_latent(kind, rng)
+        return Latent(draw.z * s, tuple(n * s for n in draw.noise))
+
     @staticmethod
     def _params(latent: Latent) -> dict[str, np.ndarray]:
         return {"z": latent.z.copy(), **{f"noise_{i}": n.copy() for i, n in enumerate(latent.noise)}}
@@ -269,7 +277,7 @@ class DetailFitter:
 
         cond = d.detail_condition(neutral.vertices, neutral.colours)
         feats = d.encode("detail", cond)
-        start = d.random_latent("detail", rng)
+        start = self._start("detail", rng)
         p2 = self._params(start)
         step = (self._fused_step("detail", cond, feats, e_map, lambda maps: d.texel_positions(maps[:, :3] + e_map),
                                  start, context, rng) if self._uses_fused("detail")
@@ -284,7 +292,7 @@ class DetailFitter:
         if stages == "exp" and d.has("exp") and cfg.exp_iterations:
             cond_e = d.exp_condition(detail_maps[:, :3], exp_offset)
             feats_e = d.encode("exp", cond_e)
-            start = d.random_latent("exp", rng)
+            start = self._start("exp", rng)
             p3 = self._params(start)
             albedo = self._albedo(detail_maps)
             step = (self._fused_step("exp", cond_e, feats_e, albedo, d.texel_positions, start, context, rng)

@@ -56,6 +56,9 @@ class FitConfig:
             steps (the pixels are reused in between).
         lr_z, lr_noise: Adam step sizes of the latent codes and of the noise maps.
         w_noise: weight of the noise maps' L2 regulariser (``sum of mean(noise^2)``).
+        detail_start_scale: phases 2 and 3 start from this multiple of their N(0, 1) draws of
+            ``z`` and the noise maps (1: a random detail, as the authors' fitting code starts; 0:
+            ``z = 0`` and zero noise; docs/detail_model.md measures both), in [0, 1].
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
         gaze_photometric: refine the gaze after the iris step by comparing the rendered eyeballs
             with the photo inside the eye openings (:mod:`fv_runtime.gaze_photometric`,
@@ -94,6 +97,7 @@ class FitConfig:
     lr_z: float = 0.05
     lr_noise: float = 0.05
     w_noise: float = 1e-4
+    detail_start_scale: float = 1.0
     impl: str = "egl"
     gaze_photometric: bool = True
 
@@ -118,6 +122,9 @@ class FitConfig:
                     raise ConfigError(f"{f.name.replace('_', '-')} must be {need}, got {v!r}")
         if self.focal_factor is not None and not 0.1 <= self.focal_factor <= 50:
             raise ConfigError(f"focal-factor must be between 0.1 and 50, got {self.focal_factor!r}")
+        v = self.detail_start_scale
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v <= 1.0:
+            raise ConfigError(f"detail-start-scale must be a number in [0, 1], got {v!r}")
         if self.divergence_factor <= 1:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):

@@ -222,3 +222,31 @@ def test_fused_step_settings_are_checked():
         FitConfig(detail_raster_every=0)
     with pytest.raises(ConfigError, match="fused-detail-steps"):
         FitConfig(fused_detail_steps="yes")
+
+
+def test_detail_start_scale_scales_the_starting_latents_of_both_phases(default_detail_bundle_dir, monkeypatch):
+    step, seen = DetailModel.step, {}
+
+    def recording_step(self, kind, condition, features, latent, extra, data):
+        seen.setdefault(kind, [latent.z.copy(), *(n.copy() for n in latent.noise)])  # the phase's first step
+        return step(self, kind, condition, features, latent, extra, data)
+    monkeypatch.setattr(DetailModel, "step", recording_step)
+    scene, starts = None, {}
+    for scale in (1.0, 0.5, 0.0):
+        seen.clear()
+        f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_start_scale": scale, "detail_iterations": 2,
+                                                           "exp_iterations": 2}))
+        scene = scene or exact_scene(f, 39)
+        result = f.fit_face(scene["image"], scene["face"])
+        assert [s.name for s in result.stages][2:] == ["fit_detail", "fit_exp"]
+        starts[scale] = dict(seen)
+    for kind in ("detail", "exp"):
+        assert np.abs(starts[1.0][kind][0]).max() > 0.5  # a random N(0, 1) start
+        for a, b, c in zip(starts[1.0][kind], starts[0.5][kind], starts[0.0][kind]):
+            if kind == "detail":  # phase 3's draws follow phase 2's pixel draws, which its mesh decides
+                np.testing.assert_allclose(b, 0.5 * a, rtol=1e-6)  # the same draws, halved
+            assert not c.any()  # z = 0 and zero noise
+    with pytest.raises(Exception, match="detail-start-scale"):
+        FitConfig(detail_start_scale=1.5)
+    with pytest.raises(Exception, match="detail-start-scale"):
+        FitConfig(detail_start_scale=float("nan"))
