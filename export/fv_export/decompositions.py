@@ -2,9 +2,9 @@
 alone, so that a traced gradient (``make_fx`` of ``torch.func.vjp`` or ``grad``) exports to ONNX
 as ordinary forward ops (docs/design.md §4).
 
-- ``aten.convolution_backward``: the gradient with respect to the input is a transposed
-  convolution with the same weight (of a convolution), or a convolution (of a transposed
-  convolution); with respect to the weight, a convolution over the batch axis (groups 1, no
+- ``aten.convolution_backward``: the gradient with respect to the input is a convolution with
+  the flipped kernel (of a stride-1 convolution), a transposed convolution with the same weight
+  (of other convolutions), or a convolution (of a transposed convolution); with respect to the weight, a convolution over the batch axis (groups 1, no
   transposition); with respect to the bias, a sum.
 
 :func:`gradient_decompositions` is the table to trace with.
@@ -20,10 +20,22 @@ aten = torch.ops.aten
 
 
 def _conv_input_grad(grad_output, input, weight, stride, padding, dilation, transposed, groups):
-    """``d loss / d input`` of ``conv2d`` (``transposed`` False) or ``conv_transpose2d``."""
+    """``d loss / d input`` of ``conv2d`` (``transposed`` False) or ``conv_transpose2d``.
+
+    Of a stride-1 convolution it is a convolution too, with the kernel flipped in space and each
+    group's in/out channels swapped, padded by ``dilation (k - 1) - padding``: the same numbers
+    as the transposed convolution, but onnxruntime runs a ``Conv`` of a constant weight on its
+    blocked-layout (NCHWc) kernels and a ``ConvTranspose`` by im2col, several times slower (the
+    fused detail step graphs spent a fifth of their time in ``ConvTranspose``)."""
     if transposed:
         return F.conv2d(grad_output, weight, None, stride, padding, dilation, groups)
     k = weight.shape[2:]
+    flipped_pad = [dilation[i] * (int(k[i]) - 1) - padding[i] for i in range(2)]
+    if all(st == 1 for st in stride) and min(flipped_pad) >= 0:
+        c_out, c_in_g = int(weight.shape[0]), int(weight.shape[1])
+        swapped = weight.reshape(groups, c_out // groups, c_in_g, *k).transpose(1, 2)  # per group: in <-> out
+        swapped = swapped.reshape(groups * c_in_g, c_out // groups, *k)
+        return F.conv2d(grad_output, swapped.flip(2, 3), None, 1, flipped_pad, dilation, groups)
     out = grad_output.shape[2:]
     output_padding = [int(input.shape[2 + i]) - ((int(out[i]) - 1) * stride[i] - 2 * padding[i] + dilation[i] * (k[i] - 1)
                                                    + 1) for i in range(2)]

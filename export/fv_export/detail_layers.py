@@ -154,18 +154,24 @@ class ToMaps(nn.Module):
 
 
 class Upsample(nn.Module):
-    """Doubles the resolution of the skip outputs: zero insertion (a stride-2 transposed 1x1
-    convolution with the identity, then a zero row and column) and the ``[1, 3, 3, 1]`` blur
-    with gain 4: ``[B, C, H, W] -> [B, C, 2H, 2W]``."""
+    """Doubles the resolution of the skip outputs: zero insertion (each value at the even row and
+    column of a 2 x 2 cell of zeros) and the ``[1, 3, 3, 1]`` blur with gain 4: ``[B, C, H, W]
+    -> [B, C, 2H, 2W]``. The insertion is a reshape of the values stacked with zeros, which
+    exports (with its gradient, a strided slice) as data movement instead of a transposed
+    convolution with the identity matrix."""
 
     def __init__(self, channels: int):
         super().__init__()
+        # unused since the insertion is a reshape; kept in the state dict, whose order lays out
+        # the bundles' flat weight arrays (fv_export.detail_graphs.weight_table) and checkpoints
         self.register_buffer("eye", torch.eye(channels)[:, :, None, None])
         self.blur = Blur(channels, pad=(2, 1), gain=4.0)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        x = F.conv_transpose2d(x, self.eye, stride=2)  # [B, C, 2H - 1, 2W - 1]
-        return self.blur(F.pad(x, (0, 1, 0, 1)))
+        b, c, h, w = x.shape
+        x = torch.stack([x, torch.zeros_like(x)], dim=-1).reshape(b, c, h, 2 * w)
+        x = torch.stack([x, torch.zeros_like(x)], dim=-2).reshape(b, c, 2 * h, 2 * w)
+        return self.blur(x)
 
 
 class Downsample(nn.Module):

@@ -9,7 +9,8 @@ aten = torch.ops.aten
 CASES = [  # (transposed, stride, padding, dilation, groups, kernel, in, out)
     (False, 1, 1, 1, 1, 3, 4, 6), (False, 2, 1, 1, 1, 3, 4, 6), (False, 1, 0, 1, 1, 1, 5, 3),
     (False, 2, 0, 1, 3, 4, 3, 3), (False, 1, 2, 2, 1, 3, 2, 2), (True, 2, 0, 1, 1, 3, 4, 6),
-    (True, 1, 1, 1, 1, 3, 3, 5),
+    (True, 1, 1, 1, 1, 3, 3, 5), (False, 1, 3, 1, 1, 3, 3, 4), (False, 1, 1, 1, 2, 3, 4, 6),
+    (False, 1, 1, 1, 4, 4, 4, 4), (False, 1, 2, 1, 3, 4, 6, 9),
 ]
 
 
