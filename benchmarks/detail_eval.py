@@ -2,7 +2,8 @@
 
     python benchmarks/detail_eval.py --data build/detail_data [--bundle DIR] [--ablation DIR]
                                      [--n 6] [--expressions 0,4,9] [--size 512] [--seed 3000]
-                                     [--ict DIR] [--out results.json]
+                                     [--ict DIR] [--out results.json] [--split test|train]
+                                     [--set NAME=VALUE ...] [--variant NAME=VALUE,... ...]
 
 The faces are the test identities of a detail data folder (``fv-train detail-data``: the
 detailed set's people beyond the training ones), in the chosen expressions, with their ground
@@ -19,9 +20,19 @@ phases the bundle has) and scored after each phase:
   of the true detailed geometry, over the narrow face's texels, after rotating the fit onto the
   truth (Umeyama on the texels' positions).
 
+- the detail alone (:mod:`detail_metrics`, a second table): the fitted detail height (the
+  phase's UV-grid mesh minus the fit's own base mesh, along the base's normals) against the
+  truth's (the true surface minus the base model's fit of it), texel by texel: RMS error and
+  correlation, the same of their high-passes, the angle between the normal maps of the fit's
+  base carrying either, and the fitted detail's own RMS. The base row has no detail: its errors
+  are the truth's detail's size.
+
 ``--ablation DIR``: a bundle whose detail model was trained without the normal discriminator
-(``fv-train detail --normal-discriminator no``); its phase-2 and phase-3 rows are added. Not a
-test.
+(``fv-train detail --normal-discriminator no``); its phase-2 and phase-3 rows are added.
+``--split train`` fits training identities instead (for choosing settings without the held-out
+faces), ``--set NAME=VALUE`` changes a :class:`~fv_runtime.FitConfig` setting of every fit,
+``--variant NAME=VALUE,...`` adds the rows of the main bundle fitted with other settings.
+Not a test.
 """
 
 from __future__ import annotations
@@ -41,6 +52,7 @@ import onnxruntime as ort
 import fv_runtime
 from fv_runtime import FitConfig, Fitter
 from fv_runtime.bundle import load_bundle
+from fv_runtime.config import ConfigError
 from fv_runtime.detail_model import DetailModel
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.uv_maps import bundle_layout, normal_map
@@ -50,36 +62,46 @@ from fv_training.models.ict_prior import load_face_prior
 from fv_training.synth.detailed_scan import expression_surface, synth_person
 from fv_training.synth.synthetic_faces import NARROW_FACE_VERTICES, render_photo_like, sample_pose
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # its sibling module, however it is run
+from detail_metrics import detail_height, detail_scores  # noqa: E402
+
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_ICT = REPO.parent / "shared" / "data" / "ict-facekit-light"
 
 
 def ground_truth(data: Path, name: str, expression: int, mean_geometry: np.ndarray, layout):
-    """(texel positions [m, 3] cm, texel albedo [m, 3]) of one test face."""
+    """(texel positions [m, 3] cm, texel albedo [m, 3], the base model's fit of the truth: texel
+    positions [m, 3] cm) of one test face (the base: the data's ``base_geometry + exp_offset``,
+    the detail training pairs' condition)."""
     with np.load(data / "identities" / f"{name}.npz") as z:
         g = z["geometry"][expression].astype(np.float64) + mean_geometry
+        b = z["base_geometry"].astype(np.float64) + z["exp_offset"][expression].astype(np.float64) + mean_geometry
         t = z["texture"].astype(np.float64)
-    return layout.from_map(np.moveaxis(g, 0, -1)), np.clip(layout.from_map(np.moveaxis(t, 0, -1)), 0, 1)
+    return (layout.from_map(np.moveaxis(g, 0, -1)), np.clip(layout.from_map(np.moveaxis(t, 0, -1)), 0, 1),
+            layout.from_map(np.moveaxis(b, 0, -1)))
 
 
-def test_identities(cfg: DetailDataConfig, n: int) -> list[tuple[str, int]]:
-    """The first ``n`` test identities of the data: ``(name, index in the detailed set)``."""
-    return [(name, i) for i, (name, split) in enumerate(cfg.identity_names()) if split == "test"][:n]
+def test_identities(cfg: DetailDataConfig, n: int, split: str = "test") -> list[tuple[str, int]]:
+    """The first ``n`` identities of ``split`` (``"test"`` or ``"train"``) of the data: ``(name,
+    index in the detailed set)``."""
+    return [(name, i) for i, (name, s) in enumerate(cfg.identity_names()) if s == split][:n]
 
 
 def held_out_face(prior, cfg: DetailDataConfig, data: Path, layout, mean_geometry: np.ndarray, name: str, index: int,
                   expression: int, seed: int, size: int = 512) -> dict:
     """One held-out detailed face rendered as a photo: ``{"image": LoadedImage, "vertices": [m, 3]
-    the true detailed surface on the UV grid (cm), "albedo": [m, 3]}``."""
+    the true detailed surface on the UV grid (cm), "albedo": [m, 3], "base": [m, 3] the base
+    model's fit of the truth, "height": [m] mm the true detail (:mod:`detail_metrics`)}``."""
     rng = np.random.default_rng([seed, index, expression])
     person = synth_person(prior, index, cfg.detailed)
     smooth, _, _ = expression_surface(prior, person, index, expression, cfg.detailed)
-    gt_v, gt_albedo = ground_truth(data, name, expression, mean_geometry, layout)
+    gt_v, gt_albedo, gt_base = ground_truth(data, name, expression, mean_geometry, layout)
     pose, camera = sample_pose(smooth, rng, size)
     lm68 = np.array([int(np.argmin(np.linalg.norm(gt_v - smooth[k], axis=1))) for k in prior.landmarks])
     image, _ = render_photo_like(gt_v.astype(np.float32), gt_albedo.astype(np.float32), layout.triangles, lm68, pose,
                                  camera, size, rng)
-    return {"image": as_rgb_image(image, f"{name}_exp{expression}"), "vertices": gt_v, "albedo": gt_albedo}
+    return {"image": as_rgb_image(image, f"{name}_exp{expression}"), "vertices": gt_v, "albedo": gt_albedo,
+            "base": gt_base, "height": detail_height(gt_v, gt_base, layout)}
 
 
 def normal_error_deg(pred: np.ndarray, truth: np.ndarray, layout, region: np.ndarray) -> float:
@@ -103,6 +125,70 @@ def rows_of(result, layout, base_triangles) -> dict[str, tuple[np.ndarray, np.nd
     return out
 
 
+def score(result, face: dict, layout, region: np.ndarray, base_triangles: np.ndarray, skip_base: bool = False) -> dict:
+    """``{row: {"mean_mm", "median_mm", "normal_deg", "fit_s", "detail": detail_scores}}`` of one
+    fit of ``face`` (:func:`held_out_face`) after each phase."""
+    gt_v, rows = face["vertices"], {}
+    base_grid = layout.sample(result.vertices)  # the fit's base surface on the UV grid
+    for row, (verts, tris) in rows_of(result, layout, base_triangles).items():
+        if skip_base and row == "base fit":
+            continue
+        err = face_error_mm(gt_v, layout.triangles, verts, tris, region=region)
+        grid_pred = base_grid if row == "base fit" else np.asarray(verts, np.float64)
+        h_fit = detail_height(grid_pred, base_grid, layout)
+        rows[row] = {"mean_mm": err["mean_mm"], "median_mm": err["median_mm"],
+                     "normal_deg": normal_error_deg(grid_pred, gt_v, layout, region),
+                     "fit_s": round(sum(result.timings.values()), 2),
+                     "detail": detail_scores(h_fit, face["height"], base_grid, layout, region)}
+    return rows
+
+
+def print_tables(records: list[dict]) -> None:
+    """The issue's table and the detail-alone table (means over the faces)."""
+    order = ["base fit", "+ phase 2 (G_detail)", "+ phase 3 (G_exp)"]
+    names = [k for r in records for k, v in r["rows"].items() if isinstance(v, dict)]
+    prefixes = list(dict.fromkeys(k.rpartition(": ")[0] for k in names))
+    names = sorted(set(names), key=lambda k: (prefixes.index(k.rpartition(": ")[0]), order.index(k.rpartition(": ")[2])))
+    vals = {k: [r["rows"][k] for r in records if isinstance(r["rows"].get(k), dict)] for k in names}
+    print("| method | 3-D error mean mm | median mm | normal-map error deg | fit s |")
+    print("|---|---:|---:|---:|---:|")
+    for k in names:
+        v = vals[k]
+        print(f"| {k} | {np.mean([x['mean_mm'] for x in v]):.3f} | {np.mean([x['median_mm'] for x in v]):.3f} | "
+              f"{np.mean([x['normal_deg'] for x in v]):.2f} | {np.median([x['fit_s'] for x in v]):.1f} |")
+    print("\nThe detail alone (benchmarks/detail_metrics.py):\n")
+    print("| method | detail height RMS error mm | corr | high-pass RMS error mm | high-pass corr | "
+          "detail normal error deg | fitted detail RMS mm |")
+    print("|---|---:|---:|---:|---:|---:|---:|")
+    for k in names:
+        d = [x["detail"] for x in vals[k]]
+
+        def m(key, d=d):
+            return np.mean([x[key] for x in d])
+        print(f"| {k} | {m('rms_mm'):.4f} | {m('corr'):.3f} | {m('hp_rms_mm'):.4f} | {m('hp_corr'):.3f} | "
+              f"{m('normal_deg'):.3f} | {m('fit_rms_mm'):.4f} |")
+
+
+def fit_config(settings: list[str]) -> FitConfig:
+    """The default :class:`FitConfig` with ``NAME=VALUE`` settings (values as Python literals or
+    strings)."""
+    import ast
+
+    options = {}
+    for item in settings:
+        name, sep, value = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set takes NAME=VALUE, got {item!r}")
+        try:
+            options[name] = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            options[name] = value
+    try:
+        return FitConfig.from_options(**options)
+    except ConfigError as exc:
+        raise SystemExit(str(exc)) from None
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--data", type=Path, required=True, help="detail data folder (fv-train detail-data)")
@@ -115,6 +201,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=3000, help="seed of the poses, lights, backgrounds")
     parser.add_argument("--ict", type=Path, default=DEFAULT_ICT, help="ICT FaceKit Light folder")
     parser.add_argument("--out", type=Path, default=None, help="write every record as JSON")
+    parser.add_argument("--split", choices=("test", "train"), default="test",
+                        help="the identities: test (held out; the default) or train (for choosing settings)")
+    parser.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                        help="a FitConfig setting for every bundle's fits (repeatable)")
+    parser.add_argument("--variant", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
+                        help="also fit with the main bundle and these settings; its phase rows are added (repeatable)")
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
 
@@ -127,7 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     for b in bundles.values():
         if not DetailModel.available(b):
             raise SystemExit(f"{b.root} has no detail model")
-    fitters = {k: Fitter(b, FitConfig()) for k, b in bundles.items()}
+    config = fit_config(args.set)
+    fitters = {k: Fitter(b, config) for k, b in bundles.items()}
+    for v in args.variant:  # the main bundle again, with other settings
+        fitters[f"{v}: "] = Fitter(bundles[""], fit_config(args.set + v.split(",")))
     base = fitters[""]
     for b in bundles.values():
         if DetailModel(b).resolution != cfg.resolution:
@@ -136,13 +231,12 @@ def main(argv: list[str] | None = None) -> int:
     layout = bundle_layout(base.bundle, cfg.resolution)
     region = (layout.corners < NARROW_FACE_VERTICES).all(1)
     mean_geometry = np.load(args.data / "mean_geometry.npy").astype(np.float64)
-    tests = test_identities(cfg, args.n)
+    tests = test_identities(cfg, args.n, args.split)
     expressions = [int(e) for e in args.expressions.split(",")]
     records, t_start = [], time.perf_counter()
     for name, index in tests:
         for e in expressions:
             face = held_out_face(prior, cfg, args.data, layout, mean_geometry, name, index, e, args.seed, args.size)
-            gt_v = face["vertices"]
             record = {"identity": name, "expression": e, "rows": {}}
             for prefix, fitter in fitters.items():
                 try:
@@ -150,36 +244,18 @@ def main(argv: list[str] | None = None) -> int:
                 except Exception as exc:  # noqa: BLE001 - report each failure and go on
                     record["rows"][prefix + "failure"] = f"{type(exc).__name__}: {exc}"
                     continue
-                for row, (verts, tris) in rows_of(result, layout, fitter.model.triangles).items():
-                    if prefix and row == "base fit":
-                        continue
-                    err = face_error_mm(gt_v, layout.triangles, verts, tris, region=region)
-                    if row == "base fit":
-                        grid_pred = layout.sample(result.vertices)
-                    else:
-                        grid_pred = verts
-                    record["rows"][prefix + row] = {
-                        "mean_mm": err["mean_mm"], "median_mm": err["median_mm"],
-                        "normal_deg": normal_error_deg(np.asarray(grid_pred, np.float64), gt_v, layout, region),
-                        "fit_s": round(sum(result.timings.values()), 2)}
+                rows = score(result, face, layout, region, fitter.model.triangles, skip_base=bool(prefix))
+                record["rows"].update({prefix + k: v for k, v in rows.items()})
             records.append(record)
             print(f"{name} exp {e}: " + ", ".join(f"{k} {v['mean_mm']:.3f} mm {v['normal_deg']:.2f} deg"
                                                  for k, v in record["rows"].items() if isinstance(v, dict)), flush=True)
     print()
     print(f"machine: {platform.platform()} ({platform.machine()}), {os.cpu_count()} CPUs; python "
           f"{platform.python_version()}, numpy {np.__version__}, onnxruntime {ort.__version__}, fv {fv_runtime.__version__}")
-    print(f"faces: {len(records)} ({len(tests)} test identities x expressions {expressions}), R = {cfg.resolution}, "
-          f"bundle {base.bundle.root}, {time.perf_counter() - t_start:.0f} s")
+    print(f"faces: {len(records)} ({len(tests)} {args.split} identities x expressions {expressions}), R = {cfg.resolution}, "
+          f"bundle {base.bundle.root}, settings {args.set or 'default'}, {time.perf_counter() - t_start:.0f} s")
     print()
-    print("| method | 3-D error mean mm | median mm | normal-map error deg | fit s |")
-    print("|---|---:|---:|---:|---:|")
-    order = ["base fit", "+ phase 2 (G_detail)", "+ phase 3 (G_exp)"]
-    names = sorted({k for r in records for k, v in r["rows"].items() if isinstance(v, dict)},
-                   key=lambda k: (k.startswith("w/o"), order.index(k.split(": ")[-1])))
-    for k in names:
-        vals = [r["rows"][k] for r in records if isinstance(r["rows"].get(k), dict)]
-        print(f"| {k} | {np.mean([v['mean_mm'] for v in vals]):.3f} | {np.mean([v['median_mm'] for v in vals]):.3f} | "
-              f"{np.mean([v['normal_deg'] for v in vals]):.2f} | {np.median([v['fit_s'] for v in vals]):.1f} |")
+    print_tables(records)
     failures = [(r["identity"], r["expression"], v) for r in records for k, v in r["rows"].items() if k.endswith("failure")]
     print(f"\nfailures: {len(failures)}" + "".join(f"\n  {a} exp {b}: {c}" for a, b, c in failures))
     if args.out:
