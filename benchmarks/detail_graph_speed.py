@@ -1,6 +1,6 @@
 """The fused step graph of fitting phase 2 against the chained graphs (docs/design.md §4).
 
-    python benchmarks/detail_graph_speed.py [--bundle DIR] [--pixels 6000] [--repeats 30]
+    python benchmarks/detail_graph_speed.py [--bundle DIR] [--baseline DIR] [--pixels 6000] [--repeats 30]
 
 A phase-2 step needs the loss of the rendered UV-grid mesh and its gradients with respect to
 ``z_detail`` and the noise maps. The chain runs three graphs (``fv_runtime.detail_fit`` with
@@ -15,7 +15,10 @@ first as well; the torch reference fitter runs autograd of the same torch functi
 (``torch_step``). Rows: median seconds of each way over the same inputs, interleaved, and of
 rasterizing the mesh (which every way adds once per step, or once per k steps with
 ``detail_raster_every``). The fused graph's gradients are checked against the chain's and
-against torch autograd (``fv_export.detail_step_graphs.torch_step``). Not a test.
+against torch autograd (``fv_export.detail_step_graphs.torch_step``). ``--baseline DIR``: a
+copy of the bundle with other step graphs (for example the default bundle of an earlier commit:
+``git worktree`` or ``git show``) adds the row of its fused step on the same inputs, interleaved.
+Not a test.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from fv_runtime.raster import rasterize
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", default=None)
+    p.add_argument("--baseline", default=None, help="another bundle whose fused step graph is timed beside")
     p.add_argument("--pixels", type=int, default=6000, help="pixels per step (the fit's max_pixels)")
     p.add_argument("--repeats", type=int, default=30)
     p.add_argument("--impl", default="egl", help="rasterizer of the raster row (egl or numpy)")
@@ -113,6 +117,14 @@ def main() -> None:
             "fused, pixels of this step: forward + fused": forward_then_fused,
             "fused, pixels of the step before: fused (the runtime)": fused_only,
             "torch reference of the fused step (autograd, the reference fitter's)": torch_fused}
+    if args.baseline:
+        other = DetailModel(load_bundle(args.baseline))
+        if not other.has_step("detail"):
+            sys.exit(f"bundle {args.baseline} has no g_detail_step graph")
+        other_loss = other.step("detail", condition, features, latent, extra, data)[0]
+        print(f"baseline  {args.baseline}: loss {other_loss:.6g} against {loss:.6g}")
+        ways["fused, the baseline bundle's graph"] = lambda: other.step("detail", condition, features, latent, extra,
+                                                                         data)
     times = {k: [] for k in ways}
     raster_times = []
     for _ in range(args.repeats):
