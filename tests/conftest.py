@@ -14,7 +14,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from synthetic import tiny_arkit_shapes, tiny_generator, tiny_model  # noqa: E402
+from synthetic import tiny_arkit_shapes, tiny_model  # noqa: E402
 
 SEED_VARIABLE = "FV_TEST_SEED"
 
@@ -60,20 +60,34 @@ def bundle_copy(tiny_bundle_dir, tmp_path) -> Path:
     return dst
 
 
-@pytest.fixture(scope="session")
-def detail_bundle_dir(tmp_path_factory) -> Path:
-    """The tiny bundle with tiny G_detail and G_exp generators (read-only use)."""
-    from fv_export.bundle_writer import write_base_bundle
-    from fv_export.detail_bundle import add_detail_model
+def tiny_generator_files(root: Path, gain: float | None = None) -> dict[str, Path]:
+    """``{kind: root/<kind>.pt}``: :func:`synthetic.tiny_generator` files of G_detail and G_exp
+    (map units: geometry scale 0.5, texture 2t-1) for ``fv-export detail``; ``gain`` as there."""
     from fv_export.detail_networks import save_generator
+    from synthetic import tiny_generator
 
-    root = tmp_path_factory.mktemp("detail")
-    bundle = write_base_bundle(tiny_model(), root / "bundle")
     files = {}
     for kind in ("detail", "exp"):
         files[kind] = root / f"{kind}.pt"
-        save_generator(files[kind], tiny_generator(kind), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
-    add_detail_model(bundle, files)
+        g = tiny_generator(kind) if gain is None else tiny_generator(kind, gain=gain)
+        save_generator(files[kind], g, kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
+    return files
+
+
+@pytest.fixture(scope="session")
+def detail_bundle_dir(tiny_bundle_dir, tmp_path_factory) -> Path:
+    """The tiny bundle after ``fv-export detail --detail --exp`` with
+    :func:`tiny_generator_files` (read-only use). The command runs once a session: the export is
+    the suite's second most expensive step, and tests/export/test_detail_graphs.py checks what
+    it added against :func:`tiny_bundle_dir`."""
+    from fv_export.cli import main
+
+    root = tmp_path_factory.mktemp("detail")
+    bundle = root / "bundle"
+    shutil.copytree(tiny_bundle_dir, bundle)
+    files = tiny_generator_files(root)
+    code = main(["detail", "--bundle", str(bundle), "--detail", str(files["detail"]), "--exp", str(files["exp"])])
+    assert code == 0, f"fv-export detail on a copy of the tiny bundle exited {code}"
     return bundle
 
 
@@ -95,15 +109,10 @@ def default_detail_bundle_dir(tmp_path_factory) -> Path:
     """A copy of the embedded default bundle with tiny G_detail and G_exp generators (16 x 16 UV
     maps; untrained but for output gains that make them visible) and the fit_detail graph."""
     from fv_export.detail_bundle import add_detail_model
-    from fv_export.detail_networks import save_generator
     from fv_runtime import default_bundle_path
 
     root = tmp_path_factory.mktemp("default_detail")
     bundle = root / "bundle"
     shutil.copytree(default_bundle_path(), bundle)
-    files = {}
-    for kind in ("detail", "exp"):
-        files[kind] = root / f"{kind}.pt"
-        save_generator(files[kind], tiny_generator(kind, gain=3.0), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
-    add_detail_model(bundle, files)
+    add_detail_model(bundle, tiny_generator_files(root, gain=3.0))
     return bundle

@@ -4,6 +4,7 @@ bundle."""
 
 
 import json
+import shutil
 
 import numpy as np
 import onnx
@@ -75,14 +76,17 @@ def test_generator_file_round_trip(tmp_path):
     with pytest.raises(NetConfigError, match="not a detail generator file"):
         load_generator(tmp_path / "bad.pt")
 
-def test_fv_export_detail_adds_both_generators(bundle_copy, tmp_path, caplog):
-    base_manifest = json.loads((bundle_copy / "manifest.json").read_text())
-    base_files = sorted(p.relative_to(bundle_copy) for p in bundle_copy.rglob("*"))
+def test_fv_export_detail_adds_both_generators(detail_bundle_dir, tiny_bundle_dir, tmp_path, caplog):
+    """``detail_bundle_dir`` is the tiny bundle after ``fv-export detail --detail --exp`` with
+    these generators (conftest runs the command once a session, asserting it exits 0)."""
+    base_manifest = json.loads((tiny_bundle_dir / "manifest.json").read_text())
+    base_files = sorted(p.relative_to(tiny_bundle_dir) for p in tiny_bundle_dir.rglob("*"))
+    bundle_copy = tmp_path / "bundle"
+    shutil.copytree(detail_bundle_dir, bundle_copy)
     files = {}
     for kind in ("detail", "exp"):
         files[kind] = tmp_path / f"{kind}.pt"
         save_generator(files[kind], tiny_generator(kind), kind, {"geometry_scale": 0.5, "texture": "2t-1"}, {})
-    assert main(["detail", "--bundle", str(bundle_copy), "--detail", str(files["detail"]), "--exp", str(files["exp"])]) == 0
     bundle = load_bundle(bundle_copy)
     bundle.check_graphs()
     m = bundle.manifest
@@ -149,12 +153,13 @@ def test_a_vjp_graph_of_other_weights_is_refused(traced, rng, tmp_path):
 
     kind, g, paths, _ = traced
     other = tiny_generator(kind, seed=7)  # same shapes, other weights: every gradient differs
+    # the traced graphs take the weights as inputs made external data (weights_to_external), so
+    # the VJP graph traced from ``other`` is this one reading ``other``'s flat weights
     (tmp_path / "arrays").mkdir()
     flat, table = weight_table(other)
+    assert table == weight_table(g)[1]
     np.save(tmp_path / "arrays" / "w.npy", flat)
-    proto, _, _ = trace_generator_graphs(other, kind, _mask())[f"g_{kind}_vjp"]
-    weights_to_external(proto, table, "arrays/w.npy", tmp_path / "arrays" / "w.npy")
-    finish_graph(proto, "vjp", tmp_path / "vjp.onnx")
+    shutil.copyfile(paths["vjp"], tmp_path / "vjp.onnx")
     mask = torch.from_numpy(_mask().astype(np.float32))[None, None]
     with pytest.raises(ExportError, match=f"graph g_{kind}_vjp differs from torch"):
         check_generator_graphs(g, kind, mask, {**paths, "vjp": tmp_path / "vjp.onnx"}, rng, n=1)
