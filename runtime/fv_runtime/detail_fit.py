@@ -14,7 +14,10 @@ result; the mesh is its output ``S_refine``, with phase 2's albedo.
 
 Both start from random latents (seeded by the fit's seed; ``FitConfig.detail_start_scale``
 scales them, 0 starting at ``z = 0`` with zero noise) and, like phase 1, return the best
-step they evaluated (:func:`~fv_runtime.fitting.run_stage`).
+step they evaluated (:func:`~fv_runtime.fitting.run_stage`). With
+``FitConfig.detail_photo_high_pass`` (pixels) both fit a photo whose residual against phase 1's
+render has its low frequencies taken out (:func:`high_pass_target`): what phase 1 left wrong at
+the scale of the face (its identity, its light) is then not there for the details to absorb.
 
 With a bundle's fused step graphs (``g_detail_step``, ``g_exp_step``; contract 1.5) and
 ``FitConfig.fused_detail_steps`` (the default), a step is one graph run (the maps, the loss and
@@ -29,6 +32,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from .camera import model_to_screen
@@ -37,6 +41,18 @@ from .fit_result import StageReport
 from .raster import rasterize
 
 GRID_LANDMARK_EPS = 1e-9
+
+
+def high_pass_target(rgb: np.ndarray, rendered: np.ndarray, covered: np.ndarray, sigma: float) -> np.ndarray:
+    """The photo ``rgb [H, W, 3] float32`` with the low frequencies of its residual against a
+    render taken out: ``rgb - blur(rgb - rendered)`` at the ``covered [H, W] bool`` pixels (the
+    Gaussian blur of ``sigma`` pixels normalised over them, so that the edge of the face does not
+    pull it towards 0), ``rgb`` elsewhere; ``rendered [H, W, 3]`` matters only where covered.
+    What is left of the residual there is its part at scales under about ``sigma``."""
+    w = covered.astype(np.float32)
+    res = np.where(covered[..., None], rgb - rendered, 0.0).astype(np.float32)
+    low = cv2.GaussianBlur(res, (0, 0), sigma) / np.maximum(cv2.GaussianBlur(w, (0, 0), sigma), 1e-6)[..., None]
+    return np.where(covered[..., None], rgb - low, rgb).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -252,6 +268,24 @@ class DetailFitter:
     def _uses_fused(self, kind: str) -> bool:
         return self.fitter.config.fused_detail_steps and self.details.has_step(kind)
 
+    def _high_pass_context(self, positions: np.ndarray, albedo: np.ndarray, context: dict) -> dict:
+        """``context`` with its photo replaced by :func:`high_pass_target` against the render of the
+        UV-grid mesh at ``positions [m, 3]`` with ``albedo [m, 3]`` (phase 1's face) at every pixel
+        it covers (``FitConfig.detail_photo_high_pass`` pixels)."""
+        cfg = self.fitter.config
+        size = cfg.render_size
+        tri_id = rasterize(model_to_screen(positions, context["pose"], context["camera"]), self.grid_triangles,
+                           size, size, impl=cfg.impl).tri_id
+        ii, jj = np.nonzero(tri_id >= 0)
+        rgb = np.asarray(context["rgb"], np.float32)
+        feeds = {"texel_positions": positions.astype(np.float32), "texel_albedo": albedo.astype(np.float32),
+                 **self._fixed_feeds(context), "pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                 "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": rgb[ii, jj],
+                 "pixel_weight": np.ones(len(ii), np.float32)}
+        rendered = np.zeros_like(rgb)
+        rendered[ii, jj] = self.fitter.backend("fit_detail", feeds)[3]
+        return {**context, "rgb": high_pass_target(rgb, rendered, tri_id >= 0, cfg.detail_photo_high_pass)}
+
     # ------------------------------------------------------------------ phases
     def fit(self, params: dict[str, np.ndarray], context: dict, stages: str = "exp",
             progress: Callable | None = None) -> DetailFit:
@@ -276,6 +310,8 @@ class DetailFitter:
         reports = []
 
         cond = d.detail_condition(neutral.vertices, neutral.colours)
+        if cfg.detail_photo_high_pass:
+            context = self._high_pass_context(d.texel_positions(cond[:, :3] + e_map), self._albedo(cond), context)
         feats = d.encode("detail", cond)
         start = self._start("detail", rng)
         p2 = self._params(start)

@@ -59,6 +59,9 @@ class FitConfig:
         detail_start_scale: phases 2 and 3 start from this multiple of their N(0, 1) draws of
             ``z`` and the noise maps (1: a random detail, as the authors' fitting code starts; 0:
             ``z = 0`` and zero noise; docs/detail_model.md measures both), in [0, 1].
+        detail_photo_high_pass: phases 2 and 3 fit the photo minus the Gaussian blur (sigma of
+            this many crop pixels) of its residual against phase 1's render, so that only the
+            residual's finer part is left for the details to explain (0: the photo itself).
         impl: rasterizer and renderer: ``"egl"`` (moderngl, falls back to numpy) or ``"numpy"``.
         gaze_photometric: refine the gaze after the iris step by comparing the rendered eyeballs
             with the photo inside the eye openings (:mod:`fv_runtime.gaze_photometric`,
@@ -98,6 +101,7 @@ class FitConfig:
     lr_noise: float = 0.05
     w_noise: float = 1e-4
     detail_start_scale: float = 1.0
+    detail_photo_high_pass: float = 0.0
     impl: str = "egl"
     gaze_photometric: bool = True
 
@@ -125,6 +129,9 @@ class FitConfig:
         v = self.detail_start_scale
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v <= 1.0:
             raise ConfigError(f"detail-start-scale must be a number in [0, 1], got {v!r}")
+        v = self.detail_photo_high_pass
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not 0.0 <= v <= 100.0:
+            raise ConfigError(f"detail-photo-high-pass must be a number of pixels in [0, 100], got {v!r}")
         if self.divergence_factor <= 1:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):

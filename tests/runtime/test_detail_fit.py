@@ -250,3 +250,50 @@ def test_detail_start_scale_scales_the_starting_latents_of_both_phases(default_d
         FitConfig(detail_start_scale=1.5)
     with pytest.raises(Exception, match="detail-start-scale"):
         FitConfig(detail_start_scale=float("nan"))
+
+
+def test_high_pass_target_takes_out_the_residuals_low_frequencies():
+    from fv_runtime.detail_fit import high_pass_target
+
+    rng = np.random.default_rng(0)
+    size = 64
+    yy, xx = np.mgrid[:size, :size]
+    covered = (yy - 32) ** 2 + (xx - 32) ** 2 < 25**2
+    rendered = rng.uniform(0.2, 0.8, (size, size, 3)).astype(np.float32)
+    fine = (0.05 * ((yy + xx) % 2 * 2 - 1))[..., None].astype(np.float32)  # a 2-pixel checkerboard
+    smooth = (0.1 + 0.002 * xx)[..., None].astype(np.float32)  # an offset and a slow ramp
+    rgb = rendered + smooth + fine
+    out = high_pass_target(rgb, rendered, covered, sigma=3.0)
+    inner = (yy - 32) ** 2 + (xx - 32) ** 2 < 15**2
+    # inside: the render plus the fine part of the residual (the checkerboard blurs to ~0 at sigma 3)
+    np.testing.assert_allclose(out[inner], (rendered + fine)[inner], atol=2e-3)
+    assert np.abs((rgb - rendered - fine)[inner]).min() > 0.09  # what was taken out
+    np.testing.assert_array_equal(out[~covered], rgb[~covered])  # the rest of the photo as it was
+
+
+def test_detail_photo_high_pass_feeds_the_phases_the_high_passed_photo(default_detail_bundle_dir, monkeypatch):
+    seen, real = {}, DetailFitter._high_pass_context
+
+    def spy(self, positions, albedo, context):
+        out = real(self, positions, albedo, context)
+        seen["photo"], seen["target"] = context["rgb"], out["rgb"]
+        return out
+    monkeypatch.setattr(DetailFitter, "_high_pass_context", spy)
+    step, fed = DetailModel.step, {}
+
+    def recording_step(self, kind, condition, features, latent, extra, data):
+        fed.setdefault(kind, data["pixel_rgb"].copy())
+        return step(self, kind, condition, features, latent, extra, data)
+    monkeypatch.setattr(DetailModel, "step", recording_step)
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_photo_high_pass": 4.0, "detail_iterations": 2,
+                                                       "exp_iterations": 2}))
+    scene = exact_scene(f, 40)
+    result = f.fit_face(scene["image"], scene["face"])
+    assert [s.name for s in result.stages][2:] == ["fit_detail", "fit_exp"]
+    changed = np.abs(seen["target"] - seen["photo"]).max(axis=2) > 1e-4
+    assert changed.mean() > 0.05  # the face's pixels got new targets
+    targets = {tuple(np.round(c, 5)) for c in seen["target"][changed]}
+    for kind in ("detail", "exp"):  # both phases fit them (the ones the face covers)
+        assert sum(tuple(np.round(c, 5)) in targets for c in fed[kind]) > 0.5 * len(fed[kind])
+    with pytest.raises(Exception, match="detail-photo-high-pass"):
+        FitConfig(detail_photo_high_pass=-1.0)
