@@ -33,8 +33,9 @@ Measured, per video and over all of them:
 5. Gaze (videos with eyes): per eye and frame the angle between the tracked and the true gaze
    directions (degrees) on the frames whose eye is open in the truth (ARKit ``eyeBlink`` under
    0.3), median and 95th percentile, against the single-photo fit's gaze on the same frames (and
-   the rest gaze), and of ``track --gaze-photometric``; frames per second of ``track --no-gaze``
-   and ``--gaze-photometric`` beside ``track`` in the same run.
+   the rest gaze), and of ``track --gaze-photometric`` and (where the default refines on a
+   schedule) ``track --gaze-refine-every 0`` (the iris step alone); frames per second of
+   ``track --no-gaze`` and those beside ``track`` in the same run.
 
 Not a test. Prints Markdown tables (machine and versions first); ``--out`` writes JSON.
 """
@@ -238,6 +239,8 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
     if eyes:
         runs["track_no_gaze"] = {"overlay": False, "gaze": False}
         runs["track_photometric"] = {"overlay": False, "gaze_photometric": True}
+        if TrackConfig().gaze_refine_every:
+            runs["track_iris_only"] = {"overlay": False, "gaze_refine_every": 0}
     if more_iterations:
         runs["track_more"] = {"overlay": False, "frame_solver": "adam", "frame_iterations": more_iterations}
     errors = {}
@@ -268,6 +271,9 @@ def evaluate_video(fitter: Fitter, single: Fitter, root: Path, seed: int, n_fram
                        "track_on_single": [v for i in g_both for v in errors["track"]["gaze"][i]],
                        "photometric": [v for vals in errors["track_photometric"]["gaze"].values() for v in vals],
                        "photometric_on_single": [v for i in g_both for v in errors["track_photometric"]["gaze"][i]],
+                       **({"iris_only": [v for vals in errors["track_iris_only"]["gaze"].values() for v in vals],
+                           "iris_only_on_single": [v for i in g_both for v in errors["track_iris_only"]["gaze"][i]]}
+                          if "track_iris_only" in errors else {}),
                        "single": s_err[open_].tolist(), "rest_on_single": rest[open_].tolist(),
                        "rest": gaze_error_deg(np.zeros((len(video.gaze), 2, 2)), video.gaze)[
                            open_eyes(m, np.arange(len(video.gaze)))].tolist()}
@@ -303,6 +309,8 @@ def print_tables(info: dict, rows: list[dict]) -> None:
     if "track_no_gaze" in rows[0]:
         label["track_no_gaze"] = "`track --no-overlay --no-gaze`"
         label["track_photometric"] = "`track --no-overlay --gaze-photometric`"
+    if "track_iris_only" in rows[0]:
+        label["track_iris_only"] = "`track --no-overlay --gaze-refine-every 0` (the iris step alone)"
     if "track_more" in rows[0]:
         label["track_more"] = (f"`track --no-overlay --frame-solver adam --frame-iterations "
                                f"{rows[0]['track_more']['frame_iterations_used']}`")
@@ -336,8 +344,15 @@ def print_tables(info: dict, rows: list[dict]) -> None:
 
         print("\n| gaze (open eyes) | eyes x frames | error, deg (median / p95) |")
         print("|---|---|---|")
-        print(f"| `track` | all {len(cat('gaze', 'track'))} | {med_p95('track')} |")
-        print(f"| `track` | the single fit's {len(cat('gaze', 'single'))} | {med_p95('track_on_single')} |")
+        every = TrackConfig().gaze_refine_every
+        name = f"`track` (refined every {every}th frame, calibrated)" if every else "`track` (the iris step)"
+        print(f"| {name} | all {len(cat('gaze', 'track'))} | {med_p95('track')} |")
+        print(f"| {name} | the single fit's {len(cat('gaze', 'single'))} | {med_p95('track_on_single')} |")
+        if "iris_only" in rows[0]["gaze"]:
+            print(f"| `track --gaze-refine-every 0` (the iris step) | all {len(cat('gaze', 'iris_only'))} | "
+                  f"{med_p95('iris_only')} |")
+            print(f"| `track --gaze-refine-every 0` | the single fit's {len(cat('gaze', 'single'))} | "
+                  f"{med_p95('iris_only_on_single')} |")
         print(f"| `track --gaze-photometric` | all {len(cat('gaze', 'photometric'))} | {med_p95('photometric')} |")
         print(f"| `track --gaze-photometric` | the single fit's {len(cat('gaze', 'single'))} | "
               f"{med_p95('photometric_on_single')} |")

@@ -44,6 +44,7 @@ from .eyes import eye_model_of
 from .fitting import Fitter, initial_pose, run_stage
 from .frame_solver import DEFAULT_ITERATIONS, FRAME_SOLVERS, FrameObjective, linear_landmarks, solve_frame
 from .gaze import with_eye_look
+from .gaze_calibration import CalibrationConfig
 from .image_io import as_rgb_image
 from .one_euro import OneEuroFilter
 from .quality import assess_quality
@@ -285,8 +286,11 @@ class Tracker:
         gazes = eyes_overlay = None
         if self.gaze:  # the iris model runs in the landmark thread (track_gaze)
             tracker = EyeLandmarkTracker(tracker, fitter.bundle)
+            # --gaze-photometric refines every frame as it is; else every gaze_refine_every-th, calibrating the rest
+            calibrated = c.gaze_refine_every > 0 and not c.gaze_photometric
             gazes = GazeTracker(fitter.bundle, identity.neutral, c.gaze_min_cutoff, c.gaze_beta, c.d_cutoff, c.blink,
-                                c.blink_openness, c.smooth)
+                                c.blink_openness, c.smooth, refine_every=c.gaze_refine_every if calibrated else 1,
+                                calibration=CalibrationConfig() if calibrated else None)
             eye_model = eye_model_of(fitter.bundle)
             eyes_overlay = (eye_model.triangles, eye_vertex_colours(eye_model))
         zero_exp = np.zeros(fitter.model.dims["exp"], np.float32)
@@ -299,7 +303,7 @@ class Tracker:
                               fitter.config.texture_size, formats, quality)
             t1 = time.perf_counter()
             with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
-                exp, previous_pose = zero_exp, None
+                exp, previous_pose, weights = zero_exp, None, None
                 for index, rgb, face, how in tracked_frames(source, tracker):
                     seconds = index / source.fps
                     frames += 1
@@ -308,7 +312,7 @@ class Tracker:
                         exp_filter.reset()
                         if gazes is not None:
                             gazes.reset()
-                        exp, previous_pose = zero_exp, None
+                        exp, previous_pose, weights = zero_exp, None, None
                         files.write(frame_record(index, seconds, how), rgb if c.overlay else None)
                         self._tick("track", frames, t1)
                         continue
@@ -323,14 +327,18 @@ class Tracker:
                     lm2d = model_to_screen(points.points(exp_out), pose, camera)[:, :2].astype(np.float32)
                     result = self._frame_result(face, identity, pose, exp_out, lm2d, camera, report, index,
                                                 source.size)
-                    arkit = None if coefficients is None else self.readout.as_dict(
-                        self.readout.weights(exp_out, coefficients=coefficients))
+                    arkit = None
+                    if coefficients is not None:  # warm-started from the previous frame's weights
+                        weights = self.readout.weights(exp_out, coefficients=coefficients, start=weights)
+                        arkit = self.readout.as_dict(weights)
                     vertices = None
-                    if c.overlay or (gazes is not None and c.gaze_photometric):
+                    if c.overlay:
                         vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
                     refine = None
-                    if gazes is not None and c.gaze_photometric:
-                        def refine(iris_step, rgb=rgb, vertices=vertices, pose=pose):
+                    if gazes is not None and (c.gaze_photometric or c.gaze_refine_every):
+                        def refine(iris_step, rgb=rgb, vertices=vertices, pose=pose, exp_out=exp_out):
+                            if vertices is None:  # only the refined frames need the mesh without an overlay
+                                vertices = fitter.model.evaluate(identity.shape, exp_out).vertices
                             return refine_gaze(fitter.bundle, rgb, iris_step, vertices, fitter.model.triangles, pose,
                                                camera, identity.light, config=TRACK_PHOTO_CONFIG, impl=fitter.config.impl)
                     gaze = None if gazes is None else gazes(face.eyes, pose, camera, seconds, refine)
@@ -338,7 +346,8 @@ class Tracker:
                         arkit = with_eye_look(arkit, gaze[0])
                     record = frame_record(index, seconds, how, pose, exp_out, arkit, assess_quality(result, rgb),
                                           result.landmark_error(), report.loss_end,
-                                          None if gaze is None else gaze_record(*gaze, c.blink_openness))
+                                          None if gaze is None else gaze_record(*gaze, c.blink_openness,
+                                                                                gazes.refined_angles, gazes.refined_now))
                     overlay = None
                     if c.overlay:
                         eyes = None if gaze is None else (gaze[0].placed.vertices(gaze[0].angles), *eyes_overlay)

@@ -52,6 +52,10 @@ class TrackConfig:
         blink_openness: an eye whose lid opening over its width is under this is closed.
         gaze_photometric: refine each frame's gaze photometrically as ``fit`` does (from its iris step,
             fewer iterations: about 50 ms a frame; :mod:`fv_runtime.track_gaze`).
+        gaze_refine_every: refine the gaze photometrically on every N-th frame with an open eye
+            only, and correct the other frames' iris step by a gain and offset per eye and axis
+            learnt from those (:mod:`fv_runtime.gaze_calibration`); 0: never (the iris step as it
+            is). ``gaze_photometric`` refines every frame instead.
     """
 
     detect_every: int = 0
@@ -78,10 +82,11 @@ class TrackConfig:
     blink: str = "hold"
     blink_openness: float = 0.12
     gaze_photometric: bool = False
+    gaze_refine_every: int = 30  # benchmarks/gaze_schedule_tuning.py, track_gaze_speed.py (docs/tracking.md)
 
     def __post_init__(self) -> None:
         ints = {"detect_every": (0, 10**6), "keyframes": (1, 64), "keyframe_window": (1, 10**6),
-                "frame_iterations": (1, 10000)}
+                "frame_iterations": (1, 10000), "gaze_refine_every": (0, 10**6)}
         if self.frame_solver not in FRAME_SOLVERS:
             raise ConfigError(f"frame-solver must be one of {', '.join(FRAME_SOLVERS)}, got {self.frame_solver!r}")
         for name, (lo, hi) in ints.items():

@@ -15,11 +15,15 @@ angles per eye, as ``fit`` fits them (:mod:`fv_runtime.gaze`), in two halves:
    eye keeps its previous smoothed angles (``blink = "hold"``) or goes to the rest gaze
    (``"rest"``) until it opens again (docs/tracking.md measures both).
 
-With ``gaze_photometric`` (off by default: about 50 ms a frame) each open eye's angles are then
-refined photometrically (:func:`fv_runtime.gaze_photometric.refine_gaze`, as ``fit`` does, with
-:data:`TRACK_PHOTO_CONFIG`: fewer iterations, from the frame's iris step) before the filter.
-Starting it from the previous frame's refined angles instead gave the same error and four times
-the still gaze's jitter (docs/tracking.md).
+With ``gaze_refine_every`` N the open eyes' angles are refined photometrically
+(:func:`fv_runtime.gaze_photometric.refine_gaze`, as ``fit`` does, with :data:`TRACK_PHOTO_CONFIG`:
+fewer iterations) on every N-th frame with an open eye only (about 50 ms each), and every frame's
+iris step is corrected by a gain and offset per eye and axis learnt online from those frames'
+(iris step, refined) pairs (:mod:`fv_runtime.gaze_calibration`); a refined frame starts from its
+corrected iris step and takes the refined angles. With ``gaze_photometric`` every frame is
+refined, from its uncorrected iris step, and nothing is calibrated. Starting the refinement from
+the previous frame's refined angles instead gave the same error and four times the still gaze's
+jitter (docs/tracking.md).
 """
 
 from __future__ import annotations
@@ -34,6 +38,7 @@ from .detect import FaceLandmarks
 from .eyes import N_EYES, eye_model_of
 from .gaze import PIXEL_SIGMA_IRIS, GazeFit, fit_eye, iris_residuals
 from .iris import EyeLandmarks, available as iris_available, eye_landmarks
+from .gaze_calibration import CalibrationConfig, GazeCalibration, RefineSchedule
 from .gaze_photometric import PhotoGazeConfig
 from .one_euro import OneEuroFilter
 
@@ -104,19 +109,34 @@ class GazeTracker:
             ahead) while closed.
         blink_openness: an eye whose :func:`eye_openness` is under this is closed.
         smooth: filter the angles (``False``: each frame's fit as it is).
+        refine_every: with a ``refine`` given to :meth:`update`, refine every this many frames
+            with an open eye (:class:`~fv_runtime.gaze_calibration.RefineSchedule`; 1: each).
+        calibration: correct the iris step by a
+            :class:`~fv_runtime.gaze_calibration.GazeCalibration` with these settings, learnt
+            from the refined frames (``None``: not corrected).
+        keep_refined: a refined frame takes the refinement's angles (``False``, with a
+            calibration: its calibrated iris step, as the frames between).
 
     Attributes:
         closed_frames: ``[2]`` frames on which each eye was closed.
+        refined_frames: frames the refinement ran on; refined_now: ``[2] bool`` the eyes it saw
+            on the latest frame, refined_angles: ``[2, 2]`` its angles there (``None``: not run).
+        calibration: the :class:`~fv_runtime.gaze_calibration.GazeCalibration`, or ``None``.
     """
 
     def __init__(self, bundle, neutral: np.ndarray, min_cutoff: float, beta: float, d_cutoff: float = 1.0,
-                 blink: str = "hold", blink_openness: float = 0.12, smooth: bool = True):
+                 blink: str = "hold", blink_openness: float = 0.12, smooth: bool = True, refine_every: int = 1,
+                 calibration: CalibrationConfig | None = None, keep_refined: bool = True):
         if blink not in ("hold", "rest"):
             raise ValueError(f"blink must be 'hold' or 'rest', got {blink!r}")
         self.placed = eye_model_of(bundle).place(neutral)
         self.filters = [OneEuroFilter(min_cutoff, beta, d_cutoff) for _ in range(N_EYES)]
         self.blink, self.blink_openness, self.smooth = blink, float(blink_openness), bool(smooth)
         self.closed_frames = np.zeros(N_EYES, np.int64)
+        self.schedule = RefineSchedule(refine_every)
+        self.calibration = None if calibration is None else GazeCalibration(calibration, N_EYES)
+        self.refined_frames, self.keep_refined = 0, bool(keep_refined)
+        self.refined_now, self.refined_angles = np.zeros(N_EYES, bool), None
         self.reset()
 
     def reset(self) -> None:
@@ -141,21 +161,37 @@ class GazeTracker:
         iris radii ``radius [2]`` (pixels) and :func:`eye_openness` ``[2]`` (what
         ``params.jsonl`` records, so a track's gaze can be replayed with other settings).
         ``refine``: ``None``, or ``refine(GazeFit) -> GazeFit`` (the photometric refinement of
-        this frame), given the iris step's fit; its angles replace the iris step's (of the open
-        eyes) before the filter."""
+        this frame), given the iris step's fit (corrected by the calibration, where there is
+        one): on the frames the schedule (``refine_every``) picks, its angles replace the iris
+        step's (of the open eyes) before the filter, and with a calibration they are also the
+        pairs it learns from (:class:`~fv_runtime.gaze_calibration.GazeCalibration`); on the
+        other frames the calibrated iris step stands. ``refined_now [2]`` says which eyes the
+        refinement saw on this frame."""
         p = self.placed
         target = np.asarray(target, np.float64)
         radius = np.maximum(np.asarray(radius, np.float64), 0.5)
         is_open = np.asarray(openness) >= self.blink_openness
-        raw = np.zeros((N_EYES, 2))
+        step = np.zeros((N_EYES, 2))
         for e in range(N_EYES):
             if is_open[e]:
-                raw[e] = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e],
-                                 PIXEL_SIGMA_IRIS * radius[e])
-        if refine is not None and is_open.any():
-            iris_step = GazeFit(angles=raw, iris_target=target, iris_fitted=target, iris_radius=radius,
-                                eyes=None if eyes is None else tuple(eyes), placed=p)
-            raw = np.where(is_open[:, None], np.asarray(refine(iris_step).angles, np.float64), raw)
+                step[e] = fit_eye(p.centres[e], p.scales[e], p.iris[e], pose, camera, target[e],
+                                  PIXEL_SIGMA_IRIS * radius[e])
+        raw = step if self.calibration is None else np.where(is_open[:, None], self.calibration.apply(step), step)
+        self.refined_now, self.refined_angles = np.zeros(N_EYES, bool), None
+        if refine is not None and is_open.any() and self.schedule.due():
+            start = GazeFit(angles=raw, iris_target=target, iris_fitted=target, iris_radius=radius,
+                            eyes=None if eyes is None else tuple(eyes), placed=p)
+            refined = np.asarray(refine(start).angles, np.float64)
+            # an eye whose opening showed too little keeps its start: nothing was learnt from it
+            self.refined_now = is_open & np.any(refined != raw, axis=1)
+            self.refined_angles = refined
+            self.refined_frames += 1
+            if self.calibration is not None:
+                self.calibration.add(step, refined, self.refined_now)
+            if self.keep_refined or self.calibration is None:
+                raw = np.where(is_open[:, None], refined, raw)
+            else:  # the frame like the others: its iris step through the calibration just updated
+                raw = np.where(is_open[:, None], self.calibration.apply(step), step)
         angles = np.zeros((N_EYES, 2))
         for e in range(N_EYES):
             if is_open[e]:
@@ -172,12 +208,17 @@ class GazeTracker:
                        eyes=None if eyes is None else tuple(eyes), placed=p)
 
 
-def gaze_record(gaze: GazeFit, openness: np.ndarray, blink_openness: float) -> dict:
+def gaze_record(gaze: GazeFit, openness: np.ndarray, blink_openness: float, refined: np.ndarray | None = None,
+                refined_mask: np.ndarray | None = None) -> dict:
     """``params.jsonl``'s ``gaze`` of a frame: :meth:`~fv_runtime.gaze.GazeFit.as_dict` (fit's
     ``params.json`` form) with, per eye, ``open`` (``false``: closed, its angles held or at
-    rest), ``openness`` (:func:`eye_openness`) and ``iris_radius_px`` (the iris model's)."""
+    rest), ``openness`` (:func:`eye_openness`), ``iris_radius_px`` (the iris model's) and
+    ``refined``: the photometric refinement's ``[yaw, pitch]`` of this frame before the filter
+    (``refined [2, 2]``, for the eyes in ``refined_mask [2]``), else ``null``."""
     out = gaze.as_dict()
     for e, name in enumerate(out):
+        seen = refined is not None and (refined_mask is None or bool(refined_mask[e]))
         out[name].update(open=bool(openness[e] >= blink_openness), openness=round(float(openness[e]), 4),
-                         iris_radius_px=round(float(gaze.iris_radius[e]), 3))
+                         iris_radius_px=round(float(gaze.iris_radius[e]), 3),
+                         refined=[round(float(v), 3) for v in refined[e]] if seen else None)
     return out

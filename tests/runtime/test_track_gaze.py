@@ -19,6 +19,7 @@ from fv_runtime.eyes import eye_model_of
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter
 from fv_runtime.gaze import PIXEL_SIGMA_IRIS, eye_look_weights, fit_eye
+from fv_runtime.gaze_calibration import CalibrationConfig
 from fv_runtime.iris import EyeLandmarks
 from fv_runtime.track_config import TrackConfig
 from fv_runtime.track_gaze import LID_PAIRS, GazeTracker, eye_openness
@@ -45,7 +46,8 @@ def tracks(fitter, tmp_path_factory):
     video = make_talking_video(fitter.model, N_FRAMES, W, H, seed=44, still_from=1.0, eyes=True, noise=2.0)
     write_video(video, root / "clip.mp4")
     out = {}
-    for name, extra in (("gaze", []), ("no_gaze", ["--no-gaze"]), ("photometric", ["--gaze-photometric"])):
+    for name, extra in (("gaze", []), ("no_gaze", ["--no-gaze"]), ("photometric", ["--gaze-photometric"]),
+                        ("iris_only", ["--gaze-refine-every", "0"])):
         assert main(["-q", "track", str(root / "clip.mp4"), "-o", str(root / name), *FAST, *extra]) == 0
         records = [json.loads(line) for line in (root / name / "params.jsonl").read_text().splitlines()]
         with open(root / name / "arkit.csv", newline="") as f:
@@ -62,7 +64,8 @@ def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
     for r, row in zip(records, rows):
         g = r["gaze"]
         for name in ("left", "right"):
-            assert set(g[name]) == {"yaw", "pitch", "iris_px", "error_px", "open", "openness", "iris_radius_px"}
+            assert set(g[name]) == {"yaw", "pitch", "iris_px", "error_px", "open", "openness", "iris_radius_px",
+                                    "refined"}
             assert g[name]["open"] == (g[name]["openness"] >= TrackConfig().blink_openness)
             assert abs(g[name]["yaw"]) <= 50 and abs(g[name]["pitch"]) <= 50
         cells = [float(row[c]) for c in EYE_COLUMNS]
@@ -77,13 +80,33 @@ def test_params_jsonl_carries_the_gaze_and_arkit_csv_its_angles(tracks):
         angles = np.array([[g[n]["yaw"], g[n]["pitch"]] for n in ("left", "right")])
         for k, v in eye_look_weights(angles).items():
             assert r["arkit"][k] == pytest.approx(v, abs=1e-3)
-            assert float(row[k[0].upper() + k[1:]]) == pytest.approx(v, abs=2e-5)
+            # both rounded to 4 decimals, v from the 3-decimal angles: they may straddle a rounding step
+            assert float(row[k[0].upper() + k[1:]]) == pytest.approx(v, abs=1.5e-4)
     assert np.abs(np.array(moved)).max() > 0  # the eye cells are filled, not left at 0
+
+
+def test_the_default_refines_on_its_schedule_and_the_options_every_frame_or_none(tracks):
+    every = TrackConfig().gaze_refine_every
+    assert every > N_FRAMES  # so the default refines the first frame only here
+    for name, refined_on in (("gaze", {0}), ("photometric", set(range(N_FRAMES))), ("iris_only", set())):
+        records, _ = tracks[name]
+        for i, r in enumerate(records):
+            for eye in r["gaze"].values():
+                if i in refined_on and eye["open"]:
+                    assert len(eye["refined"]) == 2, (name, i)
+                else:
+                    assert eye["refined"] is None, (name, i)
+    first = tracks["gaze"][0][0]["gaze"]
+    assert all(e["open"] for e in first.values())
+    # the refined frame takes the refinement's angles (the filter passes a first frame as it is)
+    for n, e in first.items():
+        np.testing.assert_allclose([e["yaw"], e["pitch"]], e["refined"], atol=2e-3)
+        assert abs(e["yaw"] - tracks["iris_only"][0][0]["gaze"][n]["yaw"]) > 1e-3
 
 
 def test_gaze_photometric_refines_the_same_frames_gaze(tracks):
     records, rows = tracks["photometric"]
-    iris_only, _ = tracks["gaze"]
+    iris_only, _ = tracks["iris_only"]
     moved = 0.0
     for r, row, q in zip(records, rows, iris_only):
         np.testing.assert_allclose(r["pose"], q["pose"], atol=1e-6)  # the same fit, another gaze
@@ -179,6 +202,57 @@ def test_gaze_tracker_fits_filters_and_holds_or_rests_a_closed_eye(fitter, rng):
     np.testing.assert_allclose(reopened.angles, first.angles, atol=1e-6)
 
 
+def test_a_scheduled_refinement_runs_on_its_frames_and_calibrates_the_others(fitter, rng):
+    """Refined every 3rd frame with an open eye; the refinement (here: a known gain and offset of
+    the iris step) is learnt, so the frames between come out near it too."""
+    neutral = fitter.model.evaluate(None).vertices
+    pose = np.r_[np.radians(rng.uniform(-10, 10, 3)), 0.0, 0.0, -60.0]
+    camera = np.array([800.0, 320.0, 240.0])
+    plain = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False)
+    tracker = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False, refine_every=3,
+                          calibration=CalibrationConfig(sigma_gain=5.0, sigma_offset_deg=20.0))  # a weak prior
+    gain, offset = np.array([[2.5, 1.5], [2.2, 1.8]]), np.array([[1.0, -4.0], [-1.0, -3.0]])
+    calls, between, steps, wanteds = [], [], [], []
+    for i in range(40):
+        closed = i in (7, 8)  # a blink: neither refined nor counted by the schedule
+        gaze = np.full((2, 2), 9.0) if i == 38 else rng.uniform(-10, 10, (2, 2))
+        iris = model_to_screen(tracker.placed.iris_points(gaze), pose, camera)[:, :2] - 0.5
+        eyes = tuple(_eye(iris[e], 0.02 if closed else 0.3) for e in range(2))
+        step = plain(eyes, pose, camera, i / 30)[0].angles
+        wanted = gain * step + offset
+        steps.append(step)
+        wanteds.append(wanted)
+
+        def refine(start, wanted=wanted, i=i):
+            calls.append((i, start.angles.copy()))
+            return dataclasses.replace(start, angles=wanted)
+
+        fit, _ = tracker(eyes, pose, camera, i / 30, refine)
+        if closed:
+            assert not tracker.refined_now.any()
+        elif calls and calls[-1][0] == i:
+            assert tracker.refined_now.all()
+            np.testing.assert_allclose(fit.angles, wanted)  # a refined frame takes the refinement's angles
+        elif i > 20:
+            between.append(np.abs(fit.angles - wanted).max())
+    assert [i for i, _ in calls] == [0, 3, 6, 11, 14, 17, 20, 23, 26, 29, 32, 35, 38]
+    assert tracker.refined_frames == 13 and tracker.calibration.pairs.tolist() == [13, 13]
+    # the first refinement starts from the iris step as it is, the later ones from the calibrated step
+    np.testing.assert_allclose(calls[0][1], steps[0], atol=1e-9)
+    assert np.abs(calls[-1][1] - wanteds[38]).max() < 1.5 < np.abs(steps[38] - wanteds[38]).max()
+    assert max(between) < 1.0, between  # the calibration learnt the gain and offset
+    uncalibrated = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False, refine_every=3)
+    fit, _ = uncalibrated(eyes, pose, camera, 0.0)
+    np.testing.assert_allclose(fit.angles, step)  # no refine given: the iris step as it is
+    # keep_refined=False: a refined frame comes out like the others, its iris step calibrated
+    through = GazeTracker(fitter.bundle, neutral, 1.0, 0.0, smooth=False, calibration=CalibrationConfig(),
+                          keep_refined=False)
+    fit, _ = through(eyes, pose, camera, 0.0, refine)
+    assert through.refined_now.all()
+    np.testing.assert_allclose(fit.angles, through.calibration.apply(step), atol=1e-9)
+    assert np.abs(fit.angles - wanted).max() > 0.1  # one pair against the prior: not the refined angles
+
+
 def test_the_overlay_draws_the_eyeballs_in_their_texture(fitter, rng):
     model = eye_model_of(fitter.bundle)
     neutral = fitter.model.evaluate(None).vertices
@@ -203,7 +277,7 @@ def test_the_overlay_draws_the_eyeballs_in_their_texture(fitter, rng):
 def test_gaze_settings_are_validated():
     assert TrackConfig().gaze and TrackConfig(gaze=False).blink == "hold"
     for bad in ({"blink": "close"}, {"gaze_min_cutoff": 0}, {"gaze_beta": -1}, {"gaze": "yes"},
-                {"blink_openness": float("nan")}):
+                {"blink_openness": float("nan")}, {"gaze_refine_every": -1}, {"gaze_refine_every": 2.5}):
         with pytest.raises(ConfigError):
             TrackConfig(**bad)
 
