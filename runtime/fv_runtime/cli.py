@@ -46,7 +46,7 @@ TRACK_OPTIONS = (
     ("--frame-iterations", int, "N", "iterations of that fit (default 2 gauss-newton iterations, 10 adam steps)"),
     ("--fps", float, "F", "frames per second (default: the video's; a folder of frames: 30)"),
     ("--gaze-refine-every", int, "N", "refine the gaze photometrically every N-th frame with an open eye and "
-                                      "calibrate the others' iris step on those (default 10; 0: the iris step alone)"),
+                                      "calibrate the others' iris step on those (default 30; 0: the iris step alone)"),
 )
 
 
