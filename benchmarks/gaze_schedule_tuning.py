@@ -11,7 +11,8 @@ model's centre, radius, lid opening, the smoothed pose and the refinement's angl
 (:meth:`fv_runtime.track_gaze.GazeTracker.update` with ``refine`` returning the recorded
 refinement on the frames the schedule picks) without tracking again. The replay starts each
 refinement from the uncorrected iris step (the track's own runs start it from the calibrated
-one: a closer start, so the replay if anything underrates it).
+one; how much that changes the refinement is not measured here: ``track_eval.py`` scores the
+track itself).
 
 Scores as ``gaze_tuning.py`` (open-eye error median / mean / p95, closing eyes, after saccades,
 still-gaze jitter). Not a test.
