@@ -44,7 +44,8 @@ def test_fit_without_torch(tmp_path):
     code = (
         "from fv_runtime.cli import main\n"
         f"assert main(['-q', 'fit', {str(example)!r}, '-o', {str(tmp_path)!r}, '--landmark-iterations', '10',"
-        " '--photo-iterations', '2', '--texture-size', '64']) == 0\n"
+        " '--photo-iterations', '2', '--detail-iterations', '2', '--exp-iterations', '2', '--texture-size', '64'])"
+        " == 0\n"  # every phase runs, a few steps each
         "assert not [m for m in ('torch', 'onnx') if sys.modules.get(m) is not None]\n"
     )
     r = run(code)
