@@ -20,6 +20,7 @@ import queue
 import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
+from typing import TypeVar
 
 import numpy as np
 
@@ -28,6 +29,7 @@ from .detect import LANDMARK_SIZE, FaceLandmarks, NoFaceError, detect_landmarks,
 from .refine import refine_landmarks
 
 log = logging.getLogger(__name__)
+T = TypeVar("T")
 
 #: a track is lost when fewer than this fraction of its landmarks lie inside the frame
 MIN_INSIDE = 0.5
@@ -98,44 +100,42 @@ class LandmarkTracker:
         return face
 
 
-def tracked_frames(frames: Iterable[tuple[int, np.ndarray]], tracker: LandmarkTracker, ahead: int = 2
-                   ) -> Iterator[tuple[int, np.ndarray, FaceLandmarks | None, str]]:
-    """``(index, rgb, face, how)`` of each frame of ``frames``, the landmarks (``tracker``) found
-    in a second thread up to ``ahead`` frames before the caller takes them.
-
-    A frame's landmarks depend on the previous frame's landmarks only, not on its fit, so reading
-    and landmarking the next frames (onnxruntime and OpenCV release the GIL) overlaps with the
-    caller's fit of the current one: on 2 cores the two halves of the per-frame pass run side by
-    side (docs/tracking.md). An exception of the reader or the tracker is raised here, in
-    order; closing the generator early (or an exception in the caller) stops the thread.
-    """
-    done, items = object(), queue.Queue(maxsize=max(1, int(ahead)))
+def in_thread(items: Iterable[T], ahead: int = 2, name: str = "fv-ahead") -> Iterator[T]:
+    """The items of ``items``, produced in a thread of their own up to ``ahead`` items before
+    the caller takes them (one stage of the per-frame pipeline: onnxruntime and OpenCV release
+    the GIL, so the stages run side by side on the cores). An exception of ``items`` is raised
+    here, in order; closing the generator early (or an exception in the caller) stops the thread
+    and closes ``items``."""
+    done, queued = object(), queue.Queue(maxsize=max(1, int(ahead)))
     stop = threading.Event()
 
     def put(item) -> bool:
         while not stop.is_set():
             try:
-                items.put(item, timeout=0.1)
+                queued.put(item, timeout=0.1)
                 return True
             except queue.Full:
                 continue
         return False
 
     def work() -> None:
+        source = iter(items)
         try:
-            for index, rgb in frames:
-                face, how = tracker(rgb, f"frame {index}")
-                if not put((index, rgb, face, how)):
+            for item in source:
+                if not put(item):
                     return
             put(done)
         except BaseException as exc:  # noqa: BLE001 - handed to the caller's thread
             put(exc)
+        finally:
+            if hasattr(source, "close"):  # an upstream stage's generator stops its own thread
+                source.close()
 
-    thread = threading.Thread(target=work, name="fv-landmarks", daemon=True)
+    thread = threading.Thread(target=work, name=name, daemon=True)
     thread.start()
     try:
         while True:
-            item = items.get()
+            item = queued.get()
             if item is done:
                 return
             if isinstance(item, BaseException):
@@ -144,6 +144,21 @@ def tracked_frames(frames: Iterable[tuple[int, np.ndarray]], tracker: LandmarkTr
     finally:
         stop.set()
         thread.join()
+
+
+def tracked_frames(frames: Iterable[tuple[int, np.ndarray]], tracker: LandmarkTracker, ahead: int = 2
+                   ) -> Iterator[tuple[int, np.ndarray, FaceLandmarks | None, str]]:
+    """``(index, rgb, face, how)`` of each frame of ``frames``, the landmarks (``tracker``) found
+    in a second thread (:func:`in_thread`) up to ``ahead`` frames before the caller takes them.
+
+    A frame's landmarks depend on the previous frame's landmarks only, not on its fit, so reading
+    and landmarking the next frames overlaps with the caller's fit of the current one: on 2 cores
+    the two halves of the per-frame pass run side by side (docs/tracking.md). An exception of the
+    reader or the tracker is raised here, in order; closing the generator early (or an exception
+    in the caller) stops the thread.
+    """
+    return in_thread(((index, rgb, *tracker(rgb, f"frame {index}")) for index, rgb in frames), ahead,
+                     "fv-landmarks")
 
 
 @dataclass(frozen=True)

@@ -37,7 +37,7 @@ from .atomic import staged_directory
 from .camera import model_to_screen
 from .config import ConfigError
 from .contract import Names
-from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker, tracked_frames
+from .face_tracking import KeyframePicker, Keyframe, LandmarkTracker, in_thread, tracked_frames
 from .fit_outputs import write_fit_outputs
 from .fit_result import FitResult, StageReport
 from .eyes import eye_model_of
@@ -50,7 +50,7 @@ from .one_euro import OneEuroFilter
 from .quality import assess_quality
 from .track_config import TrackConfig
 from .gaze_photometric import refine_gaze
-from .track_gaze import TRACK_PHOTO_CONFIG, EyeLandmarkTracker, GazeTracker, gaze_available, gaze_record
+from .track_gaze import TRACK_PHOTO_CONFIG, GazeTracker, gaze_available, gaze_record, with_eyes
 from .track_outputs import IDENTITY_DIR, TrackFiles, eye_vertex_colours, frame_record, overlay_frame
 from .video_io import FrameSource, VideoError
 
@@ -283,9 +283,11 @@ class Tracker:
         exp_filter = OneEuroFilter(c.min_cutoff if c.exp_min_cutoff is None else c.exp_min_cutoff, c.beta_exp,
                                    c.d_cutoff)
         tracker = LandmarkTracker(fitter, c.detect_every, c.presence_threshold)
+        frames_in = tracked_frames(source, tracker)  # read and landmarked in a second thread
+        if self.gaze:  # the iris model in a third, a frame or two behind (track_gaze.with_eyes)
+            frames_in = in_thread(with_eyes(frames_in, fitter.bundle), name="fv-eyes")
         gazes = eyes_overlay = None
-        if self.gaze:  # the iris model runs in the landmark thread (track_gaze)
-            tracker = EyeLandmarkTracker(tracker, fitter.bundle)
+        if self.gaze:
             # --gaze-photometric refines every frame as it is; else every gaze_refine_every-th, calibrating the rest
             calibrated = c.gaze_refine_every > 0 and not c.gaze_photometric
             gazes = GazeTracker(fitter.bundle, identity.neutral, c.gaze_min_cutoff, c.gaze_beta, c.d_cutoff, c.blink,
@@ -304,7 +306,7 @@ class Tracker:
             t1 = time.perf_counter()
             with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
                 exp, previous_pose, weights = zero_exp, None, None
-                for index, rgb, face, how in tracked_frames(source, tracker):
+                for index, rgb, face, how in frames_in:
                     seconds = index / source.fps
                     frames += 1
                     if face is None:

@@ -3,11 +3,11 @@
 Where a bundle has eyes and the iris model (contract 1.4), each frame with a face gets two gaze
 angles per eye, as ``fit`` fits them (:mod:`fv_runtime.gaze`), in two halves:
 
-1. **the iris model** on the frame's two eye crops from its tracked landmarks
-   (:class:`EyeLandmarkTracker`: it wraps the :class:`~fv_runtime.face_tracking.LandmarkTracker`,
-   so it runs in the landmark thread of :func:`~fv_runtime.face_tracking.tracked_frames`, a frame
-   or two ahead of the fit, where its ~20 ms overlap with the main thread's work), and how open
-   each eye is (:func:`eye_openness`, from the iris model's eyelid contour);
+1. **the iris model** on the frame's two eye crops from its tracked landmarks (:func:`with_eyes`,
+   which ``track`` runs in a thread of its own between the landmark thread of
+   :func:`~fv_runtime.face_tracking.tracked_frames` and the fit, a frame or two ahead of the fit:
+   docs/tracking.md measures it against the landmark thread), and how open each eye is
+   (:func:`eye_openness`, from the iris model's eyelid contour);
 2. **the angles** (:class:`GazeTracker`): :func:`~fv_runtime.gaze.fit_eye`'s Gauss-Newton with
    the frame's smoothed head pose and the identity's eyeballs (placed once: the identity is held),
    then a One-Euro filter per eye (degrees). An eye whose opening is under
@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass
 
 import numpy as np
@@ -67,30 +68,22 @@ def eye_openness(eye: EyeLandmarks) -> float:
 class FaceWithEyes(FaceLandmarks):
     """A tracked face with the iris model's points of its eyes (``eyes``: both
     :class:`~fv_runtime.iris.EyeLandmarks`, eye 0 the subject's left), as
-    :class:`EyeLandmarkTracker` returns it."""
+    :func:`with_eyes` yields it."""
 
     eyes: tuple[EyeLandmarks, EyeLandmarks] | None = None
 
 
-class EyeLandmarkTracker:
-    """A :class:`~fv_runtime.face_tracking.LandmarkTracker` whose faces also carry their eyes:
-    called like it (``(face or None, how)``), each face found is a :class:`FaceWithEyes` with the
-    iris model run on its two eye crops (from MediaPipe's landmarks, as ``fit`` does)."""
-
-    def __init__(self, tracker, bundle):
-        self.tracker, self.bundle = tracker, bundle
-
-    @property
-    def detector_runs(self) -> int:
-        return self.tracker.detector_runs
-
-    def __call__(self, rgb: np.ndarray, name: str = "frame") -> tuple[FaceWithEyes | None, str]:
-        face, how = self.tracker(rgb, name)
-        if face is None:
-            return None, how
-        eyes = eye_landmarks(self.bundle, rgb, face.landmarks)
-        fields = {f.name: getattr(face, f.name) for f in dataclasses.fields(FaceLandmarks)}
-        return FaceWithEyes(**fields, eyes=eyes), how
+def with_eyes(frames: Iterable[tuple[int, np.ndarray, FaceLandmarks | None, str]], bundle
+              ) -> Iterator[tuple[int, np.ndarray, FaceWithEyes | None, str]]:
+    """The tracked frames ``(index, rgb, face, how)`` of
+    :func:`~fv_runtime.face_tracking.tracked_frames` with each face found a :class:`FaceWithEyes`:
+    the iris model run on its two eye crops (from MediaPipe's landmarks, as ``fit`` does)."""
+    fields = [f.name for f in dataclasses.fields(FaceLandmarks)]
+    for index, rgb, face, how in frames:
+        if face is not None:
+            face = FaceWithEyes(**{k: getattr(face, k) for k in fields},
+                                eyes=eye_landmarks(bundle, rgb, face.landmarks))
+        yield index, rgb, face, how
 
 
 def gaze_available(bundle) -> bool:

@@ -6,7 +6,7 @@ import threading
 import numpy as np
 import pytest
 
-from fv_runtime.face_tracking import Keyframe, KeyframePicker, tracked_frames
+from fv_runtime.face_tracking import Keyframe, KeyframePicker, in_thread, tracked_frames
 from fv_runtime.video_io import VideoError
 
 
@@ -67,4 +67,25 @@ def test_closing_tracked_frames_early_stops_the_thread():
     frames = tracked_frames(_frames(10**6), _Numbering(), ahead=2)
     assert next(frames)[0] == 0
     frames.close()
+    assert threading.active_count() == before
+
+
+def _tagged(frames):
+    """A second stage: each frame's face doubled."""
+    for index, rgb, face, how in frames:
+        yield index, rgb, 2 * face, how
+
+
+def test_a_stage_in_its_own_thread_after_tracked_frames_keeps_the_order_the_errors_and_closes_both():
+    before = threading.active_count()
+    out = list(in_thread(_tagged(tracked_frames(_frames(30), _Numbering(), ahead=2)), ahead=2, name="t"))
+    assert [(i, face) for i, _, face, _ in out] == [(k, 2 * k) for k in range(30)]
+    seen = []
+    with pytest.raises(VideoError, match="frame 4"):  # the reader's error, through both threads, in order
+        for index, *_ in in_thread(_tagged(tracked_frames(_frames(20, fail_at=4), _Numbering()))):
+            seen.append(index)
+    assert seen == [0, 1, 2, 3]
+    frames = in_thread(_tagged(tracked_frames(_frames(10**6), _Numbering())))
+    assert next(frames)[2] == 0
+    frames.close()  # the outer stage's thread closes the inner generator, whose thread stops too
     assert threading.active_count() == before
