@@ -11,6 +11,7 @@ from __future__ import annotations
 import hashlib
 import logging
 import math
+import threading
 from importlib import resources
 from pathlib import Path
 
@@ -79,6 +80,8 @@ class Bundle:
         self.sha256 = sha256
         self._arrays: dict[str, np.ndarray] = {}
         self._sessions: dict[str, object] = {}
+        self._session_locks: dict[str, threading.Lock] = {}
+        self._locks_lock = threading.Lock()
         self.threads: int | None = None
 
     def __repr__(self) -> str:
@@ -102,7 +105,32 @@ class Bundle:
         return self._arrays[name]
 
     def session(self, name: str):
-        """The onnxruntime session of graph ``name``, made once and checked against the manifest."""
+        """The onnxruntime session of graph ``name``, made once and checked against the manifest
+        (thread-safe: a session another thread is making is waited for, not made twice)."""
+        if name in self._sessions:
+            return self._sessions[name]
+        with self._locks_lock:
+            lock = self._session_locks.setdefault(name, threading.Lock())
+        with lock:
+            return self._make_session(name)
+
+    def preload(self, names) -> threading.Thread:
+        """Make the sessions of the graphs ``names`` in a background thread (onnxruntime releases
+        the GIL while it builds one: about 0.7 s for each of the fused detail step graphs), so
+        that a later stage finds them made; a graph that fails to load is left for
+        :meth:`session` to report when it is asked for. Returns the (daemon) thread."""
+        def work():
+            for name in names:
+                try:
+                    self.session(name)
+                except BundleError:
+                    pass
+        thread = threading.Thread(target=work, name="fv-preload", daemon=True)
+        thread.start()
+        return thread
+
+    def _make_session(self, name: str):
+        """:meth:`session`'s work, under that graph's lock."""
         if name not in self._sessions:
             import onnxruntime as ort
 

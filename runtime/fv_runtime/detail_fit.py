@@ -128,6 +128,23 @@ class DetailFitter:
         self.rows, self.cols = layout.texel[:, 0], layout.texel[:, 1]
         self.grid_triangles = layout.triangles.astype(np.int32)
 
+    def graphs(self, stages: str = "exp") -> list[str]:
+        """The names of the bundle graphs phase 2 (and, ``stages == "exp"``, phase 3) will run, in
+        the order they first run them (for :meth:`~fv_runtime.bundle.Bundle.preload`)."""
+        from .contract import DetailNames
+
+        if getattr(self.fitter, "detail_engine", None) is not None:
+            return []  # the generators run elsewhere (the torch reference)
+        cfg, names = self.fitter.config, []
+        kinds = ["detail"] + (["exp"] if stages == "exp" and self.details.has("exp") and cfg.exp_iterations else [])
+        for kind in kinds:
+            steps = ["step"] if self._uses_fused(kind) else ["vjp"]
+            names += [DetailNames.graph(kind, "encoder"), DetailNames.graph(kind, "forward")]
+            names += [DetailNames.graph(kind, s) for s in steps]
+            if not self._uses_fused(kind) or cfg.detail_photo_high_pass:
+                names.append("fit_detail")
+        return list(dict.fromkeys(names))
+
     # ------------------------------------------------------------------ pieces
     def _albedo(self, maps: np.ndarray) -> np.ndarray:
         """``[m, 3] float32`` sRGB albedo at the texels of a map's texture channels."""

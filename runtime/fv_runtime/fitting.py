@@ -296,6 +296,8 @@ class Fitter:
         """Fit one face of ``image`` (as for :meth:`fit_image`) to ``face.target``, the
         landmarks :meth:`find_faces` gives (OpenCV pixel indices, z the relative depth)."""
         view = self.prepare_view(image, face, timings)
+        if self._detail_fitter() is not None:  # phases 2-3's graphs load while phase 1 runs
+            self.bundle.preload(self._detail.graphs(self.config.stages))
         params, stages = self.fit_base(view, progress)
         return self.finish_fit(view, params, stages, progress)
 

@@ -106,3 +106,34 @@ def test_array_header_differs_from_manifest(bundle_copy):
     rewrite_manifest(bundle_copy, lambda d: d["arrays"]["mean_shape"].update(dtype="float16"))
     with pytest.raises(BundleError, match="array mean_shape: mean_shape.npy holds float32"):
         load_bundle(bundle_copy)
+
+
+def test_sessions_made_once_across_threads_and_preloaded(tiny_bundle_dir, monkeypatch):
+    import threading
+    import time
+
+    import onnxruntime as ort
+
+    made, real = [], ort.InferenceSession
+
+    def slow_session(path, *args, **kwargs):  # a slow build, so that the threads overlap
+        made.append(os.path.basename(path))
+        time.sleep(0.2)
+        return real(path, *args, **kwargs)
+
+    monkeypatch.setattr(ort, "InferenceSession", slow_session)
+    b = load_bundle(tiny_bundle_dir)
+    got = []
+    threads = [threading.Thread(target=lambda: got.append(b.session(Names.BASE_FORWARD))) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert len(got) == 4 and all(s is got[0] for s in got) and len(made) == 1  # one session, made once
+    fresh = load_bundle(tiny_bundle_dir)
+    fresh.preload(["no_such_graph", Names.BASE_FORWARD]).join()  # one that cannot load is left for session()
+    assert len(made) == 2 and Names.BASE_FORWARD in fresh._sessions
+    fresh.session(Names.BASE_FORWARD)
+    assert len(made) == 2  # the preloaded session, not another
+    with pytest.raises(BundleError, match="no graph 'no_such_graph'"):
+        fresh.session("no_such_graph")

@@ -297,3 +297,19 @@ def test_detail_photo_high_pass_feeds_the_phases_the_high_passed_photo(default_d
         assert sum(tuple(np.round(c, 5)) in targets for c in fed[kind]) > 0.5 * len(fed[kind])
     with pytest.raises(Exception, match="detail-photo-high-pass"):
         FitConfig(detail_photo_high_pass=-1.0)
+
+
+@pytest.mark.parametrize("fused,stages", [(True, "exp"), (False, "exp"), (True, "detail")])
+def test_the_graphs_preloaded_for_phases_2_and_3_are_those_they_run(default_detail_bundle_dir, monkeypatch, fused, stages):
+    calls = _record_graphs(monkeypatch)
+    preloaded = []
+    monkeypatch.setattr(type(load_bundle(default_detail_bundle_dir)), "preload",
+                        lambda self, names: preloaded.append(list(names)))
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "fused_detail_steps": fused, "stages": stages}))
+    scene = exact_scene(f, 38)
+    f.fit_face(scene["image"], scene["face"])
+    ran = list(dict.fromkeys(c[0] for c in calls))  # in the order they first ran
+    assert len(preloaded) == 1
+    assert [n for n in preloaded[0] if n != "fit_detail"] == ran
+    assert ("fit_detail" in preloaded[0]) == (not fused)  # the chain's render loss
+    assert all(n.startswith("g_detail_") for n in ran) == (stages == "detail")
