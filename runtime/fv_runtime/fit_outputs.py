@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import platform
+import re
 from importlib import metadata
 from pathlib import Path
 
@@ -313,8 +314,38 @@ def _json_default(obj):
     raise TypeError(f"{type(obj).__name__} is not JSON serializable")
 
 
+_ARRAY_MARK = re.compile(r'"\\u0000(\d+)\\u0000"')  # the quoted form json.dumps gives a marker
+
+
 def _json(obj, indent: int | None = None) -> str:
-    return json.dumps(obj, indent=indent, default=_json_default) + "\n"
+    """``obj`` as JSON text; with ``indent``, every list of numbers (or of such lists: a noise
+    map's rows) stays on one line, written by the json module's C encoder: ``params.json`` with
+    the detail model's noise maps is then a few hundred lines instead of ~90,000, and written in a
+    fraction of the time (the indenting encoder is pure Python)."""
+    if indent is None:
+        return json.dumps(obj, default=_json_default) + "\n"
+    arrays: list[str] = []
+
+    def numeric(x) -> bool:
+        return isinstance(x, list) and all(
+            (isinstance(v, int | float) and not isinstance(v, bool)) or v is None or numeric(v) for v in x)
+
+    def mark(x):
+        if isinstance(x, np.ndarray | np.generic) or isinstance(x, Path):
+            x = _json_default(x)
+        if isinstance(x, tuple):
+            x = list(x)
+        if isinstance(x, dict):
+            return {k: mark(v) for k, v in x.items()}
+        if isinstance(x, list):
+            if x and numeric(x):
+                arrays.append(json.dumps(x))
+                return f"\0{len(arrays) - 1}\0"
+            return [mark(v) for v in x]
+        return x
+
+    text = json.dumps(mark(obj), indent=indent, default=_json_default)
+    return _ARRAY_MARK.sub(lambda m: arrays[int(m.group(1))], text) + "\n"
 
 
 def params_dict(result: FitResult, units: str = "?") -> dict:
