@@ -27,10 +27,20 @@ EYE_NAMES = ("left", "right")  # the subject's own: index 0 at +x
 def gaze_rotation(yaw_deg: float, pitch_deg: float) -> np.ndarray:
     """``[3, 3] float64`` ``Ry(yaw) @ Rx(-pitch)``: the rest axis ``+z`` goes to ``(sin y cos p,
     sin p, cos y cos p)``."""
-    y, p = np.radians(float(yaw_deg)), np.radians(float(pitch_deg))
-    ry = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
-    rx = np.array([[1, 0, 0], [0, np.cos(p), np.sin(p)], [0, -np.sin(p), np.cos(p)]])  # Rx(-p)
-    return ry @ rx
+    return gaze_rotation_and_derivatives((yaw_deg, pitch_deg))[0]
+
+
+def gaze_rotation_and_derivatives(angles_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """:func:`gaze_rotation` of ``angles_deg = (yaw, pitch)`` and its derivatives by yaw and by
+    pitch (per degree), each ``[3, 3] float64``."""
+    yaw, pitch = np.radians(np.asarray(angles_deg, np.float64))
+    cy, sy, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
+    ry = np.array([[cy, 0, sy], [0, 1, 0], [-sy, 0, cy]])
+    rx = np.array([[1, 0, 0], [0, cp, sp], [0, -sp, cp]])  # Rx(-pitch)
+    dry = np.array([[-sy, 0, cy], [0, 0, 0], [-cy, 0, -sy]])
+    drx = np.array([[0, 0, 0], [0, -sp, cp], [0, -cp, -sp]])
+    k = np.pi / 180.0
+    return ry @ rx, dry @ rx * k, ry @ drx * k
 
 
 @dataclass(frozen=True)

@@ -45,7 +45,7 @@ import numpy as np
 
 from .camera import euler_to_matrix, model_to_screen
 from .contract import Names
-from .eyes import EYE_NAMES, N_EYES, PlacedEyes, eye_model_of, gaze_rotation
+from .eyes import EYE_NAMES, N_EYES, PlacedEyes, eye_model_of, gaze_rotation, gaze_rotation_and_derivatives
 from .iris import CONTOUR_LANDMARKS, EyeLandmarks, available as iris_available, eye_landmarks
 
 EYE_LOOK_FULL_DEG = 34.5  # ARKit eyeLook* weight 1 at this angle (as ARKit's recordings relate them, docs/eyes.md)
@@ -98,15 +98,10 @@ def iris_residuals(angles_deg: np.ndarray, centre: np.ndarray, scale: float, lev
     2])``, ``J`` the derivative by ``(yaw, pitch)`` in degrees. ``centre [3]``, ``scale``, ``lever
     [3]``: the placed eyeball (:class:`~fv_runtime.eyes.PlacedEyes`); ``pose [6]``, ``camera [3]``
     as in :mod:`fv_runtime.camera`."""
-    yaw, pitch = np.radians(np.asarray(angles_deg, np.float64))
-    cy_, sy_, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
-    ry = np.array([[cy_, 0, sy_], [0, 1, 0], [-sy_, 0, cy_]])
-    rx = np.array([[1, 0, 0], [0, cp, sp], [0, -sp, cp]])
-    dry = np.array([[-sy_, 0, cy_], [0, 0, 0], [-cy_, 0, -sy_]])
-    drx = np.array([[0, 0, 0], [0, -sp, cp], [0, -cp, -sp]])
+    r, dr_yaw, dr_pitch = gaze_rotation_and_derivatives(angles_deg)
     head = euler_to_matrix(pose[:3])
-    p = head @ (centre + scale * ry @ rx @ lever) + np.asarray(pose[3:], np.float64)
-    dp = head @ (scale * np.stack([dry @ rx @ lever, ry @ drx @ lever], 1)) * (np.pi / 180.0)  # [3, 2]
+    p = head @ (centre + scale * r @ lever) + np.asarray(pose[3:], np.float64)
+    dp = head @ (scale * np.stack([dr_yaw @ lever, dr_pitch @ lever], 1))  # [3, 2], per degree
     f, cx, cyy = (float(c) for c in camera)
     d = -p[2]
     uv = np.array([cx + f * p[0] / d, cyy - f * p[1] / d])

@@ -46,9 +46,9 @@ import numpy as np
 
 from .camera import euler_to_matrix
 from .config import ConfigError
-from .eyes import N_EYES, PlacedEyes, eye_model_of
-from .gaze import (BINOCULAR, GAZE_LIMIT_DEG, PIXEL_SIGMA_IRIS, PRIOR_DEG, GazeFit, binocular_residuals,
-                   fixation_angles, iris_residuals)
+from .eyes import N_EYES, PlacedEyes, eye_model_of, gaze_rotation_and_derivatives
+from .gaze import (BINOCULAR, GAZE_LIMIT_DEG, PIXEL_SIGMA_IRIS, PRIOR_DEG, SIGMA_DISPARITY_DEG, SIGMA_VERGENCE_DEG,
+                   GazeFit, binocular_residuals, fixation_angles, iris_residuals)
 from .iris import ROI_SCALE
 from .raster import rasterize
 from .render import vertex_normals
@@ -79,7 +79,9 @@ class PhotoGazeConfig:
             this many window pixels and the texture by as much (:data:`TEXELS_PER_PX`).
         binocular: refine both eyes jointly with the binocular prior (:func:`joint_residuals`).
         sigma_vergence, sigma_disparity: its scales, degrees (:func:`fv_runtime.gaze.binocular_residuals`;
-            weaker than the iris step's: tuned on seeds 5000-5023, docs/eyes.md).
+            the iris step's: weaker ones (3 / 1) scored better on the renders' tuning seeds
+            5000-5023, whose truth is parallel eyes, but crossed the real photos' eyes by 9-23
+            degrees: docs/eyes.md).
     """
 
     iterations: int = 10
@@ -93,8 +95,8 @@ class PhotoGazeConfig:
     shading: bool = True
     coarse_blur: tuple[float, ...] = (1.5,)
     binocular: bool = BINOCULAR
-    sigma_vergence: float = 1.0
-    sigma_disparity: float = 0.5
+    sigma_vergence: float = SIGMA_VERGENCE_DEG
+    sigma_disparity: float = SIGMA_DISPARITY_DEG
 
     def __post_init__(self) -> None:
         for name in ("iterations", "max_eye_px", "erode"):
@@ -162,23 +164,11 @@ class EyeObservation:
     window_size: tuple[int, int]
 
 
-def _rotation_and_derivatives(angles_deg) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``Ry(yaw) Rx(-pitch)`` and its derivatives by yaw and pitch (per degree)."""
-    yaw, pitch = np.radians(np.asarray(angles_deg, np.float64))
-    cy_, sy_, cp, sp = np.cos(yaw), np.sin(yaw), np.cos(pitch), np.sin(pitch)
-    ry = np.array([[cy_, 0, sy_], [0, 1, 0], [-sy_, 0, cy_]])
-    rx = np.array([[1, 0, 0], [0, cp, sp], [0, -sp, cp]])
-    dry = np.array([[-sy_, 0, cy_], [0, 0, 0], [-cy_, 0, -sy_]])
-    drx = np.array([[0, 0, 0], [0, -sp, cp], [0, -cp, -sp]])
-    k = np.pi / 180.0
-    return ry @ rx, dry @ rx * k, ry @ drx * k
-
-
 def eye_screen(geom: EyeGeometry, angles_deg) -> tuple[np.ndarray, np.ndarray]:
     """The eyeball turned by ``angles_deg [2]`` projected into the window: ``(screen [n, 3]``
     (x, y continuous pixels, positive depth), ``d_xy [n, 2, 2]`` the derivative of x, y by yaw and
     pitch in degrees)."""
-    r, dr_yaw, dr_pitch = _rotation_and_derivatives(angles_deg)
+    r, dr_yaw, dr_pitch = gaze_rotation_and_derivatives(angles_deg)
     head = euler_to_matrix(geom.pose[:3])
     rest = geom.rest
     p = (geom.centre + geom.scale * rest @ r.T) @ head.T + np.asarray(geom.pose[3:], np.float64)
@@ -467,7 +457,7 @@ def observe_eye(image_rgb: np.ndarray, geom: EyeGeometry, face_camera: np.ndarra
         angles stand).
     """
     f, cx, cy = (float(c) for c in geom.camera)
-    r, _, _ = _rotation_and_derivatives(start_deg)
+    r, _, _ = gaze_rotation_and_derivatives(start_deg)
     head = euler_to_matrix(geom.pose[:3])
     p = head @ (geom.centre + geom.scale * r @ geom.lever) + geom.pose[3:]
     centre_px = np.array([cx + f * p[0] / -p[2], cy - f * p[1] / -p[2]])  # the window is centred on the iris point
@@ -540,7 +530,8 @@ def refine_gaze(bundle, image_rgb: np.ndarray, gaze: GazeFit, face_vertices: np.
     stages = [[None] * N_EYES for _ in blurs]  # per stage, per eye: (geom, obs) or None
     for e in range(N_EYES):
         geom = eye_geometry(gaze.placed, e, model, pose, camera)
-        eye_px = gaze.eyes[e].crop_side / ROI_SCALE if gaze.eyes[e] is not None else 8 * float(gaze.iris_radius[e])
+        eye = None if gaze.eyes is None else gaze.eyes[e]  # a replayed track's fit has no eye points
+        eye_px = eye.crop_side / ROI_SCALE if eye is not None else 8 * float(gaze.iris_radius[e])
         seen = observe_eye(image_rgb, geom, face_camera, np.asarray(face_triangles, np.int32), angles[e],
                            gaze.iris_target[e], float(gaze.iris_radius[e]), eye_px, light, config, impl)
         if seen is None:

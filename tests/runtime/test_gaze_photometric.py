@@ -174,6 +174,10 @@ def test_a_known_gaze_is_recovered_where_the_iris_target_misleads(eyes, rng):
     shut_v, shut_t = _occluder(placed, hole=(0.01, 0.01))
     kept = refine_gaze(bundle, image, gaze, shut_v, shut_t, pose, camera, None, impl="numpy")
     np.testing.assert_array_equal(kept.angles, start)
+    # a replayed track's fit has no eye points (GazeTracker.update): the eye's size from the iris radius
+    replayed = refine_gaze(bundle, image, replace(gaze, eyes=None), face_v, face_t, pose, camera, None,
+                           PhotoGazeConfig(w_iris=0.0, binocular=False), impl="numpy")
+    assert np.abs(replayed.angles - truth).max() < np.abs(start - truth).max()
 
 
 @pytest.mark.parametrize("bad", [{"iterations": 0}, {"w_photo": -1.0}, {"sigma_photo": 0.0}, {"window": float("nan")},
