@@ -27,6 +27,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -304,7 +305,7 @@ class Tracker:
             write_fit_outputs(stage / IDENTITY_DIR, identity.result, identity.image, fitter.model, fitter.config.impl,
                               fitter.config.texture_size, formats, quality)
             t1 = time.perf_counter()
-            with TrackFiles(stage, source.fps, source.size, c.overlay) as files:
+            with TrackFiles(stage, source.fps, source.size, c.overlay) as files, closing(frames_in):  # threads stop
                 exp, previous_pose, weights = zero_exp, None, None
                 for index, rgb, face, how in frames_in:
                     seconds = index / source.fps

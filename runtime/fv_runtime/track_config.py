@@ -131,6 +131,11 @@ class TrackConfig:
         unknown = sorted(set(options) - known)
         if unknown:
             raise ConfigError(f"unknown track option(s): {', '.join(unknown)}")
+        if options.get("gaze_photometric"):  # options that would be silently ignored
+            if options.get("gaze") is False:
+                raise ConfigError("--gaze-photometric refines the gaze, which --no-gaze turns off: give one of them")
+            if options.get("gaze_refine_every") is not None:
+                raise ConfigError("--gaze-photometric refines every frame: --gaze-refine-every does not apply with it")
         return TrackConfig(**{k: v for k, v in options.items() if v is not None})
 
     def to_dict(self) -> dict[str, Any]:

@@ -143,6 +143,10 @@ def test_bad_inputs_are_one_line_errors_and_leave_nothing(tmp_path, caplog):
         assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
     assert main(["track", str(grey), "-o", str(tmp_path / "out"), "--fps", "-3"]) == 1
     assert "fps" in caplog.records[-1].getMessage()
+    for extra, message in ((["--no-gaze"], "which --no-gaze turns off"), (["--gaze-refine-every", "5"], "does not apply")):
+        assert main(["track", str(grey), "-o", str(tmp_path / "out"), "--gaze-photometric", *extra]) == 1
+        assert message in caplog.records[-1].getMessage()  # an option that would be ignored is refused
+    assert not (tmp_path / "out").exists()
 
 
 def test_a_frame_that_fails_midway_leaves_no_output(fitter, video, tmp_path):
