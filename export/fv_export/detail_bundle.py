@@ -348,7 +348,7 @@ def add_step_graphs(bundle_dir: Path | str, seed: int = 0) -> dict:
     work = Path(tempfile.mkdtemp(prefix=f".{root.name}.steps.", dir=root.parent))
     try:
         graphs, errors = {}, {}
-        for kind, info in detail["generators"].items():
+        for kind in detail["generators"]:
             g = generator_from_bundle(bundle, kind)
             rel = m.arrays[DetailNames.weights(kind)].file
             (work / rel).parent.mkdir(parents=True, exist_ok=True)

@@ -134,6 +134,7 @@ class ArkitReadout:
         self._metric = (self._std[:, None] * gram) * self._std[None, :]  # |(c * std) @ basis|^2 = c^T M c
         self._mean = bundle.array(Names.MEAN_SHAPE).astype(np.float64)
         self._triangles = bundle.array(Names.TRIANGLES)
+        self._normal: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # the last coefficients' (c, cm, h)
         self._on_mean = self.coefficients(None)
 
     @staticmethod
@@ -184,7 +185,7 @@ class ArkitReadout:
         """``(c M [n_arkit, n_exp], h [n_arkit, n_arkit])`` of the readout's least squares for the
         blendshape coefficients ``c``, kept for the last ``c`` (a track reads every frame out on
         one identity)."""
-        last = getattr(self, "_normal", None)
+        last = self._normal
         if last is not None and last[0].shape == c.shape and np.array_equal(last[0], c):
             return last[1], last[2]
         cm = c @ self._metric

@@ -71,7 +71,8 @@ class Bundle:
         sha256: sha256 of ``manifest.json``; as the manifest lists the sha256 of every other
             file, this identifies the whole bundle.
         threads: onnxruntime threads of each session made from now on (``None``: onnxruntime's
-            default, one per core); a Ray actor sets the CPUs it was given (docs/ray.md).
+            default, one per core), but those of :data:`ONE_THREAD_GRAPHS`, which always run on
+            one; a Ray actor sets the CPUs it was given (docs/ray.md).
     """
 
     def __init__(self, root: Path, manifest: Manifest, sha256: str):
