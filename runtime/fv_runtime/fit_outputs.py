@@ -106,7 +106,6 @@ void main() {
     out_b = vec4(v_b, float(gl_PrimitiveID + 1));
 }
 """
-_uv_prog = []
 
 
 def _uv_interpolate(corner_xy: np.ndarray, corner_attrs: np.ndarray, size: int, impl: str) -> np.ndarray:
@@ -129,9 +128,10 @@ def _uv_interpolate(corner_xy: np.ndarray, corner_attrs: np.ndarray, size: int, 
     import moderngl
 
     ctx = raster.gl_context()
-    if not _uv_prog:
-        _uv_prog.append(ctx.program(vertex_shader=_UV_VS, fragment_shader=_UV_FS))
-    prog = _uv_prog[0]
+    cache = raster.gl_cache()
+    if "uv_prog" not in cache:
+        cache["uv_prog"] = ctx.program(vertex_shader=_UV_VS, fragment_shader=_UV_FS)
+    prog = cache["uv_prog"]
     prog["size"].value = (float(size), float(size))
     targets = [ctx.texture((size, size), 4, dtype="f4") for _ in range(2)]
     fbo = ctx.framebuffer(color_attachments=targets)

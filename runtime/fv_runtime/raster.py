@@ -20,6 +20,7 @@ Conventions shared by every function here:
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -108,26 +109,48 @@ def depth_range(screen: np.ndarray, triangles: np.ndarray) -> tuple[float, float
 
 # --------------------------------------------------------------------------- EGL context
 
-_ctx = None
 _ctx_failed = False
 _ctx_error = [""]
 _warned = False
+_local = threading.local()  # this thread's context (.ctx) and the GL objects made in it (.cache)
 
 
 def gl_context():
-    """The process-wide moderngl EGL context, created on first use; ``None`` if impossible."""
-    global _ctx, _ctx_failed
-    if _ctx is None and not _ctx_failed:
+    """This thread's moderngl EGL context, created on its first use in the thread; ``None`` if
+    impossible (once one cannot be made, none is). One per thread: a context is current in one
+    thread, and ``track`` renders its overlay in a thread of its own (docs/tracking.md)."""
+    global _ctx_failed
+    if _ctx_failed:
+        return None
+    ctx = getattr(_local, "ctx", None)
+    if ctx is None:
         try:
             import moderngl
 
-            _ctx = moderngl.create_standalone_context(backend="egl", require=330)
-            log.debug("EGL context: %s", _ctx.info.get("GL_RENDERER"))
+            ctx = moderngl.create_standalone_context(backend="egl", require=330)
+            log.debug("EGL context: %s", ctx.info.get("GL_RENDERER"))
         except Exception as e:  # noqa: BLE001 - any failure means "no GL here"
             _ctx_failed = True
             log.debug("no EGL context: %s", e)
             _ctx_error[0] = f"{type(e).__name__}: {e}"
-    return _ctx
+            return None
+        _local.ctx, _local.cache = ctx, {}
+    return ctx
+
+
+def release_gl_context() -> None:
+    """Release this thread's context and the GL objects kept with it (a thread that rendered
+    calls this before it ends; the next :func:`gl_context` in it makes a new one)."""
+    ctx = getattr(_local, "ctx", None)
+    if ctx is not None:
+        _local.ctx, _local.cache = None, {}
+        ctx.release()
+
+
+def gl_cache() -> dict:
+    """The GL objects (programs, framebuffers) kept by name for reuse with this thread's
+    :func:`gl_context`, which must have been made."""
+    return _local.cache
 
 
 def egl_available() -> bool:
@@ -180,45 +203,43 @@ void main() {
 }
 """
 
-_id_prog = None
-_id_fbo: dict = {}
-
-
 def depth_ab(near: float, far: float) -> tuple[float, float]:
     """Coefficients ``(a, b)`` of ``z_clip = a*z + b`` mapping ``near -> -1``, ``far -> +1``."""
     return (far + near) / (far - near), -2.0 * far * near / (far - near)
 
 
 def _id_framebuffer(ctx, width: int, height: int):
+    cached = gl_cache().setdefault("id_fbo", {})
     key = (width, height)
-    if _id_fbo.get("size") != key:
-        for obj in _id_fbo.get("objects", ()):
+    if cached.get("size") != key:
+        for obj in cached.get("objects", ()):
             obj.release()
         tid = ctx.texture(key, 1, dtype="i4")
         dep = ctx.texture(key, 1, dtype="f4")
         zb = ctx.depth_renderbuffer(key)
         fbo = ctx.framebuffer(color_attachments=[tid, dep], depth_attachment=zb)
-        _id_fbo.update(size=key, objects=(fbo, tid, dep, zb), fbo=fbo)
-    return _id_fbo["fbo"]
+        cached.update(size=key, objects=(fbo, tid, dep, zb), fbo=fbo)
+    return cached["fbo"]
 
 
 def _rasterize_egl(screen, triangles, kept, width, height) -> Raster:
-    global _id_prog
     import moderngl
 
     ctx = gl_context()
-    if _id_prog is None:
-        _id_prog = ctx.program(vertex_shader=_ID_VS, fragment_shader=_ID_FS)
+    cache = gl_cache()
+    if "id_prog" not in cache:
+        cache["id_prog"] = ctx.program(vertex_shader=_ID_VS, fragment_shader=_ID_FS)
+    prog = cache["id_prog"]
     fbo = _id_framebuffer(ctx, width, height)
     fbo.use()
     fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
     if len(kept):
         tris = np.ascontiguousarray(triangles[kept], dtype=np.int32)
-        _id_prog["size"].value = (float(width), float(height))
-        _id_prog["depth_ab"].value = depth_ab(*depth_range(screen, tris))
+        prog["size"].value = (float(width), float(height))
+        prog["depth_ab"].value = depth_ab(*depth_range(screen, tris))
         vbo = ctx.buffer(screen.tobytes())
         ibo = ctx.buffer(tris.tobytes())
-        vao = ctx.vertex_array(_id_prog, [(vbo, "3f", "in_pos")], index_buffer=ibo,
+        vao = ctx.vertex_array(prog, [(vbo, "3f", "in_pos")], index_buffer=ibo,
                                index_element_size=4)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)

@@ -241,29 +241,27 @@ void main() {
 }
 """
 
-_prog = None
-_fbo: dict = {}
-
-
 def _framebuffer(ctx, width, height):
+    cached = raster.gl_cache().setdefault("render_fbo", {})
     key = (width, height)
-    if _fbo.get("size") != key:
-        for obj in _fbo.get("objects", ()):
+    if cached.get("size") != key:
+        for obj in cached.get("objects", ()):
             obj.release()
         colour = ctx.texture(key, 4, dtype="f1")
         zb = ctx.depth_renderbuffer(key)
         fbo = ctx.framebuffer(color_attachments=[colour], depth_attachment=zb)
-        _fbo.update(size=key, objects=(fbo, colour, zb), fbo=fbo)
-    return _fbo["fbo"]
+        cached.update(size=key, objects=(fbo, colour, zb), fbo=fbo)
+    return cached["fbo"]
 
 
 def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
-    global _prog
     import moderngl
 
     ctx = raster.gl_context()
-    if _prog is None:
-        _prog = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+    cache = raster.gl_cache()
+    if "render_prog" not in cache:
+        cache["render_prog"] = ctx.program(vertex_shader=_VS, fragment_shader=_FS)
+    prog = cache["render_prog"]
     fbo = _framebuffer(ctx, width, height)
     fbo.use()
     fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
@@ -275,13 +273,13 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
         normal = attrs["normal"][kept].reshape(-1, 3) if "normal" in attrs else np.zeros((3 * k, 3))
         uvs = attrs["uv"][kept].reshape(-1, 2) if "uv" in attrs else np.zeros((3 * k, 2))
         data = np.concatenate([pos, colour, normal, uvs], axis=1).astype(np.float32)
-        _prog["size"].value = (float(width), float(height))
-        _prog["depth_ab"].value = raster.depth_ab(*depth_range(screen, triangles[kept]))
-        _prog["light"].value = tuple(float(x) for x in light)
-        _prog["ambient"].value = AMBIENT
-        _prog["diffuse"].value = DIFFUSE
-        _prog["use_normal"].value = "normal" in attrs
-        _prog["use_texture"].value = "texture" in attrs
+        prog["size"].value = (float(width), float(height))
+        prog["depth_ab"].value = raster.depth_ab(*depth_range(screen, triangles[kept]))
+        prog["light"].value = tuple(float(x) for x in light)
+        prog["ambient"].value = AMBIENT
+        prog["diffuse"].value = DIFFUSE
+        prog["use_normal"].value = "normal" in attrs
+        prog["use_texture"].value = "texture" in attrs
         release = []
         if "texture" in attrs:
             tex_img = attrs["texture"]
@@ -290,10 +288,10 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
             tex.filter = (moderngl.LINEAR, moderngl.LINEAR)
             tex.repeat_x = tex.repeat_y = False
             tex.use(location=0)
-            _prog["tex"].value = 0
+            prog["tex"].value = 0
             release.append(tex)
         vbo = ctx.buffer(data.tobytes())
-        vao = ctx.vertex_array(_prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_colour", "in_normal",
+        vao = ctx.vertex_array(prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_colour", "in_normal",
                                         "in_uv")])
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)

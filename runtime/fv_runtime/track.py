@@ -25,6 +25,7 @@ interrupted or failed track leaves no partial output folder.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 from contextlib import closing
@@ -354,8 +355,8 @@ class Tracker:
                     overlay = None
                     if c.overlay:
                         eyes = None if gaze is None else (gaze[0].placed.vertices(gaze[0].angles), *eyes_overlay)
-                        overlay = overlay_frame(rgb, vertices, pose, camera, fitter.model.triangles, fitter.config.impl,
-                                                eyes=eyes)
+                        overlay = functools.partial(overlay_frame, rgb, vertices, pose, camera, fitter.model.triangles,
+                                                    fitter.config.impl, eyes=eyes)  # drawn in the video's thread
                     files.write(record, overlay)
                     self._tick("track", frames, t1)
             frames_s = time.perf_counter() - t1

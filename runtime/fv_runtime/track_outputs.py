@@ -181,8 +181,9 @@ class TrackFiles:
         self._csv.writerow(LIVE_LINK_HEADER)
         self._video = OverlayWriter(folder / OVERLAY_MP4, fps, size) if overlay else None
 
-    def write(self, record: dict, overlay: np.ndarray | None = None) -> None:
-        """Write one frame's record (and its overlay image, ``[H, W, 3] uint8``)."""
+    def write(self, record: dict, overlay=None) -> None:
+        """Write one frame's record (and its overlay image, ``[H, W, 3] uint8``, or a function
+        that makes it in the video's thread: :class:`~fv_runtime.video_io.OverlayWriter`)."""
         self._jsonl.write(json.dumps(record) + "\n")
         self._csv.writerow(csv_row(record, self.fps))
         if self._video is not None:

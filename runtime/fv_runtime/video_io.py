@@ -8,7 +8,9 @@ compared as numbers (``frame2.png`` before ``frame10.png``); they must all have 
 from __future__ import annotations
 
 import logging
+import queue
 import re
+import threading
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -120,7 +122,16 @@ def open_frames(path: Path | str, fps: float | None = None) -> FrameSource:
 
 class OverlayWriter:
     """An MPEG-4 (``mp4v``) video of RGB frames, written with ``cv2.VideoWriter``; use it as a
-    context manager and :meth:`write` each ``[H, W, 3] uint8`` frame of ``size``."""
+    context manager and :meth:`write` each frame of ``size``: an ``[H, W, 3] uint8`` image, or a
+    function of no arguments that returns one (``track`` hands it the overlay's rendering).
+
+    The frames are made and encoded in a thread of their own, up to :data:`QUEUED` frames
+    behind :meth:`write` (OpenCV and the renderer release the GIL; the thread renders with its
+    own EGL context, :func:`~fv_runtime.raster.gl_context`), so that the caller goes on with
+    its next frame; an error there is raised by the next :meth:`write` or by :meth:`close`,
+    which waits for every queued frame."""
+
+    QUEUED = 4
 
     def __init__(self, path: Path, fps: float, size: tuple[int, int]):
         self.path, self.size = Path(path), tuple(size)
@@ -128,13 +139,38 @@ class OverlayWriter:
         if not self._writer.isOpened():
             raise OSError(f"OpenCV cannot write the mp4v video {self.path}")
         self.frames = 0
+        self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUED)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._encode, name="fv-overlay", daemon=True)
+        self._thread.start()
 
-    def write(self, rgb: np.ndarray) -> None:
-        self._writer.write(np.ascontiguousarray(np.asarray(rgb, np.uint8)[..., ::-1]))
+    def _encode(self) -> None:
+        from . import raster
+
+        try:
+            while (frame := self._queue.get()) is not None:
+                if self._error is None:  # after an error the frames are only drained
+                    try:
+                        rgb = np.asarray(frame() if callable(frame) else frame, np.uint8)
+                        self._writer.write(np.ascontiguousarray(rgb[..., ::-1]))
+                    except BaseException as exc:  # noqa: BLE001 - raised in the caller's thread
+                        self._error = exc
+        finally:
+            raster.release_gl_context()
+
+    def write(self, frame) -> None:
+        if self._error is not None:
+            raise self._error
+        self._queue.put(frame if callable(frame) else np.array(frame, np.uint8))  # an image is copied: the caller may reuse it
         self.frames += 1
 
     def close(self) -> None:
+        if self._thread.is_alive():
+            self._queue.put(None)
+            self._thread.join()
         self._writer.release()
+        if self._error is not None:
+            raise self._error
 
     def __enter__(self) -> OverlayWriter:
         return self

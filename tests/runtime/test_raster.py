@@ -268,7 +268,6 @@ def test_bad_size_and_impl_raise():
 
 
 def test_egl_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
-    monkeypatch.setattr(raster, "_ctx", None)
     monkeypatch.setattr(raster, "_ctx_failed", True)
     monkeypatch.setattr(raster, "_ctx_error", ["RuntimeError: test"])
     monkeypatch.setattr(raster, "_warned", False)

@@ -169,6 +169,30 @@ def test_egl_and_numpy_previews_agree():
     assert np.abs(a - b).mean() < 1.0
 
 
+def test_each_thread_renders_with_its_own_context_the_same_image():
+    import threading
+
+    if not raster.egl_available():
+        pytest.skip(f"no EGL context: {raster.egl_error()}")
+    dirs, tris, screen = sphere_scene()
+    kw = {"colours": np.full(dirs.shape, 0.7), "normals": dirs, "light_dir": (0.3, 0.5, 1.0), "impl": "egl"}
+    here = (render_colours(screen, tris, W, H, **kw), rasterize(screen, tris, W, H, impl="egl").tri_id)
+    there, contexts = [], []
+
+    def work():  # a context is current in one thread: another thread makes its own
+        contexts.append(raster.gl_context())
+        there.append((render_colours(screen, tris, W, H, **kw), rasterize(screen, tris, W, H, impl="egl").tri_id))
+        raster.release_gl_context()
+    for _ in range(2):
+        t = threading.Thread(target=work)
+        t.start()
+        t.join()
+    assert len(there) == 2 and contexts[0] is not raster.gl_context() and contexts[0] is not contexts[1]
+    for image, tri_id in there:
+        np.testing.assert_array_equal(image, here[0])
+        np.testing.assert_array_equal(tri_id, here[1])
+
+
 @parametrize_impl
 def test_background_is_composited_where_there_is_no_surface(impl):
     dirs, tris, screen = sphere_scene()

@@ -158,3 +158,37 @@ def test_a_frame_that_fails_midway_leaves_no_output(fitter, video, tmp_path):
     with pytest.raises(VideoError, match="004.png is 288 x 200"):
         Tracker(fitter, TrackConfig(keyframe_window=2, keyframes=1)).run(open_frames(frames), tmp_path / "out")
     assert not (tmp_path / "out").exists() and not list(tmp_path.glob(".out*"))
+
+
+def test_overlay_writer_encodes_in_its_thread_every_frame_in_order_and_passes_on_an_error(tmp_path):
+    from fv_runtime.video_io import OverlayWriter
+
+    frames = [np.full((48, 64, 3), 20 * k, np.uint8) for k in range(10)]
+    with OverlayWriter(tmp_path / "a.mp4", 10.0, (64, 48)) as writer:
+        for f in frames:
+            writer.write(f)
+            f[:] = 255  # the caller's array may be reused at once
+    cap = cv2.VideoCapture(str(tmp_path / "a.mp4"))
+    got = []
+    while True:
+        ok, bgr = cap.read()
+        if not ok:
+            break
+        got.append(float(bgr.mean()))
+    cap.release()
+    assert len(got) == 10 and np.allclose(got, [20 * k for k in range(10)], atol=6)  # all of them (mp4v is lossy)
+    assert np.all(np.diff(got) > 10)  # in order
+    writer = OverlayWriter(tmp_path / "b.mp4", 10.0, (64, 48))
+
+    writer._writer.release()
+
+    class Full:
+        def write(self, frame):
+            raise OSError("disk full")
+
+        def release(self):
+            pass
+    writer._writer = Full()
+    writer.write(frames[0])
+    with pytest.raises(OSError, match="disk full"):  # the encoder's error, from close (or the next write)
+        writer.close()
