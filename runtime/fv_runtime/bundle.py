@@ -8,6 +8,7 @@ the manifest.
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import logging
 import math
@@ -46,6 +47,22 @@ _ORT_DTYPES = {
     "tensor(int64)": "int64",
     "tensor(uint8)": "uint8",
 }
+
+
+_PRELOADS: dict[threading.Event, threading.Thread] = {}  # Bundle.preload's running threads by their stop flag
+_PRELOADS_LOCK = threading.Lock()
+
+
+@atexit.register
+def _stop_preloads() -> None:
+    """At exit (a normal end, an error, Ctrl-C), stop every :meth:`Bundle.preload` thread after
+    the session it is building (at most about 0.7 s) and wait for it."""
+    with _PRELOADS_LOCK:
+        running = list(_PRELOADS.items())
+    for stop, _ in running:
+        stop.set()
+    for _, thread in running:
+        thread.join()
 
 
 def default_bundle_path() -> Path:
@@ -119,14 +136,26 @@ class Bundle:
         """Make the sessions of the graphs ``names`` in a background thread (onnxruntime releases
         the GIL while it builds one: about 0.7 s for each of the fused detail step graphs), so
         that a later stage finds them made; a graph that fails to load is left for
-        :meth:`session` to report when it is asked for. Returns the (daemon) thread."""
+        :meth:`session` to report when it is asked for. The thread stops between graphs when the
+        process exits (:func:`_stop_preloads`: onnxruntime aborts the process if the
+        interpreter ends under a session it is building). Returns the (daemon) thread."""
+        stop = threading.Event()
+
         def work():
-            for name in names:
-                try:
-                    self.session(name)
-                except BundleError:
-                    pass
+            try:
+                for name in names:
+                    if stop.is_set():
+                        return
+                    try:
+                        self.session(name)
+                    except BundleError:
+                        pass
+            finally:
+                with _PRELOADS_LOCK:
+                    _PRELOADS.pop(stop, None)
         thread = threading.Thread(target=work, name="fv-preload", daemon=True)
+        with _PRELOADS_LOCK:
+            _PRELOADS[stop] = thread
         thread.start()
         return thread
 

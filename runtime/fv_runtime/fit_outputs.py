@@ -325,6 +325,7 @@ def _json(obj, indent: int | None = None) -> str:
     if indent is None:
         return json.dumps(obj, default=_json_default) + "\n"
     arrays: list[str] = []
+    nul = [False]  # a string with a NUL could read as a marker: then no markers at all
 
     def numeric(x) -> bool:
         return isinstance(x, list) and all(
@@ -335,7 +336,10 @@ def _json(obj, indent: int | None = None) -> str:
             x = _json_default(x)
         if isinstance(x, tuple):
             x = list(x)
+        if isinstance(x, str):
+            nul[0] = nul[0] or "\0" in x
         if isinstance(x, dict):
+            nul[0] = nul[0] or any(isinstance(k, str) and "\0" in k for k in x)
             return {k: mark(v) for k, v in x.items()}
         if isinstance(x, list):
             if x and numeric(x):
@@ -344,7 +348,10 @@ def _json(obj, indent: int | None = None) -> str:
             return [mark(v) for v in x]
         return x
 
-    text = json.dumps(mark(obj), indent=indent, default=_json_default)
+    marked = mark(obj)
+    if nul[0]:
+        return json.dumps(obj, indent=indent, default=_json_default) + "\n"
+    text = json.dumps(marked, indent=indent, default=_json_default)
     return _ARRAY_MARK.sub(lambda m: arrays[int(m.group(1))], text) + "\n"
 
 

@@ -12,7 +12,7 @@ Conventions shared by every function here:
 - Coverage is tested at pixel centres; the nearest surface wins, depth interpolated
   perspective-correctly (1/z linear in screen space, as a GL perspective depth buffer).
   There is no back-face culling; a triangle with any vertex at ``z <= 0`` is skipped.
-- ``impl="egl"`` (moderngl on a headless EGL context, reused per process) and ``impl="numpy"``
+- ``impl="egl"`` (moderngl on a headless EGL context, one per thread and reused) and ``impl="numpy"``
   (vectorised reference) share one signature; when no EGL context can be made, ``"egl"``
   falls back to numpy and says so once in the log.
 """
@@ -117,13 +117,12 @@ _local = threading.local()  # this thread's context (.ctx) and the GL objects ma
 
 def gl_context():
     """This thread's moderngl EGL context, created on its first use in the thread; ``None`` if
-    impossible (once one cannot be made, none is). One per thread: a context is current in one
-    thread, and ``track`` renders its overlay in a thread of its own (docs/tracking.md)."""
+    impossible (once one cannot be made, no thread makes another; a thread keeps the one it
+    has). One per thread: a context is current in one thread, and ``track`` renders its
+    overlay in a thread of its own (docs/tracking.md)."""
     global _ctx_failed
-    if _ctx_failed:
-        return None
     ctx = getattr(_local, "ctx", None)
-    if ctx is None:
+    if ctx is None and not _ctx_failed:  # a thread whose context works keeps it
         try:
             import moderngl
 

@@ -77,13 +77,18 @@ def with_eyes(frames: Iterable[tuple[int, np.ndarray, FaceLandmarks | None, str]
               ) -> Iterator[tuple[int, np.ndarray, FaceWithEyes | None, str]]:
     """The tracked frames ``(index, rgb, face, how)`` of
     :func:`~fv_runtime.face_tracking.tracked_frames` with each face found a :class:`FaceWithEyes`:
-    the iris model run on its two eye crops (from MediaPipe's landmarks, as ``fit`` does)."""
+    the iris model run on its two eye crops (from MediaPipe's landmarks, as ``fit`` does);
+    ``frames`` is closed when this ends, however it ends."""
     fields = [f.name for f in dataclasses.fields(FaceLandmarks)]
-    for index, rgb, face, how in frames:
-        if face is not None:
-            face = FaceWithEyes(**{k: getattr(face, k) for k in fields},
-                                eyes=eye_landmarks(bundle, rgb, face.landmarks))
-        yield index, rgb, face, how
+    try:
+        for index, rgb, face, how in frames:
+            if face is not None:
+                face = FaceWithEyes(**{k: getattr(face, k) for k in fields},
+                                    eyes=eye_landmarks(bundle, rgb, face.landmarks))
+            yield index, rgb, face, how
+    finally:  # an error here or an early close stops the landmark thread too, at once
+        if hasattr(frames, "close"):
+            frames.close()
 
 
 def gaze_available(bundle) -> bool:

@@ -189,14 +189,16 @@ class TrackFiles:
         if self._video is not None:
             self._video.write(overlay)
 
-    def close(self) -> None:
+    def close(self, raise_error: bool = True) -> None:
+        """Close the files (the video after its queued frames); the video thread's error is
+        raised unless ``raise_error`` is false (another exception is on its way)."""
         for f in (self._jsonl, self._csv_file):
             f.close()
         if self._video is not None:
-            self._video.close()
+            self._video.close(raise_error)
 
     def __enter__(self) -> TrackFiles:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self.close(raise_error=exc[0] is None)

@@ -164,16 +164,18 @@ class OverlayWriter:
         self._queue.put(frame if callable(frame) else np.array(frame, np.uint8))  # an image is copied: the caller may reuse it
         self.frames += 1
 
-    def close(self) -> None:
+    def close(self, raise_error: bool = True) -> None:
+        """Wait for the queued frames and close the file; raise the thread's error unless
+        ``raise_error`` is false (another exception is on its way)."""
         if self._thread.is_alive():
             self._queue.put(None)
             self._thread.join()
         self._writer.release()
-        if self._error is not None:
+        if self._error is not None and raise_error:
             raise self._error
 
     def __enter__(self) -> OverlayWriter:
         return self
 
     def __exit__(self, *exc) -> None:
-        self.close()
+        self.close(raise_error=exc[0] is None)

@@ -137,3 +137,15 @@ def test_sessions_made_once_across_threads_and_preloaded(tiny_bundle_dir, monkey
     assert len(made) == 2  # the preloaded session, not another
     with pytest.raises(BundleError, match="no graph 'no_such_graph'"):
         fresh.session("no_such_graph")
+
+
+def test_an_exit_while_graphs_preload_waits_for_the_one_being_built_instead_of_aborting():
+    import subprocess
+    import sys
+
+    code = ("import time\nfrom fv_runtime.bundle import load_bundle\nb = load_bundle(None)\n"
+            "big = sorted(b.manifest.graphs, key=lambda n: -(b.root / b.manifest.graphs[n].file).stat().st_size)[:6]\n"
+            "b.preload(big)\ntime.sleep(0.3)\nraise SystemExit(3)\n")
+    for _ in range(2):  # onnxruntime aborted the process (134) when the interpreter ended under a build
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 3, r.stderr[-500:]

@@ -89,3 +89,21 @@ def test_a_stage_in_its_own_thread_after_tracked_frames_keeps_the_order_the_erro
     assert next(frames)[2] == 0
     frames.close()  # the outer stage's thread closes the inner generator, whose thread stops too
     assert threading.active_count() == before
+
+
+def test_an_error_in_the_eyes_stage_stops_the_landmark_thread_at_once():
+    from fv_runtime.track_gaze import with_eyes
+
+    def endless():
+        k = 0
+        while True:
+            yield k, np.zeros((2, 2, 3), np.uint8)
+            k += 1
+
+    class Face:  # with_eyes copies a FaceLandmarks' fields: a face it cannot read fails in the stage
+        pass
+    before = threading.active_count()
+    frames = in_thread(with_eyes(tracked_frames(endless(), lambda rgb, name: (Face(), "tracked")), None))
+    with pytest.raises(Exception) as kept:  # the exception (and its traceback) kept alive, as a caller may
+        next(frames)
+    assert kept.value is not None and threading.active_count() == before  # both threads gone

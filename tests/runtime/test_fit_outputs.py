@@ -416,7 +416,7 @@ def test_params_json_keeps_each_list_of_numbers_on_one_line_and_reads_back_the_s
     from fv_runtime.fit_outputs import _json, _json_default
 
     obj = {"z": np.linspace(-1, 1, 7, dtype=np.float32), "noise": [np.eye(3).tolist(), [[1.5, None]]],
-           "name": "a \u0000 b", "pair": (1, 2), "flags": [True, False], "mixed": [1, "x", [2, 3]], "empty": [],
+           "name": "a b", "pair": (1, 2), "flags": [True, False], "mixed": [1, "x", [2, 3]], "empty": [],
            "path": Path("/tmp/p"), "stages": [{"history": [3.0, 2.0, 1.0]}]}
     text = _json(obj, indent=2)
     assert json.loads(text) == json.loads(json.dumps(obj, default=_json_default))
@@ -424,3 +424,5 @@ def test_params_json_keeps_each_list_of_numbers_on_one_line_and_reads_back_the_s
     assert '  "noise": [[[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]], [[1.5, null]]],' in lines
     assert any(line.strip() == '"history": [3.0, 2.0, 1.0]' for line in lines)
     assert '  "flags": [' in lines  # booleans are not numbers: indented as before
+    for odd in ({"name": "\x000\x00", "z": [1.0]}, {"\x009\x00": [1, 2]}, {"s": 'x"\x000\x00', "z": [[1.5]]}):
+        assert json.loads(_json(odd, indent=2)) == odd  # strings that look like the writer's markers

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 
 import numpy as np
 import pytest
@@ -268,6 +269,7 @@ def test_bad_size_and_impl_raise():
 
 
 def test_egl_falls_back_to_numpy_with_one_warning(monkeypatch, caplog):
+    monkeypatch.setattr(raster, "_local", threading.local())  # as a thread that has no context yet
     monkeypatch.setattr(raster, "_ctx_failed", True)
     monkeypatch.setattr(raster, "_ctx_error", ["RuntimeError: test"])
     monkeypatch.setattr(raster, "_warned", False)

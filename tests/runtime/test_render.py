@@ -193,6 +193,28 @@ def test_each_thread_renders_with_its_own_context_the_same_image():
         np.testing.assert_array_equal(tri_id, here[1])
 
 
+def test_a_thread_that_cannot_make_a_context_leaves_this_threads_context_working(monkeypatch):
+    import threading
+
+    import moderngl
+
+    if not raster.egl_available():
+        pytest.skip(f"no EGL context: {raster.egl_error()}")
+    mine = raster.gl_context()
+
+    def fail(*args, **kwargs):
+        raise RuntimeError("no display here")
+    monkeypatch.setattr(raster, "_ctx_failed", False)
+    monkeypatch.setattr(raster, "_ctx_error", [""])
+    monkeypatch.setattr(moderngl, "create_standalone_context", fail)
+    got = []
+    t = threading.Thread(target=lambda: got.append(raster.gl_context()))
+    t.start()
+    t.join()
+    assert got == [None] and raster._ctx_failed  # that thread falls back to numpy
+    assert raster.gl_context() is mine and raster.resolve_impl("egl") == "egl"  # this one keeps EGL
+
+
 @parametrize_impl
 def test_background_is_composited_where_there_is_no_surface(impl):
     dirs, tris, screen = sphere_scene()

@@ -192,3 +192,10 @@ def test_overlay_writer_encodes_in_its_thread_every_frame_in_order_and_passes_on
     writer.write(frames[0])
     with pytest.raises(OSError, match="disk full"):  # the encoder's error, from close (or the next write)
         writer.close()
+    writer = OverlayWriter(tmp_path / "c.mp4", 10.0, (64, 48))
+    writer._writer.release()
+    writer._writer = Full()
+    with pytest.raises(KeyboardInterrupt):  # an interrupt on its way is not replaced by the encoder's error
+        with writer:
+            writer.write(frames[0])
+            raise KeyboardInterrupt
