@@ -20,9 +20,7 @@ still-gaze jitter). Not a test.
 
 from __future__ import annotations
 
-import argparse
 import itertools
-import json
 import logging
 import math
 import sys
@@ -37,12 +35,11 @@ from fv_runtime.arkit import readout_of
 from fv_runtime.gaze_calibration import CalibrationConfig
 from fv_runtime.track_config import TrackConfig
 from fv_runtime.track_gaze import GazeTracker
-from fv_training.synth.synthetic_video import write_video
 from fv_training.synth.talking_video import make_talking_video
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))  # its sibling scripts, however it is run
-from gaze_tuning import EYES, TUNING_SEED, scores  # noqa: E402
-from track_eval import machine_info, track_fits  # noqa: E402
+from gaze_tuning import EYES, eye_inputs, print_rows, scores, summary_rows, tracked, tuning_arguments  # noqa: E402
+from track_eval import machine_info  # noqa: E402
 
 log = logging.getLogger("gaze_schedule_tuning")
 
@@ -60,29 +57,19 @@ def replay(bundle, neutral, camera, records, every: int, calibration: Calibratio
         if not r["face"]:
             tracker.reset()
             continue
-        g = r["gaze"]
-        target = np.array([g[n]["iris_px"] for n in EYES])
-        radius = np.array([g[n]["iris_radius_px"] for n in EYES])
-        openness = np.array([g[n]["openness"] for n in EYES])
-        recorded = [g[n].get("refined") for n in EYES]
+        recorded = [r["gaze"][n].get("refined") for n in EYES]
 
         def refine(start, recorded=recorded):
             angles = np.array([start.angles[e] if recorded[e] is None else recorded[e] for e in range(2)], np.float64)
             return replace(start, angles=angles)
 
-        out[i] = tracker.update(target, radius, openness, np.asarray(r["pose"]), camera, r["time"],
+        out[i] = tracker.update(*eye_inputs(r), np.asarray(r["pose"]), camera, r["time"],
                                 refine=refine if every else None).angles
     return out
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--videos", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=TUNING_SEED)
-    ap.add_argument("--keep", type=Path, default=None, help="keep the tracks here (and reuse them)")
-    ap.add_argument("--out", type=Path, default=None)
-    args = ap.parse_args()
+    args = tuning_arguments(__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     fitter = Fitter(config=FitConfig(stages="base"))
     base = CalibrationConfig()
@@ -99,14 +86,7 @@ def main() -> int:
         for k in range(args.videos):
             seed = args.seed + k
             video = make_talking_video(fitter.model, args.frames, seed=seed, eyes=True)
-            path, out = root / f"talk{seed}_{args.frames}.mp4", root / f"photometric{seed}_{args.frames}"
-            if (out / "params.jsonl").is_file():
-                records = [json.loads(line) for line in (out / "params.jsonl").read_text().splitlines()]
-                shape = np.asarray(json.loads((out / "identity" / "params.json").read_text())["params"]["shape"],
-                                   np.float32)
-            else:
-                write_video(video, path)
-                _, records, shape = track_fits(fitter, path, out, overlay=False, gaze_photometric=True)
+            records, shape = tracked(fitter, video, root, seed, args.frames, "photometric", gaze_photometric=True)
             neutral = fitter.model.evaluate(shape).vertices
             camera = fitter.camera(*video.frames.shape[2:0:-1])
             names = readout_of(fitter.bundle).names
@@ -129,21 +109,7 @@ def main() -> int:
             log.warning("seed %d tracked and replayed", seed)
     print(f"Machine: {machine_info()['machine']}; {args.videos} tuning video(s) of {args.frames} frames, seeds "
           f"{args.seed}...{args.seed + args.videos - 1}; default calibration: {base}\n")
-    print("| setting | open eyes: median / mean / p95 (deg) | closing or closed: median (deg) | "
-          "0.1-0.4 s after a saccade: median (deg) | still jitter (deg/frame) |")
-    print("|---|---|---|---|---|")
-    rows = []
-    for name, per_video in results.items():
-        o = np.concatenate([v["open"] for v in per_video])
-        cl = np.concatenate([v["closed"] for v in per_video])
-        sac = np.concatenate([v["saccade"] for v in per_video])
-        rows.append((name, np.median(o), o.mean(), np.percentile(o, 95), np.median(cl) if len(cl) else np.nan,
-                     np.median(sac) if len(sac) else np.nan, float(np.mean([v["jitter"] for v in per_video]))))
-    for r in sorted(rows, key=lambda r: r[2]):
-        print(f"| {r[0]} | {r[1]:.2f} / {r[2]:.2f} / {r[3]:.2f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.3f} |")
-    if args.out:
-        args.out.write_text(json.dumps([dict(zip(("setting", "median", "mean", "p95", "closed_median", "saccade_median",
-                                                  "jitter"), r)) for r in rows], indent=2, default=float))
+    print_rows(summary_rows(results), args.out)
     return 0
 
 

@@ -66,12 +66,67 @@ def replay(bundle, neutral, camera, records, settings: dict, smooth: bool = True
         if not r["face"]:
             tracker.reset()
             continue
-        g = r["gaze"]
-        target = np.array([g[n]["iris_px"] for n in EYES])
-        radius = np.array([g[n]["iris_radius_px"] for n in EYES])
-        openness = np.array([g[n]["openness"] for n in EYES])
-        out[i] = tracker.update(target, radius, openness, np.asarray(r["pose"]), camera, r["time"]).angles
+        out[i] = tracker.update(*eye_inputs(r), np.asarray(r["pose"]), camera, r["time"]).angles
     return out
+
+
+def eye_inputs(record: dict) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``(iris centre [2, 2] px, iris radius [2] px, openness [2])`` of both eyes in a track's
+    params.jsonl ``record`` (a frame with a face): what :meth:`GazeTracker.update` replays."""
+    g = record["gaze"]
+    return tuple(np.array([g[n][key] for n in EYES]) for key in ("iris_px", "iris_radius_px", "openness"))
+
+
+def tracked(fitter, video, root: Path, seed: int, frames: int, name: str, **options) -> tuple[list, np.ndarray]:
+    """``(params.jsonl records, identity shape)`` of ``video`` tracked with ``options``
+    (:func:`track_eval.track_fits`) into ``root/<name><seed>_<frames>``, or read back from there
+    when an earlier run left it (``--keep``)."""
+    path, out = root / f"talk{seed}_{frames}.mp4", root / f"{name}{seed}_{frames}"
+    if (out / "params.jsonl").is_file():
+        records = [json.loads(line) for line in (out / "params.jsonl").read_text().splitlines()]
+        shape = np.asarray(json.loads((out / "identity" / "params.json").read_text())["params"]["shape"], np.float32)
+        return records, shape
+    write_video(video, path)
+    _, records, shape = track_fits(fitter, path, out, overlay=False, **options)
+    return records, shape
+
+
+def tuning_arguments(description: str) -> argparse.Namespace:
+    """The tuning scripts' command line (videos, frames, first seed, ``--keep``, ``--out``)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--videos", type=int, default=2)
+    ap.add_argument("--frames", type=int, default=300)
+    ap.add_argument("--seed", type=int, default=TUNING_SEED)
+    ap.add_argument("--keep", type=Path, default=None, help="keep the tracks here (and reuse them)")
+    ap.add_argument("--out", type=Path, default=None)
+    return ap.parse_args()
+
+
+def summary_rows(results: dict[str, list]) -> list[tuple]:
+    """Per setting (``results``: name -> one :func:`scores` dict per video) ``(name, open median,
+    mean, p95, closed median, after-saccade median, jitter)`` over all the videos."""
+    rows = []
+    for name, per_video in results.items():
+        o = np.concatenate([v["open"] for v in per_video])
+        cl = np.concatenate([v["closed"] for v in per_video])
+        sac = np.concatenate([v["saccade"] for v in per_video])
+        rows.append((name, np.median(o), o.mean(), np.percentile(o, 95), np.median(cl) if len(cl) else np.nan,
+                     np.median(sac) if len(sac) else np.nan, float(np.mean([v["jitter"] for v in per_video]))))
+    return rows
+
+
+def print_rows(rows: list[tuple], out: Path | None, best=None) -> None:
+    """The Markdown table of :func:`summary_rows`, lowest mean first (``best`` marked), and with
+    ``out`` the rows as JSON there."""
+    print("| setting | open eyes: median / mean / p95 (deg) | closing or closed: median (deg) | "
+          "0.1-0.4 s after a saccade: median (deg) | still jitter (deg/frame) |")
+    print("|---|---|---|---|---|")
+    for r in sorted(rows, key=lambda r: r[2]):
+        mark = " (lowest mean)" if r is best else ""
+        print(f"| {r[0]}{mark} | {r[1]:.2f} / {r[2]:.2f} / {r[3]:.2f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.3f} |")
+    if out:
+        out.write_text(json.dumps([dict(zip(("setting", "median", "mean", "p95", "closed_median", "saccade_median",
+                                             "jitter"), r)) for r in rows], indent=2, default=float))
 
 
 def scores(video, angles: np.ndarray, blink: np.ndarray) -> dict:
@@ -94,13 +149,7 @@ def scores(video, angles: np.ndarray, blink: np.ndarray) -> dict:
 
 
 def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--videos", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=TUNING_SEED)
-    ap.add_argument("--keep", type=Path, default=None, help="keep the tracks here (and reuse them)")
-    ap.add_argument("--out", type=Path, default=None)
-    args = ap.parse_args()
+    args = tuning_arguments(__doc__.split("\n\n")[0])
     logging.basicConfig(level=logging.WARNING, format="%(name)s: %(message)s")
     fitter = Fitter(config=FitConfig(stages="base"))
     grid = [{"min_cutoff": mc, "beta": b, "blink": bl, "blink_openness": th}
@@ -113,14 +162,7 @@ def main() -> int:
         for k in range(args.videos):
             seed = args.seed + k
             video = make_talking_video(fitter.model, args.frames, seed=seed, eyes=True)
-            path, out = root / f"talk{seed}_{args.frames}.mp4", root / f"out{seed}_{args.frames}"
-            if out.is_dir():
-                records = [json.loads(line) for line in (out / "params.jsonl").read_text().splitlines()]
-                shape = np.asarray(json.loads((out / "identity" / "params.json").read_text())["params"]["shape"],
-                                   np.float32)
-            else:
-                write_video(video, path)
-                _, records, shape = track_fits(fitter, path, out, overlay=False)
+            records, shape = tracked(fitter, video, root, seed, args.frames, "out")
             neutral = fitter.model.evaluate(shape).vertices
             camera = fitter.camera(*video.frames.shape[2:0:-1])
             names = readout_of(fitter.bundle).names
@@ -137,25 +179,8 @@ def main() -> int:
             logging.getLogger("gaze_tuning").warning("seed %d tracked and replayed", seed)
     print(f"Machine: {machine_info()['machine']}; {args.videos} tuning video(s) of {args.frames} frames, seeds "
           f"{args.seed}...{args.seed + args.videos - 1}\n")
-    print("| setting | open eyes: median / mean / p95 (deg) | closing or closed: median (deg) | "
-          "0.1-0.4 s after a saccade: median (deg) | still jitter (deg/frame) |")
-    print("|---|---|---|---|---|")
-    rows = []
-    for name, per_video in results.items():
-        o = np.concatenate([v["open"] for v in per_video])
-        cl = np.concatenate([v["closed"] for v in per_video])
-        j = float(np.mean([v["jitter"] for v in per_video]))
-        sac = np.concatenate([v["saccade"] for v in per_video])
-        rows.append((name, np.median(o), o.mean(), np.percentile(o, 95), np.median(cl) if len(cl) else np.nan,
-                     np.median(sac) if len(sac) else np.nan, j))
-    best = min((r for r in rows if r[0].startswith("{")), key=lambda r: r[2])
-    for r in sorted(rows, key=lambda r: r[2]):
-        mark = " (lowest mean)" if r is best else ""
-        print(f"| {r[0]}{mark} | {r[1]:.2f} / {r[2]:.2f} / {r[3]:.2f} | {r[4]:.2f} | {r[5]:.2f} | {r[6]:.3f} |")
-    if args.out:
-        args.out.write_text(json.dumps([dict(zip(("setting", "median", "mean", "p95", "closed_median", "saccade_median",
-                                                  "jitter"), r))
-                                        for r in rows], indent=2, default=float))
+    rows = summary_rows(results)
+    print_rows(rows, args.out, best=min((r for r in rows if r[0].startswith("{")), key=lambda r: r[2]))
     return 0
 
 
