@@ -30,7 +30,8 @@ def test_a_known_gain_and_offset_per_eye_and_axis_are_recovered(rng):
 
 def test_few_pairs_stay_near_the_identity_and_a_masked_eye_learns_nothing(rng):
     cal = GazeCalibration(CalibrationConfig(sigma_gain=0.2, sigma_offset_deg=1.0))
-    a, r = _pairs(rng, 3.0, 5.0, 2, noise=0.0)
+    a = rng.uniform(6, 12, (2, 2, 2)) * np.array([1.0, -1.0])[:, None, None]  # one pair each side of 0
+    r = 3.0 * a + 5.0  # the gain is then seen by both pairs, not only an offset
     for x, y in zip(a, r):
         cal.add(x, y, mask=[True, False])
     assert np.all(cal.gains[0] > 1.0) and np.all(cal.gains[0] < 3.0)  # on its way, held back by the prior
