@@ -18,6 +18,27 @@ from synthetic import tiny_arkit_shapes, tiny_model  # noqa: E402
 
 SEED_VARIABLE = "FV_TEST_SEED"
 
+# Which worker runs a test when the suite runs in parallel (``pytest -n 2 --dist loadgroup``, as
+# scripts/test.sh does): a file's tests stay together (its module fixtures are built once), the
+# files of one expensive session fixture go to one worker (each worker builds its own), and
+# the files that start a local Ray instance share one.
+SHARED_FIXTURE_GROUPS = ("default_detail_bundle_dir", "detail_bundle_dir")
+RAY_FILES = ("test_batch.py", "test_ray_pool.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """Give every test an ``xdist_group``: the first of :data:`SHARED_FIXTURE_GROUPS` that a test
+    of its file uses, ``ray`` for :data:`RAY_FILES`, else its file."""
+    by_file = {}
+    for item in items:
+        by_file.setdefault(item.path, set()).update(item.fixturenames)
+    for item in items:
+        used = by_file[item.path]
+        group = next((f for f in SHARED_FIXTURE_GROUPS if f in used), None)
+        if group is None:
+            group = "ray" if item.path.name in RAY_FILES else str(item.path.relative_to(config.rootpath))
+        item.add_marker(pytest.mark.xdist_group(group))
+
 
 def test_seed() -> int:
     """The seed of a test's random inputs: ``FV_TEST_SEED`` when set (to repeat a failure), else
