@@ -5,7 +5,8 @@
 The runtime fits the photo (default: examples/face.jpg) with the chained phases 2-3
 (``FitConfig(fused_detail_steps=False)``: each step rasterizes its own mesh) and with the fused
 step graphs (contract 1.5), whose steps render over the pixel-triangle pairs of the mesh of the
-step before, or of every k-th step (``detail_raster_every``). Phase 1 is the same for all. For
+step before (rasterized inline), of the step before that (in the raster thread, the default:
+``detail_raster_thread``), or of every k-th step (``detail_raster_every``, in the thread). Phase 1 is the same for all. For
 each way and phase: the loss of its result evaluated afresh as the chain evaluates a step (its
 maps rasterized, every covered pixel up to ``max_pixels``, the same pixel draw for all ways: a
 lagged step's own loss was computed over stale pixels, so the stage's best loss is not
@@ -73,10 +74,11 @@ def main() -> None:
     image = read_image(args.image)
     face = Fitter(bundle).find_faces(image)[0]
     seeds = [int(v) for v in args.seeds.split(",")]
-    ways = {"chain (this step's pixels)": {}}
+    ways = {"chain (this step's pixels)": {},
+            "fused, pixels of the step before (inline)": {"detail_raster_thread": False}}
     for k in (int(v) for v in args.raster_every.split(",")):
-        ways[f"fused, rasterized every {k} steps" if k > 1 else "fused, pixels of the step before"] = \
-            {"detail_raster_every": k}
+        ways[f"fused, rasterized every {k} steps (thread)" if k > 1 else
+             "fused, pixels of the step before the last (thread, the default)"] = {"detail_raster_every": k}
     rows = {name: [] for name in ways}
     for seed in seeds:
         chain = None

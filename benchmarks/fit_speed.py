@@ -8,8 +8,10 @@ With a bundle that has a detail model (``fv-export detail``) the fit runs phases
 a second table gives each stage's seconds for both fitters. Both run the same algorithm: with
 the bundle's fused step graphs (contract 1.5) the one-step-lagged fused steps
 (``FitConfig.fused_detail_steps``), the reference's step being autograd of the same torch
-function; ``--chain`` adds both fitters with the chained phases 2-3 (``fused_detail_steps``
-false) to the same interleaved run, and ``--raster-every K`` sets ``detail_raster_every``.
+function, each rasterizing in a thread beside the next step's graph (``detail_raster_thread``);
+``--inline`` adds both fitters rasterizing inline instead (the one-step lag), ``--chain`` both
+with the chained phases 2-3 (``fused_detail_steps`` false), to the same interleaved run, and
+``--raster-every K`` sets ``detail_raster_every``.
 
 Per fitter: wall time of the fit (landmark + photometric stages, after detection), Adam
 iterations per second, and the peak resident memory during the fit (Linux: VmHWM after resetting
@@ -65,6 +67,7 @@ def main() -> None:
     p.add_argument("image", nargs="?", default=str(EXAMPLE))
     p.add_argument("--repeats", type=int, default=5)
     p.add_argument("--bundle", default=None)
+    p.add_argument("--inline", action="store_true", help="also both fitters rasterizing phases 2-3 inline")
     p.add_argument("--chain", action="store_true", help="also both fitters with the chained phases 2-3")
     p.add_argument("--raster-every", type=int, default=1, help="FitConfig.detail_raster_every (default 1)")
     args = p.parse_args()
@@ -74,6 +77,11 @@ def main() -> None:
     fitters = {"fv runtime (onnxruntime)": Fitter(bundle, fused),
                "torch reference (autograd)": reference_fitter(bundle, fused)}
     pairs = [("fv runtime (onnxruntime)", "torch reference (autograd)")]
+    if args.inline:
+        inline = FitConfig(detail_raster_every=args.raster_every, detail_raster_thread=False)
+        fitters.update({"fv runtime, inline raster": Fitter(bundle, inline),
+                        "torch reference, inline raster": reference_fitter(bundle, inline)})
+        pairs.append(("fv runtime, inline raster", "torch reference, inline raster"))
     if args.chain:
         chain = FitConfig(fused_detail_steps=False)
         fitters.update({"fv runtime, chained": Fitter(bundle, chain), "torch reference, chained": reference_fitter(bundle, chain)})

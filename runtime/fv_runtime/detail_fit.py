@@ -22,14 +22,18 @@ the scale of the face (its identity, its light) is then not there for the detail
 With a bundle's fused step graphs (``g_detail_step``, ``g_exp_step``; contract 1.5) and
 ``FitConfig.fused_detail_steps`` (the default), a step is one graph run (the maps, the loss and
 its gradients with respect to ``z`` and the noise) instead of the three above, which run the
-generator twice; it renders over the pixel-triangle pairs rasterized from the mesh of the step
-before (a one-step lag: the rasterizer needs maps that the fused graph only returns), or of
-every ``detail_raster_every``-th step. Measured in docs/detail_model.md.
+generator twice; it renders over the pixel-triangle pairs rasterized from an earlier step's
+mesh (:class:`LaggedPixels`: the rasterizer needs maps that the fused graph only returns). By
+default each step's mesh is rasterized in a thread of its own while the next step's graph runs,
+and the step after that renders over it (a two-step lag, ``FitConfig.detail_raster_thread``);
+inline, each step renders over the step before's. ``detail_raster_every`` rasterizes every k-th
+step's mesh only. Measured in docs/detail_model.md.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 
 import cv2
@@ -113,6 +117,63 @@ def grid_landmarks(details: DetailModel, triangles: np.ndarray, tri_uv: np.ndarr
     return corners, bary, found
 
 
+class LaggedPixels:
+    """The pixel inputs (``pixel_xy``, ``pixel_tri``, ``pixel_rgb``, ``pixel_weight``) that the
+    fused steps of one phase render over: rasterized from the mesh of an earlier step's maps,
+    since the rasterizer needs maps that the fused graph only returns.
+
+    ``pixels_of(maps) -> dict`` rasterizes the mesh of ``maps [1, C, R, R]`` (raising StageStop
+    when it covers too few pixels); ``first_maps`` are the maps of the phase's starting latents.
+    Every ``every``-th step's maps are rasterized. Without ``pool``, inline after that step: the
+    next step renders over them (a one-step lag). With ``pool`` (a one-thread executor), in its
+    thread while the next step's graph runs: the step after that renders over them (a two-step
+    lag), and the rasterizing costs no time of its own (docs/detail_model.md). A rasterization
+    that would not be used (after the last steps) is not made; one that covered too few pixels
+    stops the phase at the step that would use it, as the chain's would. Draws of the fit's rng
+    (the pixel sample) stay in order: one rasterization at a time, and :meth:`close` waits for
+    the one in flight."""
+
+    def __init__(self, pixels_of: Callable, first_maps: np.ndarray, every: int, iterations: int,
+                 pool: ThreadPoolExecutor | None = None):
+        self._of, self._every, self._iterations, self._pool = pixels_of, every, iterations, pool
+        self._ready = self._guarded(first_maps)
+        self._pending: Future | None = None
+
+    def _guarded(self, maps):
+        from .fitting import StageStop
+
+        try:
+            return self._of(maps)
+        except StageStop as exc:  # raised by the step that would use them
+            return exc
+
+    def current(self) -> dict[str, np.ndarray]:
+        """The pixels this step renders over; raises the StageStop of their rasterization."""
+        if isinstance(self._ready, Exception):
+            raise self._ready
+        return self._ready
+
+    def after_step(self, it: int, maps: np.ndarray) -> None:
+        """Step ``it`` has run and made ``maps``: take the rasterization that ran beside it, and
+        start (or, inline, make) the one of ``maps`` when it is due and will be used."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            self._ready = pending.result()
+        lag = 1 if self._pool is None else 2
+        if (it + 1) % self._every or it + lag >= self._iterations:
+            return
+        if self._pool is None:
+            self._ready = self._guarded(maps)
+        else:
+            self._pending = self._pool.submit(self._guarded, maps)
+
+    def close(self) -> None:
+        """Wait for the rasterization in flight (its result unused)."""
+        if self._pending is not None:
+            pending, self._pending = self._pending, None
+            pending.result()
+
+
 class DetailFitter:
     """Phases 2 and 3 for one bundle: the :class:`~fv_runtime.detail_model.DetailModel`, the
     landmarks on its UV-grid mesh, and the phase-1 fitter's backend, model and config."""
@@ -127,6 +188,7 @@ class DetailFitter:
         layout = self.details.layout
         self.rows, self.cols = layout.texel[:, 0], layout.texel[:, 1]
         self.grid_triangles = layout.triangles.astype(np.int32)
+        self._pool: ThreadPoolExecutor | None = None
 
     def graphs(self, stages: str = "exp") -> list[str]:
         """The names of the bundle graphs phase 2 (and, ``stages == "exp"``, phase 3) will run, in
@@ -248,39 +310,36 @@ class DetailFitter:
             return loss + self._noise_term(latent)[0], self._latent_grads("exp", cond_e, feats_e, latent, grad_maps), ()
         return step
 
-    def _fused_step(self, kind, cond, feats, extra, mesh_of, start: Latent, context, rng) -> Callable:
-        """``step(params, it) -> (loss, grads, ())`` of phase 2 (``kind == "detail"``, ``extra`` the
-        expression's offset map) or 3 (``"exp"``, ``extra`` phase 2's albedo) through the fused
-        graph ``g_<kind>_step``: one graph run gives the loss, the gradients and the maps. A step
-        renders over the pixel-triangle pairs rasterized from the mesh (``mesh_of(maps) ->
-        positions [m, 3]``) of an earlier step's maps: the step before, or with
-        ``detail_raster_every = k`` the last of every k-th (before the first step: the maps of
-        ``start``, the starting latents). A rasterization that covers too few pixels stops the
-        phase at the next step, as the chain's would."""
-        d, every = self.details, self.fitter.config.detail_raster_every
+    def _fused_step(self, kind, cond, feats, extra, mesh_of, start: Latent, context, rng,
+                    iterations: int) -> tuple[Callable, LaggedPixels]:
+        """``(step, pixels)``: ``step(params, it) -> (loss, grads, ())`` of phase 2 (``kind ==
+        "detail"``, ``extra`` the expression's offset map) or 3 (``"exp"``, ``extra`` phase 2's
+        albedo) through the fused graph ``g_<kind>_step``: one graph run gives the loss, the
+        gradients and the maps. A step renders over the pixel-triangle pairs of ``pixels``
+        (:class:`LaggedPixels`: rasterized from the mesh, ``mesh_of(maps) -> positions [m, 3]``,
+        of an earlier step's maps), which the caller closes when the phase ends."""
+        d, cfg = self.details, self.fitter.config
         fixed = self._fixed_feeds(context)
-        state = {}
 
-        def rasterize_maps(maps):
-            from .fitting import StageStop
+        def pixels_of(maps):
+            return self._pixels(mesh_of(maps), context, rng)
 
-            try:
-                state["pixels"] = self._pixels(mesh_of(maps), context, rng)
-            except StageStop as exc:  # raised by the step that would use them
-                state["pixels"] = exc
-
-        rasterize_maps(d.generate(kind, cond, start))
+        pixels = LaggedPixels(pixels_of, d.generate(kind, cond, start), cfg.detail_raster_every, iterations,
+                              self._raster_thread() if cfg.detail_raster_thread else None)
 
         def step(p, it):
-            if isinstance(state["pixels"], Exception):
-                raise state["pixels"]
             latent = self._latent(p)
-            loss, gz, gn, maps = d.step(kind, cond, feats, latent, extra, {**fixed, **state["pixels"]})
-            if (it + 1) % every == 0:
-                rasterize_maps(maps)  # for the next step
+            loss, gz, gn, maps = d.step(kind, cond, feats, latent, extra, {**fixed, **pixels.current()})
+            pixels.after_step(it, maps)
             noise_loss, g_reg = self._noise_term(latent)
             return loss + noise_loss, {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}, ()
-        return step
+        return step, pixels
+
+    def _raster_thread(self) -> ThreadPoolExecutor:
+        """The one thread that rasterizes the fused steps' meshes (kept with its EGL context)."""
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fv-detail-raster")
+        return self._pool
 
     def _uses_fused(self, kind: str) -> bool:
         return self.fitter.config.fused_detail_steps and self.details.has_step(kind)
@@ -303,6 +362,19 @@ class DetailFitter:
         rendered[ii, jj] = self.fitter.backend("fit_detail", feeds)[3]
         return {**context, "rgb": high_pass_target(rgb, rendered, tri_id >= 0, cfg.detail_photo_high_pass)}
 
+    def _run_phase(self, name: str, step: Callable, pixels: LaggedPixels | None, params: dict, iterations: int,
+                   progress: Callable | None) -> StageReport:
+        """Adam over ``params`` (:func:`~fv_runtime.fitting.run_stage`), then ``pixels`` closed."""
+        from .fitting import run_stage
+
+        try:
+            report, _ = run_stage(name, step, params, self._lr(params), iterations, self.fitter.config.divergence_factor,
+                                  progress=progress)
+        finally:
+            if pixels is not None:
+                pixels.close()
+        return report
+
     # ------------------------------------------------------------------ phases
     def fit(self, params: dict[str, np.ndarray], context: dict, stages: str = "exp",
             progress: Callable | None = None) -> DetailFit:
@@ -314,8 +386,6 @@ class DetailFitter:
                 ``face_mask [R, R] bool``, ``target [L, 2]``, ``depth [L]``, plus ``pose`` and ``light``.
             stages: ``"detail"`` (phase 2 only) or ``"exp"`` (both).
         """
-        from .fitting import run_stage
-
         cfg, d, model = self.fitter.config, self.details, self.fitter.model
         context = {**context, "pose": np.asarray(params["pose"], np.float32),
                    "light": np.asarray(params["light"], np.float32)}
@@ -332,12 +402,13 @@ class DetailFitter:
         feats = d.encode("detail", cond)
         start = self._start("detail", rng)
         p2 = self._params(start)
-        step = (self._fused_step("detail", cond, feats, e_map, lambda maps: d.texel_positions(maps[:, :3] + e_map),
-                                 start, context, rng) if self._uses_fused("detail")
-                else self._detail_step(cond, feats, e_map, context, rng))
-        report, _ = run_stage("fit_detail", step, p2, self._lr(p2), cfg.detail_iterations, cfg.divergence_factor,
-                              progress=progress)
-        reports.append(report)
+        if self._uses_fused("detail"):
+            step, pixels = self._fused_step("detail", cond, feats, e_map,
+                                            lambda maps: d.texel_positions(maps[:, :3] + e_map), start, context, rng,
+                                            cfg.detail_iterations)
+        else:
+            step, pixels = self._detail_step(cond, feats, e_map, context, rng), None
+        reports.append(self._run_phase("fit_detail", step, pixels, p2, cfg.detail_iterations, progress))
         latents = {"detail": self._latent(p2)}
         detail_maps = d.generate("detail", cond, latents["detail"])
         geometry = (detail_maps[:, :3] + e_map).astype(np.float32)
@@ -348,11 +419,12 @@ class DetailFitter:
             start = self._start("exp", rng)
             p3 = self._params(start)
             albedo = self._albedo(detail_maps)
-            step = (self._fused_step("exp", cond_e, feats_e, albedo, d.texel_positions, start, context, rng)
-                    if self._uses_fused("exp") else self._exp_step(cond_e, feats_e, albedo, context, rng))
-            report, _ = run_stage("fit_exp", step, p3, self._lr(p3), cfg.exp_iterations, cfg.divergence_factor,
-                                  progress=progress)
-            reports.append(report)
+            if self._uses_fused("exp"):
+                step, pixels = self._fused_step("exp", cond_e, feats_e, albedo, d.texel_positions, start, context, rng,
+                                                cfg.exp_iterations)
+            else:
+                step, pixels = self._exp_step(cond_e, feats_e, albedo, context, rng), None
+            reports.append(self._run_phase("fit_exp", step, pixels, p3, cfg.exp_iterations, progress))
             latents["exp"] = self._latent(p3)
             geometry = d.generate("exp", cond_e, latents["exp"]).astype(np.float32)
         return DetailFit(latents=latents, detail_maps=detail_maps.astype(np.float32), geometry_map=geometry,

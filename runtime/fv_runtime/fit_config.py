@@ -54,6 +54,10 @@ class FitConfig:
             rasterizing each step's own mesh.
         detail_raster_every: with the fused steps, rasterize the detailed mesh every this many
             steps (the pixels are reused in between).
+        detail_raster_thread: with the fused steps, rasterize in a thread of its own while the
+            next step's graph runs, that step rendering over the pixels of the step before the
+            last (a two-step lag; :class:`~fv_runtime.detail_fit.LaggedPixels`); false: inline,
+            each step over the pixels of the step before.
         lr_z, lr_noise: Adam step sizes of the latent codes and of the noise maps.
         w_noise: weight of the noise maps' L2 regulariser (``sum of mean(noise^2)``).
         detail_start_scale: phases 2 and 3 start from this multiple of their N(0, 1) draws of
@@ -97,6 +101,7 @@ class FitConfig:
     exp_iterations: int = 20
     fused_detail_steps: bool = True
     detail_raster_every: int = 1
+    detail_raster_thread: bool = True
     lr_z: float = 0.05
     lr_noise: float = 0.05
     w_noise: float = 1e-4
@@ -136,8 +141,9 @@ class FitConfig:
             raise ConfigError(f"divergence-factor must be greater than 1, got {self.divergence_factor!r}")
         if not isinstance(self.refine_landmarks, bool):
             raise ConfigError(f"refine-landmarks must be true or false, got {self.refine_landmarks!r}")
-        if not isinstance(self.fused_detail_steps, bool):
-            raise ConfigError(f"fused-detail-steps must be true or false, got {self.fused_detail_steps!r}")
+        for name in ("fused_detail_steps", "detail_raster_thread"):
+            if not isinstance(getattr(self, name), bool):
+                raise ConfigError(f"{name.replace('_', '-')} must be true or false, got {getattr(self, name)!r}")
         if not isinstance(self.gaze_photometric, bool):
             raise ConfigError(f"gaze-photometric must be true or false, got {self.gaze_photometric!r}")
         if self.stages not in STAGES:

@@ -10,7 +10,7 @@ import pytest
 
 from fv_runtime.bundle import load_bundle
 from fv_runtime.cli import main
-from fv_runtime.detail_fit import DetailFitter, grid_landmarks
+from fv_runtime.detail_fit import DetailFitter, LaggedPixels, grid_landmarks
 from fv_runtime.detail_model import DetailModel
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter
@@ -155,9 +155,14 @@ def _record_graphs(monkeypatch, details_cls=DetailModel):
     return calls
 
 
-def test_fused_steps_run_one_graph_a_step_over_the_pixels_of_the_step_before(default_detail_bundle_dir, monkeypatch):
+@pytest.mark.parametrize("thread", [False, True])
+def test_fused_steps_run_one_graph_a_step_over_the_pixels_of_an_earlier_step(default_detail_bundle_dir, monkeypatch,
+                                                                            thread):
+    """Rasterized inline, a step renders over the pixels of the step before; in the raster
+    thread, over those of the step before that (the first two over the start's)."""
     calls = _record_graphs(monkeypatch)
-    config = FitConfig(**{**FAST, "max_pixels": 10**7})  # every covered pixel: the rasterization decides them alone
+    # every covered pixel: the rasterization decides them alone
+    config = FitConfig(**{**FAST, "max_pixels": 10**7, "detail_raster_thread": thread})
     f = Fitter(default_detail_bundle_dir, config)
     scene = exact_scene(f, 36)
     result = f.fit_face(scene["image"], scene["face"])
@@ -170,7 +175,9 @@ def test_fused_steps_run_one_graph_a_step_over_the_pixels_of_the_step_before(def
     steps = [c for c in calls if c[0] == "g_detail_step"]
     e_map = steps[0][1]["offset_map"]
     context = {"pose": steps[0][1]["pose"], "camera": steps[0][1]["camera"], "rgb": None}
-    for before, now in zip(steps, steps[1:]):  # a step's pixels are the rasterization of the maps before
+    lag = 2 if thread else 1
+    np.testing.assert_array_equal(steps[0][1]["pixel_xy"], steps[lag - 1][1]["pixel_xy"])
+    for before, now in zip(steps, steps[lag:]):  # a step's pixels are the rasterization of the maps before
         maps = before[2][-1]
         positions = d.texel_positions(maps[:, :3] + e_map)
         from fv_runtime.camera import model_to_screen
@@ -200,19 +207,66 @@ def test_chained_steps_without_step_graphs_or_when_asked(default_detail_bundle_d
     assert not any("step" in c[0] for c in calls)
 
 
-def test_rasterizing_every_k_steps_reuses_the_pixels(default_detail_bundle_dir, monkeypatch):
+@pytest.mark.parametrize("thread", [False, True])
+def test_rasterizing_every_k_steps_reuses_the_pixels(default_detail_bundle_dir, monkeypatch, thread):
     import fv_runtime.detail_fit as detail_fit
 
     calls = _record_graphs(monkeypatch)
     rasterized, real = [], detail_fit.rasterize
     monkeypatch.setattr(detail_fit, "rasterize", lambda *a, **k: (rasterized.append(1), real(*a, **k))[1])
-    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_raster_every": 3}))
+    f = Fitter(default_detail_bundle_dir, FitConfig(**{**FAST, "detail_raster_every": 3, "detail_raster_thread": thread}))
     scene = exact_scene(f, 38)
     f.fit_face(scene["image"], scene["face"])
     pixels = [c[1]["pixel_xy"] for c in calls if c[0] == "g_detail_step"]
-    assert all(np.array_equal(pixels[i], pixels[i + 1]) for i in (0, 1, 3, 4))
-    # phase 2: the start's maps, after steps 3 and 6; phase 3: the start's, after step 3
-    assert len(rasterized) == 5
+    # 6 phase-2 steps: the start's maps rasterized, then the 3rd step's, used from the 4th step
+    # (inline) or the 5th (the thread); none after the 6th, which no step would use
+    new = 4 if thread else 3
+    same = [np.array_equal(pixels[i], pixels[i + 1]) for i in range(5)]
+    assert same == [i + 1 != new for i in range(5)], same
+    # phase 3's 4 steps: the start's, and inline the 3rd step's (used by the 4th)
+    assert len(rasterized) == (3 if thread else 4)
+
+
+@pytest.mark.parametrize("thread", [False, True])
+def test_lagged_pixels_order_and_a_stop_at_the_step_that_would_use_them(thread):
+    """:class:`LaggedPixels` with a rasterizer that records the maps it gets and covers too few
+    pixels for the maps of step 3: each step's pixels, one rasterization at a time, in order."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    from fv_runtime.fitting import StageStop
+
+    seen, running = [], []
+
+    def pixels_of(maps):
+        assert not running, "two rasterizations at once"
+        running.append(1)
+        seen.append(int(maps))
+        running.pop()
+        if int(maps) == 3:
+            raise StageStop("too few pixels")
+        return {"of": int(maps)}
+
+    with ThreadPoolExecutor(1) as pool:
+        lagged = LaggedPixels(pixels_of, -1, 1, 8, pool if thread else None)
+        used = []
+        with pytest.raises(StageStop, match="too few"):
+            for it in range(8):
+                used.append(lagged.current()["of"])
+                lagged.after_step(it, it)
+        lagged.close()
+    lag = 2 if thread else 1
+    assert used == [-1] * lag + list(range(3))  # the step that would use step 3's raises
+    assert seen == [-1, *range(4 + (lag - 1))]  # in order; in the thread one more ran beside
+
+
+def test_a_fit_with_the_raster_thread_is_the_same_each_time(default_detail_bundle_dir):
+    """The thread draws the pixel sample from the fit's rng: in the same order every run."""
+    f = Fitter(default_detail_bundle_dir, FitConfig(**FAST))
+    scene = exact_scene(f, 39)
+    a, b = (f.fit_face(scene["image"], scene["face"]) for _ in range(2))
+    for kind in ("detail", "exp"):
+        np.testing.assert_array_equal(a.detail.latents[kind].z, b.detail.latents[kind].z)
+    assert [s.loss_end for s in a.stages] == [s.loss_end for s in b.stages]
 
 
 def test_fused_step_settings_are_checked():
@@ -222,6 +276,8 @@ def test_fused_step_settings_are_checked():
         FitConfig(detail_raster_every=0)
     with pytest.raises(ConfigError, match="fused-detail-steps"):
         FitConfig(fused_detail_steps="yes")
+    with pytest.raises(ConfigError, match="detail-raster-thread"):
+        FitConfig(detail_raster_thread=1)
 
 
 def test_detail_start_scale_scales_the_starting_latents_of_both_phases(default_detail_bundle_dir, monkeypatch):
