@@ -32,6 +32,8 @@ step's mesh only. Measured in docs/detail_model.md.
 
 from __future__ import annotations
 
+import os
+import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -117,6 +119,22 @@ def grid_landmarks(details: DetailModel, triangles: np.ndarray, tri_uv: np.ndarr
     return corners, bary, found
 
 
+_raster_pool: dict[int, ThreadPoolExecutor] = {}  # by process id: a forked child has not its parent's thread
+_raster_pool_lock = threading.Lock()
+
+
+def raster_thread() -> ThreadPoolExecutor:
+    """The process's one thread that rasterizes the fused steps' meshes, made on first use and
+    kept, with its EGL context, for every fit (a thread and a context per fitter would be
+    made again for each)."""
+    with _raster_pool_lock:
+        pid = os.getpid()
+        if pid not in _raster_pool:
+            _raster_pool.clear()
+            _raster_pool[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fv-detail-raster")
+        return _raster_pool[pid]
+
+
 class LaggedPixels:
     """The pixel inputs (``pixel_xy``, ``pixel_tri``, ``pixel_rgb``, ``pixel_weight``) that the
     fused steps of one phase render over: rasterized from the mesh of an earlier step's maps,
@@ -188,7 +206,6 @@ class DetailFitter:
         layout = self.details.layout
         self.rows, self.cols = layout.texel[:, 0], layout.texel[:, 1]
         self.grid_triangles = layout.triangles.astype(np.int32)
-        self._pool: ThreadPoolExecutor | None = None
 
     def graphs(self, stages: str = "exp") -> list[str]:
         """The names of the bundle graphs phase 2 (and, ``stages == "exp"``, phase 3) will run, in
@@ -325,7 +342,7 @@ class DetailFitter:
             return self._pixels(mesh_of(maps), context, rng)
 
         pixels = LaggedPixels(pixels_of, d.generate(kind, cond, start), cfg.detail_raster_every, iterations,
-                              self._raster_thread() if cfg.detail_raster_thread else None)
+                              raster_thread() if cfg.detail_raster_thread else None)
 
         def step(p, it):
             latent = self._latent(p)
@@ -334,12 +351,6 @@ class DetailFitter:
             noise_loss, g_reg = self._noise_term(latent)
             return loss + noise_loss, {"z": gz, **{f"noise_{i}": g + r for i, (g, r) in enumerate(zip(gn, g_reg))}}, ()
         return step, pixels
-
-    def _raster_thread(self) -> ThreadPoolExecutor:
-        """The one thread that rasterizes the fused steps' meshes (kept with its EGL context)."""
-        if self._pool is None:
-            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fv-detail-raster")
-        return self._pool
 
     def _uses_fused(self, kind: str) -> bool:
         return self.fitter.config.fused_detail_steps and self.details.has_step(kind)

@@ -259,6 +259,26 @@ def test_lagged_pixels_order_and_a_stop_at_the_step_that_would_use_them(thread):
     assert seen == [-1, *range(4 + (lag - 1))]  # in order; in the thread one more ran beside
 
 
+def _submit_in_child(queue):
+    from fv_runtime.detail_fit import raster_thread
+
+    queue.put(raster_thread().submit(lambda: 7).result(timeout=20))
+
+
+def test_the_raster_thread_is_one_per_process_and_works_in_a_forked_child():
+    import multiprocessing
+
+    from fv_runtime.detail_fit import raster_thread
+
+    assert raster_thread() is raster_thread() and raster_thread().submit(lambda: 5).result() == 5
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    child = ctx.Process(target=_submit_in_child, args=(queue,))
+    child.start()
+    child.join(60)
+    assert child.exitcode == 0 and queue.get(timeout=5) == 7  # the parent's thread is not the child's
+
+
 def test_a_fit_with_the_raster_thread_is_the_same_each_time(default_detail_bundle_dir):
     """The thread draws the pixel sample from the fit's rng: in the same order every run."""
     f = Fitter(default_detail_bundle_dir, FitConfig(**FAST))
