@@ -18,6 +18,10 @@ rasterizing the mesh (which every way adds once per step, or once per k steps wi
 against torch autograd (``fv_export.detail_step_graphs.torch_step``). ``--baseline DIR``: a
 copy of the bundle with other step graphs (for example the default bundle of an earlier commit:
 ``git worktree`` or ``git show``) adds the row of its fused step on the same inputs, interleaved.
+Three more rows time the fused graph on one onnxruntime thread instead of the machine's cores,
+and a step as the runtime runs it, the fused graph with the rasterization of a mesh at the fit's
+``render_size`` after it (inline) or beside it in the raster thread
+(``FitConfig.detail_raster_thread``, the default: :func:`fv_runtime.detail_fit.raster_thread`).
 Not a test.
 """
 
@@ -38,7 +42,9 @@ from fv_export.detail_step_graphs import StepConstants, torch_step
 from fv_runtime.bundle import load_bundle
 from fv_runtime.camera import model_to_screen
 from fv_runtime.contract import DetailNames, Names
+from fv_runtime.detail_fit import raster_thread
 from fv_runtime.detail_model import DetailModel
+from fv_runtime.fit_config import FitConfig
 from fv_runtime.raster import rasterize
 
 
@@ -98,6 +104,32 @@ def main() -> None:
         rasterize(screen, d.layout.triangles.astype(np.int32), 512, 512, impl=args.impl)
         return time.perf_counter() - t
 
+    fit_size = FitConfig().render_size
+    fit_screen = model_to_screen(d.texel_positions(d.generate("detail", condition, latent)[:, :3]), data["pose"],
+                                 data["camera"])
+    triangles = d.layout.triangles.astype(np.int32)
+
+    def raster_fit_size():
+        return rasterize(fit_screen, triangles, fit_size, fit_size, impl=args.impl)
+
+    def fused_then_raster():
+        out = fused_only()
+        raster_fit_size()
+        return out
+
+    def fused_beside_raster():
+        pending = raster_thread().submit(raster_fit_size)
+        out = fused_only()
+        pending.result()
+        return out
+
+    one_bundle = load_bundle(args.bundle)
+    one_bundle.threads = 1
+    one_thread = DetailModel(one_bundle)
+
+    def fused_one_thread():
+        return one_thread.step("detail", condition, features, latent, extra, data)
+
     def rel(x, y):
         return float(np.abs(x - y).max()) / max(float(np.abs(y).max()), 1e-12)
 
@@ -115,8 +147,11 @@ def main() -> None:
 
     ways = {"chained: forward + fit_detail + vjp": chained,
             "fused, pixels of this step: forward + fused": forward_then_fused,
-            "fused, pixels of the step before: fused (the runtime)": fused_only,
-            "torch reference of the fused step (autograd, the reference fitter's)": torch_fused}
+            "fused, pixels of the step before: the fused graph alone": fused_only,
+            "torch reference of the fused step (autograd, the reference fitter's)": torch_fused,
+            "fused, one onnxruntime thread": fused_one_thread,
+            f"fused, then rasterizing inline ({fit_size} px)": fused_then_raster,
+            f"fused, rasterizing beside it in the raster thread ({fit_size} px; the runtime's step)": fused_beside_raster}
     if args.baseline:
         other = DetailModel(load_bundle(args.baseline))
         if not other.has_step("detail"):
