@@ -2,7 +2,9 @@
 texture (:func:`render_texture`), optionally shaded, composited over an image; and the vertex
 normals every part of fv uses (:func:`vertex_normals`).
 
-``impl="egl"`` draws with moderngl on the process-wide EGL context of :mod:`fv_runtime.raster`;
+``impl="egl"`` draws with moderngl on the calling thread's EGL context of :mod:`fv_runtime.raster`
+(per-vertex colours from the mesh's vertices and an index buffer; a texture's per-corner
+coordinates from three vertices a triangle);
 ``impl="numpy"`` (and the fallback where no EGL context can be made) is built on
 :func:`~fv_runtime.raster.rasterize` and :func:`~fv_runtime.raster.barycentrics` and computes
 the same shading, so both give nearly identical images (pixels on silhouettes may differ).
@@ -71,12 +73,22 @@ def sample_bilinear(texture: np.ndarray, uv: np.ndarray) -> np.ndarray:
     return top * (1 - fy) + bottom * fy
 
 
-def _per_vertex(name: str, values, n: int, triangles: np.ndarray) -> np.ndarray:
-    """``values [n, 3]`` checked and expanded to corners ``[t, 3, 3] float32``."""
+def _per_vertex(name: str, values, n: int) -> np.ndarray:
+    """``values [n, 3]`` checked, as ``float32``."""
     v = np.asarray(values, dtype=np.float32)
     if v.shape != (n, 3):
         raise ValueError(f"{name} must be [{n}, 3], got shape {v.shape}")
-    return v[triangles]
+    return v
+
+
+def _corners(attrs: dict, triangles: np.ndarray) -> dict:
+    """``attrs`` with the per-vertex ``colour`` and ``normal`` (``[n, 3]``, :func:`_render`'s
+    ``vertex_*`` entries) expanded to the triangles' corners ``[t, 3, 3]``."""
+    out = {k: v for k, v in attrs.items() if not k.startswith("vertex_")}
+    for name in ("colour", "normal"):
+        if f"vertex_{name}" in attrs:
+            out[name] = attrs[f"vertex_{name}"][triangles]
+    return out
 
 
 def _texture_attributes(texture, uv, tri_uv, t: int) -> dict:
@@ -138,9 +150,9 @@ def render_colours(screen: np.ndarray, triangles: np.ndarray, width: int, height
         ValueError: bad shapes, ranges, dtypes, or impl.
     """
     screen, triangles = check_mesh(screen, triangles)
-    n, t = len(screen), len(triangles)
-    attrs = {"colour": (np.broadcast_to(np.float32(DEFAULT_COLOUR), (t, 3, 3)) if colours is None
-                        else _per_vertex("colours", colours, n, triangles))}
+    n = len(screen)
+    attrs = {"vertex_colour": (np.broadcast_to(np.float32(DEFAULT_COLOUR), (n, 3)) if colours is None
+                               else _per_vertex("colours", colours, n))}
     return _render(screen, triangles, width, height, attrs, normals, light_dir, background, impl)
 
 
@@ -156,12 +168,13 @@ def render_texture(screen: np.ndarray, triangles: np.ndarray, width: int, height
 
 
 def _render(screen, triangles, width, height, attrs, normals, light_dir, background, impl) -> np.ndarray:
-    """Check the shared arguments and render ``attrs`` (per-corner ``colour`` or ``texture`` +
-    ``uv``) with either implementation; composite over ``background``."""
+    """Check the shared arguments and render ``attrs`` (per-vertex ``vertex_colour [n, 3]``, or
+    ``texture`` + per-corner ``uv [t, 3, 2]``) with either implementation, the ``normals`` per
+    vertex (``vertex_normal``); composite over ``background``."""
     width, height = raster._check_size(width, height)
     raster._check_impl(impl)
     if normals is not None:
-        attrs["normal"] = _per_vertex("normals", normals, len(screen), triangles)
+        attrs["vertex_normal"] = _per_vertex("normals", normals, len(screen))
     light = _check_light(light_dir)
     bg = _check_background(background, width, height)
     if raster.resolve_impl(impl) == "egl":
@@ -177,6 +190,7 @@ def _render(screen, triangles, width, height, attrs, normals, light_dir, backgro
 
 
 def _render_numpy(screen, triangles, attrs, light, width, height) -> np.ndarray:
+    attrs = _corners(attrs, triangles)
     r = rasterize(screen, triangles, width, height, impl="numpy")
     bary = barycentrics(screen, triangles, r.tri_id).astype(np.float64)
     ii, jj = np.nonzero(r.tri_id >= 0)
@@ -267,18 +281,25 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
     fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
     kept = front_triangles(screen, triangles)
     if len(kept):
-        k = len(kept)
-        pos = screen[triangles[kept]].reshape(-1, 3)
-        colour = np.asarray(attrs["colour"])[kept].reshape(-1, 3) if "colour" in attrs else np.zeros((3 * k, 3))
-        normal = attrs["normal"][kept].reshape(-1, 3) if "normal" in attrs else np.zeros((3 * k, 3))
-        uvs = attrs["uv"][kept].reshape(-1, 2) if "uv" in attrs else np.zeros((3 * k, 2))
-        data = np.concatenate([pos, colour, normal, uvs], axis=1).astype(np.float32)
+        if "uv" in attrs:  # texture coordinates per corner: every corner a vertex of its own
+            k = len(kept)
+            corners = _corners(attrs, triangles)
+            pos = screen[triangles[kept]].reshape(-1, 3)
+            normal = corners["normal"][kept].reshape(-1, 3) if "normal" in corners else np.zeros((3 * k, 3))
+            data = np.concatenate([pos, np.zeros((3 * k, 3)), normal, attrs["uv"][kept].reshape(-1, 2)], axis=1)
+            indices = None
+        else:  # per-vertex colours and normals: the vertices once, the triangles as indices
+            n = len(screen)
+            normal = attrs.get("vertex_normal", np.zeros((n, 3), np.float32))
+            data = np.concatenate([screen, attrs["vertex_colour"], normal, np.zeros((n, 2), np.float32)], axis=1)
+            indices = ctx.buffer(np.ascontiguousarray(triangles[kept], dtype=np.int32).tobytes())
+        data = np.ascontiguousarray(data, dtype=np.float32)
         prog["size"].value = (float(width), float(height))
         prog["depth_ab"].value = raster.depth_ab(*depth_range(screen, triangles[kept]))
         prog["light"].value = tuple(float(x) for x in light)
         prog["ambient"].value = AMBIENT
         prog["diffuse"].value = DIFFUSE
-        prog["use_normal"].value = "normal" in attrs
+        prog["use_normal"].value = "vertex_normal" in attrs
         prog["use_texture"].value = "texture" in attrs
         release = []
         if "texture" in attrs:
@@ -291,8 +312,10 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
             prog["tex"].value = 0
             release.append(tex)
         vbo = ctx.buffer(data.tobytes())
-        vao = ctx.vertex_array(prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_colour", "in_normal",
-                                        "in_uv")])
+        vao = ctx.vertex_array(prog, [(vbo, "3f 3f 3f 2f", "in_pos", "in_colour", "in_normal", "in_uv")],
+                               index_buffer=indices, index_element_size=4)
+        if indices is not None:
+            release.append(indices)
         ctx.enable(moderngl.DEPTH_TEST)
         ctx.disable(moderngl.CULL_FACE | moderngl.BLEND)
         ctx.depth_func = "<"
