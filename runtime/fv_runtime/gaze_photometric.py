@@ -46,7 +46,7 @@ import numpy as np
 
 from .camera import euler_to_matrix
 from .config import ConfigError
-from .eyes import N_EYES, PlacedEyes, eye_model_of, gaze_rotation_and_derivatives
+from .eyes import N_EYES, PlacedEyes, eye_model_of, gaze_rotation, gaze_rotation_and_derivatives
 from .gaze import (BINOCULAR, GAZE_LIMIT_DEG, PIXEL_SIGMA_IRIS, PRIOR_DEG, SIGMA_DISPARITY_DEG, SIGMA_VERGENCE_DEG,
                    GazeFit, binocular_residuals, fixation_angles, iris_residuals)
 from .iris import ROI_SCALE
@@ -457,7 +457,7 @@ def observe_eye(image_rgb: np.ndarray, geom: EyeGeometry, face_camera: np.ndarra
         angles stand).
     """
     f, cx, cy = (float(c) for c in geom.camera)
-    r, _, _ = gaze_rotation_and_derivatives(start_deg)
+    r = gaze_rotation(*start_deg)
     head = euler_to_matrix(geom.pose[:3])
     p = head @ (geom.centre + geom.scale * r @ geom.lever) + geom.pose[3:]
     centre_px = np.array([cx + f * p[0] / -p[2], cy - f * p[1] / -p[2]])  # the window is centred on the iris point

@@ -282,11 +282,11 @@ def _render_egl(screen, triangles, attrs, light, width, height) -> np.ndarray:
     kept = front_triangles(screen, triangles)
     if len(kept):
         if "uv" in attrs:  # texture coordinates per corner: every corner a vertex of its own
-            k = len(kept)
-            corners = _corners(attrs, triangles)
-            pos = screen[triangles[kept]].reshape(-1, 3)
-            normal = corners["normal"][kept].reshape(-1, 3) if "normal" in corners else np.zeros((3 * k, 3))
-            data = np.concatenate([pos, np.zeros((3 * k, 3)), normal, attrs["uv"][kept].reshape(-1, 2)], axis=1)
+            k, corners = len(kept), triangles[kept]
+            normal = (attrs["vertex_normal"][corners].reshape(-1, 3) if "vertex_normal" in attrs
+                      else np.zeros((3 * k, 3)))
+            data = np.concatenate([screen[corners].reshape(-1, 3), np.zeros((3 * k, 3)), normal,
+                                   attrs["uv"][kept].reshape(-1, 2)], axis=1)
             indices = None
         else:  # per-vertex colours and normals: the vertices once, the triangles as indices
             n = len(screen)
