@@ -6,6 +6,11 @@ as ordinary forward ops (docs/design.md §4).
   the flipped kernel (of a stride-1 convolution), a transposed convolution with the same weight
   (of other convolutions), or a convolution (of a transposed convolution); with respect to the weight, a convolution over the batch axis (groups 1, no
   transposition); with respect to the bias, a sum.
+- ``aten.leaky_relu_backward``: the output gradient times ``slope + (1 - slope) [x > 0]``, a
+  product where the core table has a ``Where`` (onnxruntime's ``Where`` is ten times slower than
+  a ``Mul`` of the same size: a fifth of the fused detail step graphs' element-wise time).
+- ``aten.sum`` over the channels of a 4-D tensor (the noise maps' gradients): a matmul with a
+  row of ones, which onnxruntime runs several times faster than a ``ReduceSum`` over axis 1.
 
 :func:`gradient_decompositions` is the table to trace with.
 """
@@ -66,8 +71,31 @@ def convolution_backward(grad_output, input, weight, bias_sizes, stride, padding
     return grad_input, grad_weight, grad_bias
 
 
+def leaky_relu_backward(grad_output, self, negative_slope, self_is_result):
+    """The decomposition of ``aten.leaky_relu_backward``: ``grad_output [...]`` times the slope at
+    ``self`` (the input, or the result where ``self_is_result``: the same sign for a positive
+    slope), ``negative_slope`` where ``self <= 0`` as in the core table."""
+    step = (self > 0).to(grad_output.dtype)
+    return grad_output * (step * (1.0 - negative_slope) + negative_slope)
+
+
+def channel_sum(x, dim, keepdim=False, *, dtype=None):
+    """The decomposition of ``aten.sum.dim_IntList``: a 4-D ``x [1, C, H, W]`` (batch 1, as the
+    graphs are traced) summed over ``dim == [1]`` as ``ones [1, C] @ x [C, H W]``; any other sum
+    as the core op."""
+    dims = [d % x.dim() for d in dim] if dim else []
+    if x.dim() != 4 or x.shape[0] != 1 or dims != [1] or dtype is not None or not x.dtype.is_floating_point:
+        return NotImplemented
+    _, c, h, w = x.shape
+    out = torch.ones(1, c, dtype=x.dtype) @ x.reshape(c, h * w)  # [1, H W]
+    return out.reshape(1, 1, h, w) if keepdim else out.reshape(1, h, w)
+
+
 def gradient_decompositions() -> dict:
-    """``core_aten_decompositions()`` plus :func:`convolution_backward`."""
+    """``core_aten_decompositions()`` plus :func:`convolution_backward`,
+    :func:`leaky_relu_backward` and :func:`channel_sum`."""
     table = dict(core_aten_decompositions())
     table[aten.convolution_backward.default] = convolution_backward
+    table[aten.leaky_relu_backward.default] = leaky_relu_backward
+    table[aten.sum.dim_IntList] = channel_sum
     return table

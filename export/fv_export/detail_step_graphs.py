@@ -52,15 +52,15 @@ TRACE_PIXELS = 1013  # prime, unlike the sizes of weights, maps and meshes (whic
 
 
 class StepConstants:
-    """What a step graph holds as constants: the UV mask ``[1, 1, R, R]``, the texels' rows and
-    columns ``[m] int64``, the mean face's geometry at the texels ``[3, m] float32`` (cm) and the
-    map units' ``geometry_scale``."""
+    """What a step graph holds as constants: the UV mask ``[1, 1, R, R]``, the texels' places in
+    a flattened map ``[m] int64`` (``row * R + column``: a ``Gather``, where indexing by rows and
+    columns exports as a ``GatherND``, twice as slow in onnxruntime), the mean face's geometry at
+    the texels ``[3, m] float32`` (cm) and the map units' ``geometry_scale``."""
 
     def __init__(self, layout: UVLayout, mean_geometry: np.ndarray, geometry_scale: float):
         R = layout.size
         self.mask = torch.from_numpy(np.asarray(layout.mask, np.float32)).reshape(1, 1, R, R)
-        self.rows = torch.from_numpy(layout.texel[:, 0].astype(np.int64))
-        self.cols = torch.from_numpy(layout.texel[:, 1].astype(np.int64))
+        self.texels = torch.from_numpy(layout.texel[:, 0].astype(np.int64) * R + layout.texel[:, 1])
         mean = np.asarray(mean_geometry, np.float32).reshape(3, R, R)
         self.mean = torch.from_numpy(np.ascontiguousarray(mean[:, layout.texel[:, 0], layout.texel[:, 1]]))
         self.scale = float(geometry_scale)
@@ -73,8 +73,10 @@ def step_mesh(kind: str, c: StepConstants, maps, extra):
     with ``extra`` as the albedo (``exp``)."""
     m = maps[0]
     geometry = m[:3] + extra[0] if kind == "detail" else m[:3]
-    positions = (geometry[:, c.rows, c.cols] / c.scale + c.mean).T
-    albedo = ((m[3:6, c.rows, c.cols].T + 1.0) * 0.5).clamp(0.0, 1.0) if kind == "detail" else extra
+    positions = (geometry.reshape(3, -1).index_select(1, c.texels) / c.scale + c.mean).T
+    if kind != "detail":
+        return positions, extra
+    albedo = ((m[3:6].reshape(3, -1).index_select(1, c.texels).T + 1.0) * 0.5).clamp(0.0, 1.0)
     return positions, albedo
 
 
@@ -118,20 +120,20 @@ def trace_step_graph(g: ConditionalGenerator, kind: str, c: StepConstants, examp
     w_names = list(g.state_dict())
     weights = [t.detach().clone() for t in g.state_dict().values()]
     n_noise, n_feat, n_data = len(names.noise), len(names.features), len(detail_fit_graph.STAGE.data)
-    constants = {"c.mask": c.mask, "c.rows": c.rows, "c.cols": c.cols, "c.mean": c.mean}
+    constants = {"c.mask": c.mask, "c.texels": c.texels, "c.mean": c.mean}
 
     def loss(z, *rest):  # symbolic tracing takes no tensors from outside: the constants are inputs too
         noise, rest = rest[:n_noise], rest[n_noise:]
         condition, feats, extra = rest[0], rest[1:1 + n_feat], rest[1 + n_feat]
         data, rest = rest[2 + n_feat:2 + n_feat + n_data], rest[2 + n_feat + n_data:]
-        mask, rows, cols, mean, w = rest[0], rest[1], rest[2], rest[3], rest[4:]
+        mask, texels, mean, w = rest[0], rest[1], rest[2], rest[3:]
         params = dict(zip(w_names, w))
 
         def synth(*args):
             return _call_method(g, params, "synthesize_z", *args)
 
         traced = StepConstants.__new__(StepConstants)
-        traced.mask, traced.rows, traced.cols, traced.mean, traced.scale = mask, rows, cols, mean, c.scale
+        traced.mask, traced.texels, traced.mean, traced.scale = mask, texels, mean, c.scale
         return step_loss(synth, kind, traced, z, noise, condition, feats, extra, data)
 
     def step(*args):

@@ -16,7 +16,8 @@ Conventions (docs/design.md §6; also recorded in the bundle manifest):
 Layout. Inside the losses, per-point quantities are coordinate-major, ``[k, m]`` (one row per
 coordinate or attribute, one column per vertex, landmark or pixel: the ``_cols`` functions), and
 gathers and scatters over the mesh work on row-major ``[m, k]`` tables (transposed at the
-boundary). onnxruntime broadcasts ``[m, k]`` against ``[m, 1]``, ``[1, k]`` or a scalar, for
+boundary), with ``index_select`` (an ONNX ``Gather``, twice as fast in onnxruntime as the
+``GatherND`` of an indexing). onnxruntime broadcasts ``[m, k]`` against ``[m, 1]``, ``[1, k]`` or a scalar, for
 small ``k``, one row at a time (30 to 100 times slower than the same work in ``[k, m]``:
 ``benchmarks/grad_graph_speed.py``); ``[k, m]`` against ``[1, m]`` or ``[k, 1]`` is vectorised. The public functions keep the row-major shapes of their docstrings.
 """
@@ -99,7 +100,7 @@ def landmark_points_cols(shape, exp, mean_shape, shape_basis, shape_std, exp_bas
 
 def surface_points_cols(vertices: torch.Tensor, lm_vertices: torch.Tensor, lm_bary: torch.Tensor) -> torch.Tensor:
     """Landmarks on the surface: ``vertices [n, 3]``, ``lm_vertices [L, 3]`` int, ``lm_bary [L, 3]`` -> ``[3, L]``."""
-    corners = vertices[lm_vertices].permute(2, 1, 0)  # [3 coordinates, 3 corners, L]
+    corners = vertices.index_select(0, lm_vertices.reshape(-1)).reshape(-1, 3, 3).permute(2, 1, 0)  # [3, 3 corners, L]
     return (corners * lm_bary.T.reshape(1, 3, -1)).sum(dim=1)
 
 
@@ -114,8 +115,14 @@ def face_colours(tex, mean_tex, tex_basis, tex_std) -> torch.Tensor:
 
 
 def safe_normalize_cols(v: torch.Tensor) -> torch.Tensor:
-    """Columns of ``v [3, m]`` scaled to unit length; zero columns stay zero with finite gradients."""
-    return v * torch.rsqrt((v * v).sum(dim=0, keepdim=True) + EPS)
+    """Columns of ``v [3, m]`` scaled to unit length; zero columns stay zero with finite gradients.
+
+    Each column's squared length is summed by a matmul with a ``[3, 3]`` matrix of ones, so that
+    it comes out ``[3, m]`` and the scaling multiplies tensors of one shape: onnxruntime moves
+    transposes across element-wise ops, and a ``[m, 3]`` times ``[m, 1]`` broadcast is one of its
+    slow row-at-a-time cases (see the module docstring)."""
+    ones = torch.ones(v.shape[0], v.shape[0], dtype=v.dtype)
+    return v * torch.rsqrt(ones @ (v * v) + EPS)
 
 
 def cross_cols(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
@@ -126,7 +133,7 @@ def cross_cols(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
 def vertex_normals_cols(vertices: torch.Tensor, triangles: torch.Tensor) -> torch.Tensor:
     """Area-weighted unit vertex normals ``[3, n]`` of ``vertices [3, n]``, ``triangles [t, 3]``."""
     table = vertices.T  # [n, 3]: rows are gathered and scattered
-    a, b, c = (table[triangles[:, k]].T for k in range(3))  # [3, t] each
+    a, b, c = (table.index_select(0, triangles[:, k]).T for k in range(3))  # [3, t] each
     face_n = cross_cols(b - a, c - a).T  # [t, 3]
     acc = torch.zeros_like(table)
     for k in range(3):
@@ -202,10 +209,10 @@ def shade_pixels_cols(vertices, colours, pose, light, camera, triangles, pixel_x
     cam = model_to_camera_cols(vertices.T, pose)  # [3, n]
     screen, depth = camera_to_screen_cols(cam, camera)
     normals = vertex_normals_cols(cam, triangles)
-    corners = triangles[pixel_tri]  # [p, 3]
+    corners = triangles.index_select(0, pixel_tri)  # [p, 3]
     # one row-major table of per-vertex attributes, gathered once per corner, then [9, p]
     table = torch.cat([screen, depth, normals, colours.T], dim=0).T  # [n, 9]
-    t0, t1, t2 = (table[corners[:, k]].T for k in range(3))  # [9, p] each
+    t0, t1, t2 = (table.index_select(0, corners[:, k]).T for k in range(3))  # [9, p] each
     xy = (0, 1)
     a, b, c = rows(t0, xy), rows(t1, xy), rows(t2, xy)
     pxy = pixel_xy.T  # [2, p]

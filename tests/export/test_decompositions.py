@@ -3,7 +3,8 @@
 import pytest
 import torch
 
-from fv_export.decompositions import convolution_backward
+from fv_export.decompositions import channel_sum, convolution_backward, gradient_decompositions, leaky_relu_backward
+from torch.fx.experimental.proxy_tensor import make_fx
 
 aten = torch.ops.aten
 CASES = [  # (transposed, stride, padding, dilation, groups, kernel, in, out)
@@ -35,3 +36,42 @@ def test_convolution_backward_matches_torch(case, rng):
             torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-4, msg=name)
         else:
             assert a is None
+
+
+@pytest.mark.parametrize("slope", [0.2, 0.01])
+@pytest.mark.parametrize("self_is_result", [False, True])
+def test_leaky_relu_backward_matches_torch(slope, self_is_result, rng):
+    x = torch.from_numpy(rng.normal(size=(2, 5, 7, 7))).float()
+    x[0, 0, 0, :3] = 0.0  # the kink: the core op's slope there, not 1
+    g = torch.from_numpy(rng.normal(size=x.shape)).float()
+    at = torch.nn.functional.leaky_relu(x, slope) if self_is_result else x
+    want = aten.leaky_relu_backward.default(g, at, slope, self_is_result)
+    torch.testing.assert_close(leaky_relu_backward(g, at, slope, self_is_result), want, rtol=1e-6, atol=1e-7)
+
+
+@pytest.mark.parametrize("dim, keepdim", [([1], True), ([1], False), ([-3], True), ([2, 3], False), ([0], True)])
+def test_channel_sum_matches_torch_sum(dim, keepdim, rng):
+    x = torch.from_numpy(rng.normal(size=(1, 6, 5, 4))).float()
+    got = channel_sum(x, dim, keepdim)
+    if dim in ([1], [-3]):
+        torch.testing.assert_close(got, x.sum(dim=dim, keepdim=keepdim), rtol=1e-5, atol=1e-5)
+    else:
+        assert got is NotImplemented  # the core op
+
+
+def test_traced_gradient_of_a_modulated_layer_matches_autograd(rng):
+    """Both decompositions in a traced gradient: noise added over the channels, a leaky ReLU."""
+    x = torch.from_numpy(rng.normal(size=(1, 4, 6, 6))).float()
+    noise = torch.from_numpy(rng.normal(size=(1, 1, 6, 6))).float()
+
+    def loss(x, noise):
+        return (torch.nn.functional.leaky_relu(x * 1.5 + 0.3 * noise, 0.2) ** 2).sum()
+
+    def grads(x, noise):
+        return torch.func.grad(loss, argnums=(0, 1))(x, noise)
+
+    gm = make_fx(grads, decomposition_table=gradient_decompositions())(x, noise)
+    ops = {str(n.target) for n in gm.graph.nodes if n.op == "call_function"}
+    assert not any("leaky_relu_backward" in o or "where" in o for o in ops)
+    for a, b in zip(gm(x, noise), grads(x, noise)):
+        torch.testing.assert_close(a, b, rtol=1e-5, atol=1e-5)
