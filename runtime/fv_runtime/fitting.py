@@ -334,21 +334,26 @@ class Fitter:
         depth = ((points[:, 2] - self.lm_depth_offset * iod) * crop.scale).astype(np.float32)
         return target, depth, crop.camera(self.camera(width, height))
 
-    def fit_base(self, view: PhotoView, progress: Progress | None = None) -> tuple[dict[str, np.ndarray], list]:
+    def fit_base(self, view: PhotoView, progress: Progress | None = None,
+                 identity: dict[str, np.ndarray] | None = None) -> tuple[dict[str, np.ndarray], list]:
         """Phase 1 on one view: the landmark stage, then the photometric stage (where the config
         has steps). Returns the parameters (``shape``, ``exp``, ``pose``, ``tex``, ``light``;
-        float32) and the stages' reports (their seconds also go to ``view.timings``)."""
+        float32) and the stages' reports (their seconds also go to ``view.timings``).
+
+        ``identity``: ``shape [n_shape]`` and ``tex [n_tex]`` held at these values (the joint
+        stage's refit of each photo's expression, pose and light, :mod:`fv_runtime.multi_view`)."""
         d = self.model.dims
-        params = {"shape": np.zeros(d["shape"], np.float32), "exp": np.zeros(d["exp"], np.float32),
-                  "pose": self._initial_pose(view.target, view.camera)}
+        held = () if identity is None else ("shape", "tex")
+        params = {"shape": np.zeros(d["shape"], np.float32) if identity is None else identity["shape"].copy(),
+                  "exp": np.zeros(d["exp"], np.float32), "pose": self._initial_pose(view.target, view.camera)}
         stages = []
-        report, _ = self._landmark_stage(params, view.target, view.depth, view.camera, progress)
+        report, _ = self._landmark_stage(params, view.target, view.depth, view.camera, progress, held)
         stages.append(report)
         view.timings[report.name] = report.seconds
-        params["tex"] = np.zeros(d["tex"], np.float32)
+        params["tex"] = np.zeros(d["tex"], np.float32) if identity is None else identity["tex"].copy()
         params["light"] = ambient_light(1.0)
         if self.config.photo_iterations:
-            report, _ = self._photo_stage(params, view.crop, view.target, view.depth, view.camera, progress)
+            report, _ = self._photo_stage(params, view.crop, view.target, view.depth, view.camera, progress, held)
             stages.append(report)
             view.timings[report.name] = report.seconds
         return params, stages
@@ -458,7 +463,7 @@ class Fitter:
             Names.FIT_LANDMARKS, {**feeds, "shape": p["shape"], "exp": p["exp"], "pose": p["pose"]})
         return float(loss), {"shape": g_shape, "exp": g_exp, "pose": g_pose}, lm2d
 
-    def _landmark_stage(self, params, target, depth, cam, progress):
+    def _landmark_stage(self, params, target, depth, cam, progress, held=()):
         c = self.config
         feeds = self.landmark_feeds(target, depth, cam)
         names = ("shape", "exp", "pose")
@@ -469,7 +474,9 @@ class Fitter:
 
         sub = {k: params[k] for k in names}
         return run_stage(Names.FIT_LANDMARKS, step, sub, self._lr(names), c.landmark_iterations,
-                         c.divergence_factor, lambda it: ("shape", "exp") if it < c.rigid_iterations else (), progress)
+                         c.divergence_factor,
+                         lambda it: ("shape", "exp") if it < c.rigid_iterations else tuple(k for k in held if k in sub),
+                         progress)
 
     def _photo_mask(self, crop: WorkCrop, target: np.ndarray) -> np.ndarray:
         """``[R, R] bool``: inside the detected face outline and the photo."""
@@ -522,7 +529,7 @@ class Fitter:
         out = self.backend(Names.FIT_PHOTO, {**feeds, **{k: p[k] for k in self.PHOTO_PARAMS}})
         return float(out[0]), dict(zip(self.PHOTO_PARAMS, out[1:6])), out[7]
 
-    def _photo_stage(self, params, crop, target, depth, cam, progress):
+    def _photo_stage(self, params, crop, target, depth, cam, progress, held=()):
         c = self.config
         face_mask = self._photo_mask(crop, target)
         self._init_light(params, crop, face_mask, cam)
@@ -536,7 +543,7 @@ class Fitter:
 
         sub = {k: params[k] for k in names}
         return run_stage(Names.FIT_PHOTO, step, sub, self._lr(names), c.photo_iterations, c.divergence_factor,
-                         progress=progress)
+                         lambda it: held, progress=progress)
 
 
 def fit(image: LoadedImage | str | Path | np.ndarray, bundle: Bundle | Path | str | None = None,

@@ -92,6 +92,10 @@ class JointConfig:
         mask_grow: the photometric joint stage's pixels lie inside the detected face outline
             scaled by ``1 + mask_grow`` about its centre (0: the outline, as the single-photo
             fit; more takes in the jaw line and cheeks, where the mesh's outline meets the photo's).
+        refit_rounds: after the joint stage, fit each photo's expression, pose and light again
+            by phase 1 with the joint ``shape`` and ``tex`` held (the phase-1 starts were fitted to
+            each photo's own shape), then run the joint stage again from them; this many times
+            (0: none). Needs ``photometric``. Measured without a gain (docs/multi_view.md).
         render_size, max_pixels: the photometric joint stage's crop side and pixel budget
             (``None``: the fit config's); the landmark weights are scaled by the square of the
             fit's crop side over this one (landmark errors are in crop pixels).
@@ -111,6 +115,7 @@ class JointConfig:
     robust_views: bool = False
     w_contour: float = 0.0
     mask_grow: float = 0.15
+    refit_rounds: int = 0
     render_size: int | None = None
     max_pixels: int | None = None
 
@@ -119,6 +124,8 @@ class JointConfig:
             raise ConfigError(f"joint iterations must be an integer in [0, 100000], got {self.iterations!r}")
         if not isinstance(self.light_warmup, int) or isinstance(self.light_warmup, bool) or not 0 <= self.light_warmup <= 100000:
             raise ConfigError(f"joint light-warmup must be an integer in [0, 100000], got {self.light_warmup!r}")
+        if not isinstance(self.refit_rounds, int) or isinstance(self.refit_rounds, bool) or not 0 <= self.refit_rounds <= 10:
+            raise ConfigError(f"joint refit-rounds must be an integer in [0, 10], got {self.refit_rounds!r}")
         for name in ("photometric", "robust_views"):
             if not isinstance(getattr(self, name), bool):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be true or false, got {getattr(self, name)!r}")
@@ -396,6 +403,8 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     unknown = set(hold) - {"shape", "tex", "exp", "pose", "light"}
     if unknown:
         raise ConfigError(f"joint stage: cannot hold {sorted(unknown)} (shape, tex, exp, pose, light)")
+    if hold and config.refit_rounds:
+        raise ConfigError("joint stage: refit rounds fit the held factors again; hold nothing with them")
     photometric = config.photometric
     shared_names = ("shape", "tex") if photometric else ("shape",)
     own_names = ("exp", "pose", "light") if photometric else ("exp", "pose")
@@ -470,6 +479,18 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     if config.iterations:
         joint, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
                                frozen=lambda it: warm if it < config.light_warmup else held, progress=progress)
+        for _ in range(config.refit_rounds if photometric else 0):
+            identity = {"shape": sub["shape"], "tex": sub["tex"]}
+            for k, view in enumerate(views):
+                refit, _ = runner.fit_base(view, identity=identity)
+                for name in own_names:
+                    sub[f"{name}/{k}"][...] = refit[name]
+            again, aux = run_stage(JOINT_STAGE, step, sub, lr, config.iterations, fitter.config.divergence_factor,
+                                   frozen=lambda it: held, progress=progress)
+            joint = replace(again, iterations=joint.iterations + again.iterations, loss_start=joint.loss_start,
+                            seconds=joint.seconds + again.seconds, history=joint.history + again.history,
+                            stopped=joint.stopped or again.stopped,
+                            best_step=again.best_step + joint.iterations if again.best_step >= 0 else -1)
         view_losses["end"] = list(aux[0]) if aux else []
     else:
         joint = StageReport(name=JOINT_STAGE, iterations=0, loss_start=float("nan"), loss_end=float("nan"), seconds=0.0)

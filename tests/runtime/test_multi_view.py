@@ -288,6 +288,21 @@ def test_joint_stage_hold_keeps_the_held_groups_at_their_start(fitter, person):
         JointConfig(light_warmup=-1)
 
 
+def test_refit_rounds_refit_each_photo_under_the_joint_identity_then_run_the_stage_again(fitter, person):
+    photos = [(img, fitter.find_faces(img)[0]) for img in person[:2]]
+    views, bases, _ = phase_one(fitter, photos)
+    once, _, _ = joint_stage(fitter, views, bases, JointConfig(iterations=4))
+    identity = {"shape": once["shape"], "tex": once["tex"]}
+    refit, stages = fitter.fit_base(views[0], identity=identity)  # phase 1 with the identity held
+    assert np.array_equal(refit["shape"], once["shape"]) and np.array_equal(refit["tex"], once["tex"])
+    assert stages[-1].loss_end < stages[-1].loss_start and not np.array_equal(refit["light"], bases[0]["light"])
+    params, report, _ = joint_stage(fitter, views, bases, JointConfig(iterations=4, refit_rounds=1))
+    assert report.iterations == 8 and len(report.history) == 8 and 0 <= report.best_step < 8
+    assert np.isfinite(params["shape"]).all() and not np.array_equal(params["shape"], once["shape"])
+    with pytest.raises(ConfigError, match="hold nothing"):
+        joint_stage(fitter, views, bases, JointConfig(iterations=2, refit_rounds=1), hold=("pose",))
+
+
 def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
     bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
               "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
@@ -309,7 +324,8 @@ def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, view
     ("lms_scale", -1.0, "joint lms-scale must be"), ("w_exp", -0.5, "joint w-exp must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
-    ("max_pixels", 10.5, "joint max-pixels must be an integer")])
+    ("max_pixels", 10.5, "joint max-pixels must be an integer"),
+    ("refit_rounds", 11, r"joint refit-rounds must be an integer in \[0, 10\]")])
 def test_joint_config_rejects_bad_options(field, value, message):
     with pytest.raises(ConfigError, match=message):
         JointConfig(**{field: value})
