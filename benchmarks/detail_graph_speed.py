@@ -42,7 +42,7 @@ from fv_export.detail_step_graphs import StepConstants, torch_step
 from fv_runtime.bundle import load_bundle
 from fv_runtime.camera import model_to_screen
 from fv_runtime.contract import DetailNames, Names
-from fv_runtime.detail_fit import raster_thread
+from fv_runtime.raster import raster_thread
 from fv_runtime.detail_model import DetailModel
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.raster import rasterize

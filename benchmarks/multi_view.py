@@ -21,7 +21,8 @@ benchmarks/fit_accuracy.py does); the baseline is the bundle's mean face:
 
 The fits are phase 1 (``stages="base"``, the rest of :class:`~fv_runtime.FitConfig` default).
 Also timed: the joint stage's per-view step (rasterize + ``fit_photo``), split into the graph
-call and the rest. Not a test.
+call and the rest, and a step over all the views with and without rasterizing each beside the
+graph of the one before. Not a test.
 """
 
 from __future__ import annotations
@@ -84,14 +85,22 @@ def machine_line(info: dict) -> str:
 
 def time_view_step(fitter: Fitter, result, repeats: int = 5) -> dict:
     """Seconds of one view's joint step: the whole (rasterize, sample, graph) and the
-    ``fit_photo`` call alone, at the joint solution of ``result``'s first photo."""
+    ``fit_photo`` call alone, at the joint solution of ``result``'s first photo; and of a joint
+    step over all its photos, each rasterized in the raster thread beside the graph of the one
+    before (``joint_gradient``'s ``pipeline``, the default) and one after the other, interleaved."""
     from fv_runtime.contract import Names
 
-    fit = result.fitted[0]
-    view = fitter.prepare_view(result.images[result.per_photo.index(fit)],
-                               fitter.find_faces(result.images[result.per_photo.index(fit)])[0])
-    own = {k: fit.params[k] for k in ("exp", "pose", "light")}
+    images = [result.images[result.per_photo.index(fit)] for fit in result.fitted]
+    views = [fitter.prepare_view(img, fitter.find_faces(img)[0]) for img in images]
+    owns = [{k: fit.params[k] for k in ("exp", "pose", "light")} for fit in result.fitted]
     shared = {"shape": result.shape, "tex": result.tex}
+    steps = {True: [], False: []}
+    for _ in range(2 * repeats):
+        for pipeline in steps:
+            t = time.perf_counter()
+            joint_gradient(fitter, views, shared, owns, pipeline=pipeline)
+            steps[pipeline].append(time.perf_counter() - t)
+    view, own = views[0], owns[0]
     graph_s = []
     inner = fitter.backend
 
@@ -110,7 +119,8 @@ def time_view_step(fitter: Fitter, result, repeats: int = 5) -> dict:
         whole = (time.perf_counter() - t) / repeats
     finally:
         fitter.backend = inner
-    return {"view_step_s": whole, "fit_photo_call_s": float(np.median(graph_s))}
+    return {"view_step_s": whole, "fit_photo_call_s": float(np.median(graph_s)), "views": len(views),
+            "all_views_step_s": float(np.median(steps[True])), "all_views_step_sequential_s": float(np.median(steps[False]))}
 
 
 def main() -> None:
@@ -196,6 +206,9 @@ def main() -> None:
     if timing:
         print(f"one view's joint step: {timing['view_step_s'] * 1000:.1f} ms, of which the fit_photo graph call "
               f"{timing['fit_photo_call_s'] * 1000:.1f} ms")
+        print(f"a joint step of all {timing['views']} views: {timing['all_views_step_s'] * 1000:.1f} ms (each view "
+              f"rasterized beside the graph before it), {timing['all_views_step_sequential_s'] * 1000:.1f} ms one after "
+              f"the other ({timing['all_views_step_sequential_s'] / timing['all_views_step_s']:.2f}x)")
     if args.out is not None:
         payload = {"machine": info, "options": {k: str(v) if isinstance(v, Path) else v for k, v in vars(args).items()},
                    "summary": summary, "ratios": ratios, "timing": timing, "people": records}

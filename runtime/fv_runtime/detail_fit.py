@@ -32,8 +32,6 @@ step's mesh only. Measured in docs/detail_model.md.
 
 from __future__ import annotations
 
-import os
-import threading
 from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
@@ -44,7 +42,7 @@ import numpy as np
 from .camera import model_to_screen
 from .detail_model import DetailModel, Latent
 from .fit_result import StageReport
-from .raster import rasterize
+from .raster import raster_thread, rasterize
 
 GRID_LANDMARK_EPS = 1e-9
 
@@ -117,22 +115,6 @@ def grid_landmarks(details: DetailModel, triangles: np.ndarray, tri_uv: np.ndarr
             f = inside[0]
             corners[k], bary[k], found[k] = layout.triangles[f], (l0[f], l1[f], l2[f]), True
     return corners, bary, found
-
-
-_raster_pool: dict[int, ThreadPoolExecutor] = {}  # by process id: a forked child has not its parent's thread
-_raster_pool_lock = threading.Lock()
-
-
-def raster_thread() -> ThreadPoolExecutor:
-    """The process's one thread that rasterizes the fused steps' meshes, made on first use and
-    kept, with its EGL context, for every fit (a thread and a context per fitter would be
-    made again for each)."""
-    with _raster_pool_lock:
-        pid = os.getpid()
-        if pid not in _raster_pool:
-            _raster_pool.clear()
-            _raster_pool[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fv-detail-raster")
-        return _raster_pool[pid]
 
 
 class LaggedPixels:

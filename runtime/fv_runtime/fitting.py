@@ -510,24 +510,34 @@ class Fitter:
                 "w_exp": np.array(c.w_exp, np.float32),
                 "w_tex": np.array(c.w_tex if w_tex is None else w_tex, np.float32)}
 
-    def photo_gradient(self, const: dict[str, np.ndarray], crop: WorkCrop, face_mask: np.ndarray,
-                       p: dict[str, np.ndarray], rng: np.random.Generator, what: str = "the mesh"
-                       ) -> tuple[float, dict[str, np.ndarray], np.ndarray]:
-        """``fit_photo`` at ``p`` (:data:`PHOTO_PARAMS`) on one view: rasterizes the mesh, samples
-        up to ``max_pixels`` covered pixels inside ``face_mask`` (raises :class:`StageStop` for
-        too few) and runs the graph with ``const`` (:meth:`photo_feeds`). Returns ``(loss,
-        {name: gradient}, landmarks_2d [468, 2])``."""
+    def photo_pixels(self, cam: np.ndarray, crop: WorkCrop, face_mask: np.ndarray, p: dict[str, np.ndarray],
+                     rng: np.random.Generator, what: str = "the mesh") -> dict[str, np.ndarray]:
+        """The per-step pixel feeds of ``fit_photo`` at ``p`` on one view (crop camera ``cam
+        [3]``): rasterizes the mesh and samples up to ``max_pixels`` covered pixels inside
+        ``face_mask`` (raises :class:`StageStop` for too few): ``pixel_xy [p, 2]``, ``pixel_tri
+        [p]``, ``pixel_rgb [p, 3]``, ``pixel_weight [p]``."""
         c = self.config
         size = c.render_size
-        cam = const["camera"]
         verts = self.model.evaluate(p["shape"], p["exp"]).vertices
         tri_id = rasterize(model_to_screen(verts, p["pose"], cam), self.model.triangles, size, size, impl=c.impl).tri_id
         ii, jj = covered_pixels(tri_id, face_mask, c.max_pixels, rng, what)
-        feeds = {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
-                 "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
-                 "pixel_weight": np.ones(len(ii), np.float32), **const}
-        out = self.backend(Names.FIT_PHOTO, {**feeds, **{k: p[k] for k in self.PHOTO_PARAMS}})
+        return {"pixel_xy": np.stack([jj + 0.5, ii + 0.5], 1).astype(np.float32),
+                "pixel_tri": tri_id[ii, jj].astype(np.int32), "pixel_rgb": crop.rgb[ii, jj],
+                "pixel_weight": np.ones(len(ii), np.float32)}
+
+    def photo_run(self, const: dict[str, np.ndarray], pixels: dict[str, np.ndarray], p: dict[str, np.ndarray]
+                  ) -> tuple[float, dict[str, np.ndarray], np.ndarray]:
+        """``fit_photo`` at ``p`` (:data:`PHOTO_PARAMS`) over ``pixels`` (:meth:`photo_pixels`) with
+        ``const`` (:meth:`photo_feeds`): ``(loss, {name: gradient}, landmarks_2d [468, 2])``."""
+        out = self.backend(Names.FIT_PHOTO, {**pixels, **const, **{k: p[k] for k in self.PHOTO_PARAMS}})
         return float(out[0]), dict(zip(self.PHOTO_PARAMS, out[1:6])), out[7]
+
+    def photo_gradient(self, const: dict[str, np.ndarray], crop: WorkCrop, face_mask: np.ndarray,
+                       p: dict[str, np.ndarray], rng: np.random.Generator, what: str = "the mesh"
+                       ) -> tuple[float, dict[str, np.ndarray], np.ndarray]:
+        """``fit_photo`` at ``p`` on one view: :meth:`photo_pixels` (the camera from ``const``),
+        then :meth:`photo_run`."""
+        return self.photo_run(const, self.photo_pixels(const["camera"], crop, face_mask, p, rng, what), p)
 
     def _photo_stage(self, params, crop, target, depth, cam, progress, held=()):
         c = self.config

@@ -37,6 +37,7 @@ from .detect import FACE_OVAL, FaceLandmarks, NoFaceError
 from .fit_result import FitResult, StageReport
 from .fitting import Fitter, PhotoView, Progress, run_stage
 from .image_io import ImageError, LoadedImage, load_image
+from .raster import raster_thread
 from .render import vertex_normals
 
 log = logging.getLogger(__name__)
@@ -226,7 +227,7 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
                    photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None,
                    lm_weights: Sequence[np.ndarray] | None = None, lms_scale: float = 1.0,
                    data_weights: Sequence[float] | None = None, w_exp: float | None = None,
-                   w_light2: float = 0.0
+                   w_light2: float = 0.0, pipeline: bool = True
                    ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
     """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
 
@@ -247,6 +248,9 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
             config's; each view has its own expression, so it is not shared out).
         w_light2: with ``photometric``, ``w_light2 |light_k[band 2]|^2`` is added to every view's
             loss (:data:`LIGHT_BAND2`; computed here, not in the graph).
+        pipeline: with ``photometric`` and several views, rasterize the next view's mesh in the
+            process's raster thread (:func:`fv_runtime.raster.raster_thread`) while this view's
+            graph runs; the same numbers as one view after the other (tested).
 
     Returns:
         ``(loss, shared gradients, per-view gradients, per-view losses)``; the shared gradients
@@ -261,8 +265,17 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
     total, losses = 0.0, []
     g_shared = {k: np.zeros_like(v, dtype=np.float32) for k, v in shared.items()}
     g_views = []
+    params = [{**shared, **own} for own in per_view]
+
+    def pixels(k):  # view k's rasterization and pixel sample at its parameters
+        view = views[k]
+        return fitter.photo_pixels(view.camera, view.crop, view.face_mask, params[k], rngs[k],
+                                   what=f"the mesh in {view.image.name}")
+
+    pool = raster_thread() if photometric and pipeline and n > 1 else None
+    pending = pool.submit(pixels, 0) if pool is not None else None
     for k, (view, own) in enumerate(zip(views, per_view)):
-        p = {**shared, **own}
+        p = params[k]
         if photometric:
             feeds = fitter.photo_feeds(view.target, view.depth, view.camera, w_shape=ws, w_tex=wt)
         else:
@@ -277,8 +290,12 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
         if lm_weights is not None:
             feeds["lm_weight"] = np.asarray(lm_weights[k], np.float32)
         if photometric:
-            loss, grads, _ = fitter.photo_gradient(feeds, view.crop, view.face_mask, p, rngs[k],
-                                                   what=f"the mesh in {view.image.name}")
+            if pending is not None:
+                px = pending.result()  # raises the view's StageStop, in the views' order
+                pending = pool.submit(pixels, k + 1) if k + 1 < n else None
+            else:
+                px = pixels(k)
+            loss, grads, _ = fitter.photo_run(feeds, px, p)
         else:
             loss, grads, _ = fitter.landmark_gradient(feeds, p)
         if photometric and w_light2:

@@ -20,7 +20,9 @@ Conventions shared by every function here:
 from __future__ import annotations
 
 import logging
+import os
 import threading
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -112,6 +114,22 @@ def depth_range(screen: np.ndarray, triangles: np.ndarray) -> tuple[float, float
 _ctx_failed = False
 _ctx_error = [""]
 _warned = False
+_raster_pool: dict[int, ThreadPoolExecutor] = {}  # by process id: a forked child has not its parent's thread
+_raster_pool_lock = threading.Lock()
+
+
+def raster_thread() -> ThreadPoolExecutor:
+    """The process's one thread that rasterizes beside a graph run (phases 2-3's fused steps, the
+    joint stage's views), made on first use and kept, with its EGL context, for every fit (a
+    thread and a context per fitter would be made again for each)."""
+    with _raster_pool_lock:
+        pid = os.getpid()
+        if pid not in _raster_pool:
+            _raster_pool.clear()
+            _raster_pool[pid] = ThreadPoolExecutor(max_workers=1, thread_name_prefix="fv-raster")
+        return _raster_pool[pid]
+
+
 _local = threading.local()  # this thread's context (.ctx) and the GL objects made in it (.cache)
 
 

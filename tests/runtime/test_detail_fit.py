@@ -260,7 +260,7 @@ def test_lagged_pixels_order_and_a_stop_at_the_step_that_would_use_them(thread):
 
 
 def _submit_in_child(queue):
-    from fv_runtime.detail_fit import raster_thread
+    from fv_runtime.raster import raster_thread
 
     queue.put(raster_thread().submit(lambda: 7).result(timeout=20))
 
@@ -268,7 +268,7 @@ def _submit_in_child(queue):
 def test_the_raster_thread_is_one_per_process_and_works_in_a_forked_child():
     import multiprocessing
 
-    from fv_runtime.detail_fit import raster_thread
+    from fv_runtime.raster import raster_thread
 
     assert raster_thread() is raster_thread() and raster_thread().submit(lambda: 5).result() == 5
     ctx = multiprocessing.get_context("fork")

@@ -15,7 +15,7 @@ from fv_runtime.cli import main
 from fv_runtime.config import ConfigError
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fit_result import FitResult
-from fv_runtime.fitting import Fitter, OnnxBackend
+from fv_runtime.fitting import Fitter, OnnxBackend, StageStop
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.detect import FACE_OVAL
 from fv_runtime.multi_view import (JOINT_STAGE, LIGHT_BAND2, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
@@ -136,6 +136,29 @@ def test_joint_gradient_is_the_autograd_of_the_summed_loss_with_each_regulariser
         for name, g in got.items():
             want = p[name].grad.numpy()
             np.testing.assert_allclose(g, want, rtol=2e-3, atol=2e-3 * np.abs(want).max(), err_msg=name)
+
+
+def test_pipelined_views_give_the_numbers_of_one_view_after_the_other(fitter, views, rng):
+    shared, per_view = _random_point(fitter, views, rng)
+    seed = int(rng.integers(1 << 30))
+    runs = []
+    for pipeline in (True, False, True):  # twice pipelined: the raster thread keeps no state between calls
+        rngs = [np.random.default_rng(seed + k) for k in range(len(views))]
+        runs.append(joint_gradient(fitter, views, shared, per_view, rngs, pipeline=pipeline))
+    for run in runs[1:]:
+        assert run[0] == runs[0][0] and run[3] == runs[0][3]
+        for name in run[1]:
+            np.testing.assert_array_equal(run[1][name], runs[0][1][name])
+        for got, want in zip(run[2], runs[0][2]):
+            for name in got:
+                np.testing.assert_array_equal(got[name], want[name])
+
+
+def test_a_view_covering_too_few_pixels_stops_the_pipelined_gradient_in_the_views_order(fitter, views, rng):
+    shared, per_view = _random_point(fitter, views, rng)
+    tiny = [dataclasses.replace(view, face_mask=np.zeros_like(view.face_mask)) if k == 1 else view for k, view in enumerate(views)]
+    with pytest.raises(StageStop, match=tiny[1].image.name):
+        joint_gradient(fitter, tiny, shared, per_view)
 
 
 def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_face(fitter, person, views):
