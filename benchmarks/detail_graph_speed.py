@@ -21,7 +21,7 @@ copy of the bundle with other step graphs (for example the default bundle of an 
 Three more rows time the fused graph on one onnxruntime thread instead of the machine's cores,
 and a step as the runtime runs it, the fused graph with the rasterization of a mesh at the fit's
 ``render_size`` after it (inline) or beside it in the raster thread
-(``FitConfig.detail_raster_thread``, the default: :func:`fv_runtime.detail_fit.raster_thread`).
+(``FitConfig.detail_raster_thread``, the default: :func:`fv_runtime.raster.raster_thread`).
 Not a test.
 """
 
