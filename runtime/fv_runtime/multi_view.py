@@ -97,6 +97,11 @@ class JointConfig:
             by phase 1 with the joint ``shape`` and ``tex`` held (the phase-1 starts were fitted to
             each photo's own shape), then run the joint stage again from them; this many times
             (0: none). Needs ``photometric``. Measured without a gain (docs/multi_view.md).
+        light_solve_every: with ``photometric``, every this many steps (from the first) each
+            photo's light is set to its least-squares optimum for the current shape, expression,
+            pose and albedo over the covered pixels (:func:`solve_light`: the rendered colour is
+            linear in the light), before the step's gradients (0: Adam alone moves the lights).
+            Measured without a gain (docs/multi_view.md).
         render_size, max_pixels: the photometric joint stage's crop side and pixel budget
             (``None``: the fit config's); the landmark weights are scaled by the square of the
             fit's crop side over this one (landmark errors are in crop pixels).
@@ -117,6 +122,7 @@ class JointConfig:
     w_contour: float = 0.0
     mask_grow: float = 0.15
     refit_rounds: int = 0
+    light_solve_every: int = 0
     render_size: int | None = None
     max_pixels: int | None = None
 
@@ -125,6 +131,9 @@ class JointConfig:
             raise ConfigError(f"joint iterations must be an integer in [0, 100000], got {self.iterations!r}")
         if not isinstance(self.light_warmup, int) or isinstance(self.light_warmup, bool) or not 0 <= self.light_warmup <= 100000:
             raise ConfigError(f"joint light-warmup must be an integer in [0, 100000], got {self.light_warmup!r}")
+        if not isinstance(self.light_solve_every, int) or isinstance(self.light_solve_every, bool) or not (
+                0 <= self.light_solve_every <= 100000):
+            raise ConfigError(f"joint light-solve-every must be an integer in [0, 100000], got {self.light_solve_every!r}")
         if not isinstance(self.refit_rounds, int) or isinstance(self.refit_rounds, bool) or not 0 <= self.refit_rounds <= 10:
             raise ConfigError(f"joint refit-rounds must be an integer in [0, 10], got {self.refit_rounds!r}")
         for name in ("photometric", "robust_views"):
@@ -312,6 +321,40 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
     return total, g_shared, g_views, losses
 
 
+def solve_light(fitter: Fitter, view: PhotoView, shape: np.ndarray, exp: np.ndarray, tex: np.ndarray,
+                pose: np.ndarray) -> np.ndarray | None:
+    """``[27] float32``: the light that minimises the photometric term of ``view`` (the squared
+    RGB error over the covered pixels inside ``view.face_mask``) for the mesh of ``shape``,
+    ``exp``, ``tex`` under ``pose``, shaded as the ``fit_photo`` graph shades it (albedo and
+    normal interpolated perspective-correctly, the normal renormalised, order-2 SH per channel);
+    ``None`` where fewer than 100 pixels are covered."""
+    from .camera import model_to_camera, model_to_screen
+    from .raster import barycentrics, rasterize
+    from .sh import sh_basis
+
+    size = fitter.config.render_size
+    face = fitter.model.evaluate(shape, exp, tex)
+    tris = fitter.model.triangles
+    screen = model_to_screen(face.vertices, pose, view.camera)
+    tri_id = rasterize(screen, tris, size, size, impl=fitter.config.impl).tri_id
+    inside = (tri_id >= 0) & view.face_mask
+    if inside.sum() < 100:
+        return None
+    bary = barycentrics(screen, tris, tri_id)[inside]  # [p, 3]
+    corners = tris[tri_id[inside]]  # [p, 3]
+    normals = vertex_normals(model_to_camera(face.vertices, pose), tris)
+    n = np.einsum("pk,pkc->pc", bary, normals[corners])
+    n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    albedo = np.einsum("pk,pkc->pc", bary, face.colours[corners])
+    basis = sh_basis(n)  # [p, 9]
+    rgb = view.crop.rgb[inside].astype(np.float64)
+    light = np.zeros((3, 9))
+    for c in range(3):
+        a = albedo[:, c:c + 1] * basis
+        light[c] = np.linalg.lstsq(a.T @ a + 1e-6 * np.eye(9), a.T @ rgb[:, c], rcond=None)[0]
+    return light.reshape(-1).astype(np.float32)
+
+
 def grown_face_mask(view: PhotoView, grow: float) -> np.ndarray:
     """``[R, R] bool``: the crop pixels of ``view`` inside its detected face outline (the convex
     hull of the face-oval landmarks) scaled by ``1 + grow`` about the outline's centroid, and
@@ -467,6 +510,11 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         return ((1 - t) * config.lms_scale + t * config.lms_final) * px_scale
 
     def step(p, it):
+        if photometric and config.light_solve_every and it % config.light_solve_every == 0 and "light" not in hold:
+            for k, view in enumerate(views):
+                light = solve_light(runner, view, p["shape"], p[f"exp/{k}"], p["tex"], p[f"pose/{k}"])
+                if light is not None:
+                    p[f"light/{k}"][...] = light
         shared = {name: p[name] for name in shared_names}
         own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
         loss, g_shared, g_views, losses = joint_gradient(runner, views, shared, own, rngs, photometric,

@@ -19,7 +19,7 @@ from fv_runtime.fitting import Fitter, OnnxBackend, StageStop
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.detect import FACE_OVAL
 from fv_runtime.multi_view import (JOINT_STAGE, LIGHT_BAND2, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
-                                   grown_face_mask, joint_gradient, joint_stage, oval_weights, phase_one)
+                                   grown_face_mask, joint_gradient, joint_stage, oval_weights, phase_one, solve_light)
 from fv_training.models.landmark_embedding import render_view
 
 CONFIG = FitConfig(stages="base", landmark_iterations=30, rigid_iterations=10, photo_iterations=4, render_size=64)
@@ -326,6 +326,27 @@ def test_refit_rounds_refit_each_photo_under_the_joint_identity_then_run_the_sta
         joint_stage(fitter, views, bases, JointConfig(iterations=2, refit_rounds=1), hold=("pose",))
 
 
+def test_solve_light_is_the_photometric_optimum_of_the_graph(fitter, person):
+    photos = [(img, fitter.find_faces(img)[0]) for img in person[:1]]
+    views, bases, _ = phase_one(fitter, photos)
+    view, base = views[0], bases[0]
+    light = solve_light(fitter, view, base["shape"], base["exp"], base["tex"], base["pose"])
+    const = fitter.photo_feeds(view.target, view.depth, view.camera)
+    for name in ("w_lms", "w_depth", "w_shape", "w_tex", "w_exp"):  # the photometric term alone
+        const[name] = np.zeros((), np.float32)
+    got = {}
+    for name, value in (("phase 1", base["light"]), ("solved", light)):
+        p = {**base, "light": value}
+        pixels = fitter.photo_pixels(view.camera, view.crop, view.face_mask, p, np.random.default_rng(0))
+        got[name] = fitter.photo_run(const, pixels, p)
+    assert got["solved"][0] < got["phase 1"][0]
+    assert np.abs(got["solved"][1]["light"]).max() < 0.05 * np.abs(got["phase 1"][1]["light"]).max()
+    empty = dataclasses.replace(view, face_mask=np.zeros_like(view.face_mask))
+    assert solve_light(fitter, empty, base["shape"], base["exp"], base["tex"], base["pose"]) is None
+    params, report, _ = joint_stage(fitter, views, bases, JointConfig(iterations=3, light_solve_every=2))
+    assert report.iterations == 3 and np.isfinite(params["light/0"]).all()
+
+
 def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
     bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
               "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
@@ -348,7 +369,8 @@ def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, view
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
     ("max_pixels", 10.5, "joint max-pixels must be an integer"),
-    ("refit_rounds", 11, r"joint refit-rounds must be an integer in \[0, 10\]")])
+    ("refit_rounds", 11, r"joint refit-rounds must be an integer in \[0, 10\]"),
+    ("light_solve_every", -1, "joint light-solve-every must be an integer")])
 def test_joint_config_rejects_bad_options(field, value, message):
     with pytest.raises(ConfigError, match=message):
         JointConfig(**{field: value})
