@@ -31,14 +31,15 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .camera import euler_to_matrix
+from .camera import euler_to_matrix, model_to_camera, model_to_screen
 from .config import ConfigError
 from .detect import FACE_OVAL, FaceLandmarks, NoFaceError
 from .fit_result import FitResult, StageReport
 from .fitting import Fitter, PhotoView, Progress, run_stage
 from .image_io import ImageError, LoadedImage, load_image
-from .raster import raster_thread
+from .raster import barycentrics, raster_thread, rasterize
 from .render import vertex_normals
+from .sh import sh_basis
 
 log = logging.getLogger(__name__)
 
@@ -328,10 +329,6 @@ def solve_light(fitter: Fitter, view: PhotoView, shape: np.ndarray, exp: np.ndar
     ``exp``, ``tex`` under ``pose``, shaded as the ``fit_photo`` graph shades it (albedo and
     normal interpolated perspective-correctly, the normal renormalised, order-2 SH per channel);
     ``None`` where fewer than 100 pixels are covered."""
-    from .camera import model_to_camera, model_to_screen
-    from .raster import barycentrics, rasterize
-    from .sh import sh_basis
-
     size = fitter.config.render_size
     face = fitter.model.evaluate(shape, exp, tex)
     tris = fitter.model.triangles
