@@ -86,6 +86,9 @@ class JointConfig:
             landmark and the ray to the camera under the view's phase-1 pose, ``c0`` the same for
             the unrotated face (MediaPipe puts them on the visible outline, which at large yaw is
             not the surface point they stand for); 0 keeps the embedding's weights.
+        oval_scale: with ``photometric``, the face-oval landmarks' weights of every view are
+            multiplied by this (1: as the embedding weighs them; 0: the outline left to the
+            photometric term and the inner landmarks). Measured without a gain (docs/multi_view.md).
         robust_views: weight each view's data terms by ``min(1, median / loss)`` of the views'
             phase-1 losses (a badly fitted photo counts less).
         w_contour: weight of the occluding-contour term of every view (:mod:`fv_runtime.contour`:
@@ -119,6 +122,7 @@ class JointConfig:
     lms_scale: float = 0.3
     lms_final: float | None = None
     oval_falloff: float = 0.0
+    oval_scale: float = 1.0
     robust_views: bool = False
     w_contour: float = 0.0
     mask_grow: float = 0.15
@@ -144,7 +148,7 @@ class JointConfig:
             v = getattr(self, name)
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
-        for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "lms_final", "oval_falloff", "mask_grow",
+        for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "lms_final", "oval_falloff", "oval_scale", "mask_grow",
                      "w_contour", "w_light2"):
             v = getattr(self, name)
             if v is None and name in ("w_shape", "w_tex", "w_exp", "lms_final"):
@@ -477,6 +481,10 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
     lm_weights = None
     if config.oval_falloff:
         lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]
+    if photometric and config.oval_scale != 1.0:
+        lm_weights = [np.asarray(w, np.float32).copy() for w in (lm_weights or [fitter.lm_weight] * len(bases))]
+        for w in lm_weights:
+            w[list(FACE_OVAL)] *= np.float32(config.oval_scale)
     # landmark errors are in crop pixels: keep their balance with the photometric term at another crop size
     px_scale = (fitter.config.render_size / runner.config.render_size) ** 2
     lms_scale = (config.lms_scale if photometric else 1.0) * px_scale  # against the photometric term

@@ -347,6 +347,24 @@ def test_solve_light_is_the_photometric_optimum_of_the_graph(fitter, person):
     assert report.iterations == 3 and np.isfinite(params["light/0"]).all()
 
 
+def test_oval_scale_weighs_the_face_oval_landmarks_of_every_view(fitter, views):
+    bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
+              "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
+              "light": np.tile(np.float32([1.13] + [0] * 8), 3)} for v in views[:2]]
+    recorder = Recorder(fitter.bundle)
+    fitter.backend, inner = recorder, fitter.backend
+    try:
+        joint_stage(fitter, views[:2], bases, JointConfig(iterations=1, oval_scale=0.25, mask_grow=0.0))
+    finally:
+        fitter.backend = inner
+    oval = np.zeros(len(fitter.lm_weight), bool)
+    oval[list(FACE_OVAL)] = True
+    assert len(recorder.calls) == 2
+    for _, feeds in recorder.calls:
+        np.testing.assert_allclose(feeds["lm_weight"][oval], 0.25 * np.asarray(fitter.lm_weight)[oval], rtol=1e-6)
+        np.testing.assert_array_equal(feeds["lm_weight"][~oval], np.asarray(fitter.lm_weight)[~oval])
+
+
 def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
     bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
               "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
@@ -370,7 +388,8 @@ def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, view
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
     ("max_pixels", 10.5, "joint max-pixels must be an integer"),
     ("refit_rounds", 11, r"joint refit-rounds must be an integer in \[0, 10\]"),
-    ("light_solve_every", -1, "joint light-solve-every must be an integer")])
+    ("light_solve_every", -1, "joint light-solve-every must be an integer"),
+    ("oval_scale", -0.5, "joint oval-scale must be")])
 def test_joint_config_rejects_bad_options(field, value, message):
     with pytest.raises(ConfigError, match=message):
         JointConfig(**{field: value})
