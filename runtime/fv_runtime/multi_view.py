@@ -64,9 +64,9 @@ class JointConfig:
         w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
             takes the fit config's. The default ``w_shape`` (0.003, against the single-photo
             fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, the
-            defaults ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102; the
-            benchmarks (benchmarks/multi_view.py, identity_views.py) score neither
-            (docs/multi_view.md).
+            defaults ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102, ``w_tex`` 0.1
+            (the fit's is 0.5) on seeds 9100-9108 and 9200-9205; the benchmarks
+            (benchmarks/multi_view.py, identity_views.py) score none of them (docs/multi_view.md).
         w_exp: weight of every view's expression regulariser (``None``: the fit config's).
         w_light2: with ``photometric``, weight of every view's ``|band-2 SH light coefficients|^2``
             (0: none). Measured without a gain (docs/multi_view.md).
@@ -114,7 +114,7 @@ class JointConfig:
     iterations: int = 60
     photometric: bool = True
     w_shape: float | None = 0.003
-    w_tex: float | None = None
+    w_tex: float | None = 0.1
     w_exp: float | None = None
     w_light2: float = 0.0
     lr_scale: float = 1.0

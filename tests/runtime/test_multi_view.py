@@ -182,10 +182,10 @@ def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_f
     start_shared = {k: np.mean([b[k] for b in bases], 0).astype(np.float32) for k in ("shape", "tex")}
     grown = [dataclasses.replace(v, face_mask=grown_face_mask(v, joint.mask_grow)) for v in views]
     start = joint_gradient(fitter, grown, start_shared, [{k: b[k] for k in ("exp", "pose", "light")} for b in bases],
-                           w_shape=joint.w_shape, lms_scale=joint.lms_scale)[0]
+                           w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale)[0]
     end = joint_gradient(fitter, grown, {"shape": result.shape, "tex": result.tex},
                          [{k: f.params[k] for k in ("exp", "pose", "light")} for f in result.fitted],
-                         w_shape=joint.w_shape, lms_scale=joint.lms_scale)[0]
+                         w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale)[0]
     assert np.isclose(start, result.report.joint.loss_start, rtol=1e-4)
     assert end < 0.9 * start, (start, end)
     assert np.isclose(end, result.report.joint.loss_end, rtol=1e-4)
