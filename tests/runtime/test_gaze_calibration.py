@@ -21,7 +21,9 @@ def test_a_known_gain_and_offset_per_eye_and_axis_are_recovered(rng):
     np.testing.assert_allclose(cal.apply(np.full((2, 2), 7.0)), 7.0)  # no pairs yet: the identity
     for a, r in zip(*_pairs(rng, gain, offset, 200)):
         cal.add(a, r)
-    np.testing.assert_allclose(cal.gains, gain, atol=0.08)
+    # the prior's pull to 1 and the ~30 pairs remembered: over 2,000 seeds the largest gain error
+    # was 0.103 (0.9 % of them over 0.08); the identity would be 0.5-2 off
+    np.testing.assert_allclose(cal.gains, gain, atol=0.15)
     np.testing.assert_allclose(cal.offsets, offset, atol=0.6)
     probe = rng.uniform(-10, 10, (2, 2))
     np.testing.assert_allclose(cal.apply(probe), gain * probe + offset, atol=1.2)
