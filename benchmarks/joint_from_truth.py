@@ -48,7 +48,8 @@ from fv_runtime.image_io import as_rgb_image
 from dataclasses import replace
 
 from fv_runtime.camera import euler_to_matrix, model_to_screen
-from fv_runtime.multi_view import grown_face_mask, joint_stage, phase_one
+from fv_runtime.joint_terms import grown_face_mask
+from fv_runtime.multi_view import joint_stage, phase_one
 from fv_runtime.render import render_colours, vertex_normals
 from fv_runtime.sh import shade
 from fv_training.evaluation.face_metric import umeyama

@@ -38,7 +38,8 @@ import numpy as np
 from fv_runtime import FitConfig, Fitter
 from fv_runtime.config import ConfigError
 from fv_runtime.image_io import as_rgb_image
-from fv_runtime.multi_view import JointConfig, SamePersonError, fit_same_person, joint_gradient
+from fv_runtime.joint_terms import joint_gradient
+from fv_runtime.multi_view import JointConfig, SamePersonError, fit_same_person
 from fv_training.evaluation.face_metric import face_error_mm
 from fv_training.models.sampling import deformation_jacobians, expression_weights
 from fv_training.synth.albedo import generate_vertex_albedo

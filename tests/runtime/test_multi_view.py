@@ -18,8 +18,8 @@ from fv_runtime.fit_result import FitResult
 from fv_runtime.fitting import Fitter, OnnxBackend, StageStop
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.detect import FACE_OVAL
-from fv_runtime.multi_view import (JOINT_STAGE, LIGHT_BAND2, JointConfig, PhotoFailure, SamePersonError, fit_same_person,
-                                   grown_face_mask, joint_gradient, joint_stage, oval_weights, phase_one, solve_light)
+from fv_runtime.joint_terms import LIGHT_BAND2, grown_face_mask, joint_gradient, oval_weights, solve_light
+from fv_runtime.multi_view import JOINT_STAGE, JointConfig, PhotoFailure, SamePersonError, fit_same_person, joint_stage, phase_one
 from fv_training.models.landmark_embedding import render_view
 
 CONFIG = FitConfig(stages="base", landmark_iterations=30, rigid_iterations=10, photo_iterations=4, render_size=64)
