@@ -347,16 +347,24 @@ def test_solve_light_is_the_photometric_optimum_of_the_graph(fitter, person):
     assert report.iterations == 3 and np.isfinite(params["light/0"]).all()
 
 
-def test_oval_scale_weighs_the_face_oval_landmarks_of_every_view(fitter, views):
-    bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
-              "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
-              "light": np.tile(np.float32([1.13] + [0] * 8), 3)} for v in views[:2]]
+def _recorded_joint_stage(fitter, views, config):
+    """The joint stage of ``views`` from the mean face at each view's starting pose and an ambient
+    light, its graph calls recorded (:class:`Recorder`)."""
+    d = fitter.model.dims
+    bases = [{"shape": np.zeros(d["shape"], np.float32), "tex": np.zeros(d["tex"], np.float32),
+              "exp": np.zeros(d["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
+              "light": np.tile(np.float32([1.13] + [0] * 8), 3)} for v in views]
     recorder = Recorder(fitter.bundle)
     fitter.backend, inner = recorder, fitter.backend
     try:
-        joint_stage(fitter, views[:2], bases, JointConfig(iterations=1, oval_scale=0.25, mask_grow=0.0))
+        joint_stage(fitter, views, bases, config)
     finally:
         fitter.backend = inner
+    return recorder
+
+
+def test_oval_scale_weighs_the_face_oval_landmarks_of_every_view(fitter, views):
+    recorder = _recorded_joint_stage(fitter, views[:2], JointConfig(iterations=1, oval_scale=0.25, mask_grow=0.0))
     oval = np.zeros(len(fitter.lm_weight), bool)
     oval[list(FACE_OVAL)] = True
     assert len(recorder.calls) == 2
@@ -366,15 +374,8 @@ def test_oval_scale_weighs_the_face_oval_landmarks_of_every_view(fitter, views):
 
 
 def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, views):
-    bases = [{"shape": np.zeros(fitter.model.dims["shape"], np.float32), "tex": np.zeros(fitter.model.dims["tex"], np.float32),
-              "exp": np.zeros(fitter.model.dims["exp"], np.float32), "pose": fitter._initial_pose(v.target, v.camera),
-              "light": np.tile(np.float32([1.13] + [0] * 8), 3)} for v in views[:2]]
-    recorder = Recorder(fitter.bundle)
-    fitter.backend, inner = recorder, fitter.backend
-    try:
-        joint_stage(fitter, views[:2], bases, JointConfig(iterations=3, lms_scale=0.3, lms_final=0.05, mask_grow=0.0))
-    finally:
-        fitter.backend = inner
+    recorder = _recorded_joint_stage(fitter, views[:2], JointConfig(iterations=3, lms_scale=0.3, lms_final=0.05,
+                                                                    mask_grow=0.0))
     w = [float(feeds["w_lms"]) for name, feeds in recorder.calls]
     assert len(w) == 6 and w[0] == w[1] and w[4] == w[5]
     assert np.allclose([w[0], w[2], w[4]], np.array([0.3, 0.175, 0.05]) * CONFIG.w_lms_photo, rtol=1e-5)
