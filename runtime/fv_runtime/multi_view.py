@@ -17,6 +17,8 @@ stage adds the photometric term of every view, whose covered pixels and shading 
 view's pose, with the landmark terms down-weighted (``lms_scale``) and the pixels taken a little
 past the detected face outline (``mask_grow``); an occluding-contour term
 (:mod:`fv_runtime.contour`) is an option. A photo that cannot be read or has no face is reported and left out.
+The per-view terms of the joint stage (the summed loss and its gradients, the grown outline, the
+oval weights, the least-squares light) are in :mod:`fv_runtime.joint_terms`.
 """
 
 from __future__ import annotations
