@@ -179,3 +179,21 @@ def oval_weights(fitter: Fitter, shape: np.ndarray, pose: np.ndarray, falloff: f
     ratio = np.where(c >= c0, 1.0, np.clip(c / np.where(c0 > 1e-3, c0, np.inf), 0.0, 1.0))
     weights[oval] *= (ratio ** falloff).astype(np.float32)
     return weights
+
+
+def debiased_targets(fitter: Fitter, view: PhotoView, exp: np.ndarray, pose: np.ndarray, lean: float,
+                     depth_lean: float) -> tuple[np.ndarray, np.ndarray]:
+    """``view``'s landmark targets with the detector's lean toward the mean face taken out:
+    ``(target [468, 2]``, ``depth [468])`` crop pixels.
+
+    The detector puts a landmark at ``d = t - lean (t - m)`` plus an error of its own (``t``
+    the true face's, ``m`` the mean face's under the same expression ``exp`` and ``pose [6]``,
+    here the view's phase-1 ones), so ``(d - lean m) / (1 - lean)`` is the estimate of ``t``;
+    ``depth_lean`` the same for the relative depths."""
+    points = fitter._landmark_points(fitter.model.evaluate(None, exp).vertices)
+    screen = model_to_screen(points, pose, view.camera)
+    z = screen[:, 2].astype(np.float64)
+    mean_depth = view.camera[0] * (z - z.mean()) / z.mean()
+    target = (view.target - lean * screen[:, :2]) / (1.0 - lean)
+    depth = (view.depth - depth_lean * mean_depth) / (1.0 - depth_lean)
+    return target.astype(np.float32), depth.astype(np.float32)

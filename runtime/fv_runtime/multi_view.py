@@ -37,7 +37,7 @@ from .detect import FACE_OVAL, FaceLandmarks, NoFaceError
 from .fit_result import FitResult, StageReport
 from .fitting import Fitter, PhotoView, Progress, run_stage
 from .image_io import ImageError, LoadedImage, load_image
-from .joint_terms import grown_face_mask, joint_gradient, oval_weights, solve_light
+from .joint_terms import debiased_targets, grown_face_mask, joint_gradient, oval_weights, solve_light
 
 log = logging.getLogger(__name__)
 
@@ -103,6 +103,12 @@ class JointConfig:
             pose and albedo over the covered pixels (:func:`solve_light`: the rendered colour is
             linear in the light), before the step's gradients (0: Adam alone moves the lights).
             Measured without a gain (docs/multi_view.md).
+        lm_lean, depth_lean: the detector's lean toward the mean face, of the 2-D landmarks
+            and of their depths (the share of the true face's offset from the mean face that
+            the detector loses; 0: none): every view's targets are corrected for it at its
+            phase-1 expression and pose (:func:`~fv_runtime.joint_terms.debiased_targets`).
+            The detector's measured lean (benchmarks/landmark_lean.py) is 0.27 and 0.63; taking
+            it out was measured without a gain (docs/multi_view.md).
         render_size, max_pixels: the photometric joint stage's crop side and pixel budget
             (``None``: the fit config's); the landmark weights are scaled by the square of the
             fit's crop side over this one (landmark errors are in crop pixels).
@@ -125,6 +131,8 @@ class JointConfig:
     mask_grow: float = 0.15
     refit_rounds: int = 0
     light_solve_every: int = 0
+    lm_lean: float = 0.0
+    depth_lean: float = 0.0
     render_size: int | None = None
     max_pixels: int | None = None
 
@@ -146,7 +154,7 @@ class JointConfig:
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
         for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "lms_final", "oval_falloff", "oval_scale", "mask_grow",
-                     "w_contour", "w_light2"):
+                     "w_contour", "w_light2", "lm_lean", "depth_lean"):
             v = getattr(self, name)
             if v is None and name in ("w_shape", "w_tex", "w_exp", "lms_final"):
                 continue
@@ -154,6 +162,9 @@ class JointConfig:
                     name == "lr_scale" and v == 0):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be a {'positive' if name == 'lr_scale' else 'non-negative'}"
                                   f" number, got {v!r}")
+        for name in ("lm_lean", "depth_lean"):
+            if getattr(self, name) >= 1:
+                raise ConfigError(f"joint {name.replace('_', '-')} must be below 1, got {getattr(self, name)!r}")
 
     def to_dict(self) -> dict:
         return {f.name: getattr(self, f.name) for f in fields(self)}
@@ -315,6 +326,9 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         views = [runner.prepare_view(view.image, view.face) for view in views]
     if config.mask_grow:
         views = [replace(view, face_mask=grown_face_mask(view, config.mask_grow)) for view in views]
+    if config.lm_lean or config.depth_lean:
+        views = [replace(view, **dict(zip(("target", "depth"), debiased_targets(
+            runner, view, b["exp"], b["pose"], config.lm_lean, config.depth_lean)))) for view, b in zip(views, bases)]
     lm_weights = None
     if config.oval_falloff:
         lm_weights = [oval_weights(fitter, params["shape"], b["pose"], config.oval_falloff) for b in bases]

@@ -11,6 +11,7 @@ import pytest
 import torch
 
 from fv_export.grad_graphs import GEOMETRY_ARRAYS, LANDMARK_ARRAYS, TEXTURE_ARRAYS, landmarks_loss, photometric_loss
+from fv_runtime.camera import model_to_screen
 from fv_runtime.cli import main
 from fv_runtime.config import ConfigError
 from fv_runtime.fit_config import FitConfig
@@ -18,7 +19,7 @@ from fv_runtime.fit_result import FitResult
 from fv_runtime.fitting import Fitter, OnnxBackend, StageStop
 from fv_runtime.image_io import as_rgb_image
 from fv_runtime.detect import FACE_OVAL
-from fv_runtime.joint_terms import LIGHT_BAND2, grown_face_mask, joint_gradient, oval_weights, solve_light
+from fv_runtime.joint_terms import LIGHT_BAND2, debiased_targets, grown_face_mask, joint_gradient, oval_weights, solve_light
 from fv_runtime.multi_view import JOINT_STAGE, JointConfig, PhotoFailure, SamePersonError, fit_same_person, joint_stage, phase_one
 from fv_training.models.landmark_embedding import render_view
 
@@ -383,7 +384,39 @@ def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, view
         JointConfig(lms_final=-0.1)
 
 
+def test_debiased_targets_undo_a_lean_toward_the_mean_face(fitter, views, rng):
+    view = views[0]
+    exp = (0.3 * rng.standard_normal(fitter.model.dims["exp"])).astype(np.float32)
+    pose = fitter._initial_pose(view.target, view.camera)
+    screen = model_to_screen(fitter._landmark_points(fitter.model.evaluate(None, exp).vertices), pose, view.camera)
+    z = screen[:, 2].astype(np.float64)
+    mean_2d, mean_depth = screen[:, :2], view.camera[0] * (z - z.mean()) / z.mean()
+    true_2d = mean_2d + rng.normal(0, 3, mean_2d.shape)  # another face's landmarks
+    true_depth = mean_depth + rng.normal(0, 3, mean_depth.shape)
+    leaning = dataclasses.replace(view, target=(true_2d - 0.3 * (true_2d - mean_2d)).astype(np.float32),
+                                  depth=(true_depth - 0.6 * (true_depth - mean_depth)).astype(np.float32))
+    target, depth = debiased_targets(fitter, leaning, exp, pose, 0.3, 0.6)
+    np.testing.assert_allclose(target, true_2d, atol=2e-3)
+    np.testing.assert_allclose(depth, true_depth, atol=2e-3)
+    same = debiased_targets(fitter, view, exp, pose, 0.0, 0.0)
+    np.testing.assert_allclose(same[0], view.target, atol=1e-5)
+    np.testing.assert_allclose(same[1], view.depth, atol=1e-5)
+
+
+def test_lm_lean_corrects_every_views_targets_at_its_start(fitter, views):
+    recorder = _recorded_joint_stage(fitter, views[:2], JointConfig(iterations=1, lm_lean=0.25, depth_lean=0.1,
+                                                                    mask_grow=0.0))
+    assert len(recorder.calls) == 2
+    for view, (_, feeds) in zip(views, recorder.calls):
+        exp = np.zeros(fitter.model.dims["exp"], np.float32)
+        target, depth = debiased_targets(fitter, view, exp, fitter._initial_pose(view.target, view.camera), 0.25, 0.1)
+        np.testing.assert_allclose(feeds["lm_target"], target, rtol=1e-6)
+        np.testing.assert_allclose(feeds["lm_depth"], depth, rtol=1e-6)
+        assert not np.allclose(feeds["lm_target"], view.target, atol=0.05)
+
+
 @pytest.mark.parametrize("field,value,message", [
+    ("lm_lean", 1.0, "joint lm-lean must be below 1"), ("depth_lean", -0.1, "joint depth-lean must be"),
     ("lms_scale", -1.0, "joint lms-scale must be"), ("w_exp", -0.5, "joint w-exp must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
