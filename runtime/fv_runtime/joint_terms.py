@@ -26,7 +26,7 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
                    photometric: bool = True, w_shape: float | None = None, w_tex: float | None = None,
                    lm_weights: Sequence[np.ndarray] | None = None, lms_scale: float = 1.0,
                    data_weights: Sequence[float] | None = None, w_exp: float | None = None,
-                   w_light2: float = 0.0, pipeline: bool = True
+                   w_light2: float = 0.0, pipeline: bool = True, depth_scale: float = 1.0
                    ) -> tuple[float, dict[str, np.ndarray], list[dict[str, np.ndarray]], list[float]]:
     """The summed loss of ``views`` and its gradients, from the bundle's single-view graphs.
 
@@ -47,6 +47,7 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
             config's; each view has its own expression, so it is not shared out).
         w_light2: with ``photometric``, ``w_light2 |light_k[band 2]|^2`` is added to every view's
             loss (:data:`LIGHT_BAND2`; computed here, not in the graph).
+        depth_scale: multiplies the depth term's weight of every view (on top of ``lms_scale``).
         pipeline: with ``photometric`` and several views, rasterize the next view's mesh in the
             process's raster thread (:func:`fv_runtime.raster.raster_thread`) while this view's
             graph runs; the same numbers as one view after the other (tested).
@@ -82,8 +83,8 @@ def joint_gradient(fitter: Fitter, views: Sequence[PhotoView], shared: dict[str,
         if w_exp is not None:
             feeds["w_exp"] = np.asarray(w_exp, np.float32)
         scale = 1.0 if data_weights is None else float(data_weights[k])
-        for name in ("w_lms", "w_depth"):
-            feeds[name] = np.asarray(feeds[name] * (lms_scale * scale), np.float32)
+        for name, extra in (("w_lms", 1.0), ("w_depth", depth_scale)):
+            feeds[name] = np.asarray(feeds[name] * (lms_scale * scale * extra), np.float32)
         if photometric:
             feeds["w_photo"] = np.asarray(feeds["w_photo"] * scale, np.float32)
         if lm_weights is not None:

@@ -14,8 +14,9 @@ pose and light per photo:
 The joint stage starts from the mean of the per-photo coefficients. Averaging alone does not
 help much (the detector's error is largely the same in every photo of one person); the joint
 stage adds the photometric term of every view, whose covered pixels and shading change with each
-view's pose, with the landmark terms down-weighted (``lms_scale``) and the pixels taken a little
-past the detected face outline (``mask_grow``); an occluding-contour term
+view's pose, with the landmark terms down-weighted (``lms_scale``), their depths left out
+(``depth_scale``) and the pixels taken a little past the detected face outline (``mask_grow``);
+an occluding-contour term
 (:mod:`fv_runtime.contour`) is an option. A photo that cannot be read or has no face is reported and left out.
 The per-view terms of the joint stage (the summed loss and its gradients, the grown outline, the
 oval weights, the least-squares light) are in :mod:`fv_runtime.joint_terms`.
@@ -109,6 +110,11 @@ class JointConfig:
             phase-1 expression and pose (:func:`~fv_runtime.joint_terms.debiased_targets`).
             The detector's measured lean (benchmarks/landmark_lean.py) is 0.27 and 0.63; taking
             it out was measured without a gain (docs/multi_view.md).
+        depth_scale: multiplies the landmarks' depth term in every view (on top of
+            ``lms_scale``). 0 by default: MediaPipe's depths lean toward the mean face's by 0.63
+            of a face's offset (benchmarks/landmark_lean.py), and the views' 2-D landmarks under
+            different poses constrain the depth themselves; chosen on 15 tuning people (seeds
+            9100-9108, 9200-9205; docs/multi_view.md).
         render_size, max_pixels: the photometric joint stage's crop side and pixel budget
             (``None``: the fit config's); the landmark weights are scaled by the square of the
             fit's crop side over this one (landmark errors are in crop pixels).
@@ -133,6 +139,7 @@ class JointConfig:
     light_solve_every: int = 0
     lm_lean: float = 0.0
     depth_lean: float = 0.0
+    depth_scale: float = 0.0
     render_size: int | None = None
     max_pixels: int | None = None
 
@@ -154,7 +161,7 @@ class JointConfig:
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not low <= v <= high):
                 raise ConfigError(f"joint {name.replace('_', '-')} must be an integer in [{low}, {high}], got {v!r}")
         for name in ("w_shape", "w_tex", "w_exp", "lr_scale", "lms_scale", "lms_final", "oval_falloff", "oval_scale", "mask_grow",
-                     "w_contour", "w_light2", "lm_lean", "depth_lean"):
+                     "w_contour", "w_light2", "lm_lean", "depth_lean", "depth_scale"):
             v = getattr(self, name)
             if v is None and name in ("w_shape", "w_tex", "w_exp", "lms_final"):
                 continue
@@ -346,7 +353,7 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
                                [{name: params[f"{name}/{k}"] for name in own_names} for k in range(len(views))],
                                [np.random.default_rng(fitter.config.seed + k) for k in range(len(views))],
                                photometric, config.w_shape, config.w_tex, lm_weights, lms_scale,
-                               w_exp=config.w_exp, w_light2=config.w_light2)[3]
+                               w_exp=config.w_exp, w_light2=config.w_light2, depth_scale=config.depth_scale)[3]
         losses = np.asarray(start, np.float64)
         data_weights = np.minimum(1.0, np.median(losses) / np.maximum(losses, 1e-12)).tolist()
     lr_table = fitter._lr(("shape", "exp", "tex", "pose", "light"))
@@ -375,7 +382,8 @@ def joint_stage(fitter: Fitter, views: Sequence[PhotoView], bases: Sequence[dict
         own = [{name: p[f"{name}/{k}"] for name in own_names} for k in range(len(views))]
         loss, g_shared, g_views, losses = joint_gradient(runner, views, shared, own, rngs, photometric,
                                                          config.w_shape, config.w_tex, lm_weights, scale_at(it),
-                                                         data_weights, config.w_exp, config.w_light2)
+                                                         data_weights, config.w_exp, config.w_light2,
+                                                         depth_scale=config.depth_scale)
         grads = dict(g_shared)
         for k, g in enumerate(g_views):
             grads.update({f"{name}/{k}": v for name, v in g.items()})

@@ -183,10 +183,12 @@ def test_the_joint_fit_lowers_the_summed_loss_and_leaves_out_a_photo_without_a_f
     start_shared = {k: np.mean([b[k] for b in bases], 0).astype(np.float32) for k in ("shape", "tex")}
     grown = [dataclasses.replace(v, face_mask=grown_face_mask(v, joint.mask_grow)) for v in views]
     start = joint_gradient(fitter, grown, start_shared, [{k: b[k] for k in ("exp", "pose", "light")} for b in bases],
-                           w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale)[0]
+                           w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale,
+                           depth_scale=joint.depth_scale)[0]
     end = joint_gradient(fitter, grown, {"shape": result.shape, "tex": result.tex},
                          [{k: f.params[k] for k in ("exp", "pose", "light")} for f in result.fitted],
-                         w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale)[0]
+                         w_shape=joint.w_shape, w_tex=joint.w_tex, lms_scale=joint.lms_scale,
+                         depth_scale=joint.depth_scale)[0]
     assert np.isclose(start, result.report.joint.loss_start, rtol=1e-4)
     assert end < 0.9 * start, (start, end)
     assert np.isclose(end, result.report.joint.loss_end, rtol=1e-4)
@@ -384,6 +386,17 @@ def test_lms_final_moves_the_landmark_scale_linearly_over_the_stage(fitter, view
         JointConfig(lms_final=-0.1)
 
 
+def test_depth_scale_weighs_the_depth_term_of_every_view_alone(fitter, views):
+    assert JointConfig().depth_scale == 0.0  # the default leaves MediaPipe's depths out
+    plain = _recorded_joint_stage(fitter, views[:2], JointConfig(iterations=1, mask_grow=0.0, depth_scale=1.0))
+    scaled = _recorded_joint_stage(fitter, views[:2], JointConfig(iterations=1, mask_grow=0.0, depth_scale=0.25))
+    assert len(plain.calls) == len(scaled.calls) == 2
+    for (_, a), (_, b) in zip(plain.calls, scaled.calls):
+        np.testing.assert_allclose(b["w_depth"], 0.25 * a["w_depth"], rtol=1e-6)
+        np.testing.assert_array_equal(b["w_lms"], a["w_lms"])
+        assert float(a["w_depth"]) > 0
+
+
 def test_debiased_targets_undo_a_lean_toward_the_mean_face(fitter, views, rng):
     view = views[0]
     exp = (0.3 * rng.standard_normal(fitter.model.dims["exp"])).astype(np.float32)
@@ -417,6 +430,7 @@ def test_lm_lean_corrects_every_views_targets_at_its_start(fitter, views):
 
 @pytest.mark.parametrize("field,value,message", [
     ("lm_lean", 1.0, "joint lm-lean must be below 1"), ("depth_lean", -0.1, "joint depth-lean must be"),
+    ("depth_scale", -1.0, "joint depth-scale must be"),
     ("lms_scale", -1.0, "joint lms-scale must be"), ("w_exp", -0.5, "joint w-exp must be"), ("w_contour", -0.1, "joint w-contour must be"), ("oval_falloff", float("nan"), "joint oval-falloff must be"),
     ("robust_views", 1, "joint robust-views must be true or false"), ("mask_grow", "x", "joint mask-grow must be"),
     ("render_size", 16, r"joint render-size must be an integer in \[32, 2048\]"),
