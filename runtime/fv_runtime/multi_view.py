@@ -16,8 +16,8 @@ help much (the detector's error is largely the same in every photo of one person
 stage adds the photometric term of every view, whose covered pixels and shading change with each
 view's pose, with the landmark terms down-weighted (``lms_scale``), their depths left out
 (``depth_scale``) and the pixels taken a little past the detected face outline (``mask_grow``);
-an occluding-contour term
-(:mod:`fv_runtime.contour`) is an option. A photo that cannot be read or has no face is reported and left out.
+an occluding-contour term (:mod:`fv_runtime.contour`) is an option. A photo that cannot be read
+or has no face is reported and left out.
 The per-view terms of the joint stage (the summed loss and its gradients, the grown outline, the
 oval weights, the least-squares light) are in :mod:`fv_runtime.joint_terms`.
 """
