@@ -17,12 +17,19 @@ def test_bounded_least_squares_matches_scipy(rng):
         k = int(rng.integers(3, 40))
         a = rng.normal(size=(k + int(rng.integers(0, 20)), k)) @ np.diag(rng.uniform(0.05, 3, k))
         b = rng.normal(size=len(a)) * rng.uniform(0.5, 4)
-        want = optimize.lsq_linear(a, b, bounds=(0, 1), method="bvls", tol=1e-14).x
+        cost = lambda w: float(np.sum((a @ w - b) ** 2))  # noqa: E731
+        # scipy's BVLS can stop short of the optimum on ill-conditioned square problems (seed
+        # 859744499: a variable left at its lower bound with a negative gradient), so the
+        # reference is the better of its two methods
+        want = min((optimize.lsq_linear(a, b, bounds=(0, 1), method=m, tol=1e-14).x for m in ("bvls", "trf")), key=cost)
         got = bounded_least_squares(a.T @ a, a.T @ b)
         assert got.min() >= 0 and got.max() <= 1
-        cost = lambda w: float(np.sum((a @ w - b) ** 2))  # noqa: E731
         assert cost(got) <= cost(want) * (1 + 1e-9) + 1e-12
         np.testing.assert_allclose(got, want, atol=1e-6)
+        # the optimality conditions themselves: no descent into the box at the bounds, none inside
+        g = a.T @ (a @ got - b)
+        violation = np.where(got <= 0, np.maximum(-g, 0), np.where(got >= 1, np.maximum(g, 0), np.abs(g)))
+        assert violation.max() <= 1e-9 * (np.abs(a.T @ b).max() + 1)
 
 
 def test_bounded_least_squares_reaches_both_bounds_from_inside(rng):
