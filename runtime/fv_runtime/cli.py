@@ -92,7 +92,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--same-person", action="store_true",
                    help="the photos show one person: fit one identity to all of them (OUT/identity/; docs/multi_view.md)")
     p.add_argument("--joint-iterations", type=int, default=None, metavar="N",
-                   help="with --same-person: Adam steps of the joint stage (default 60)")
+                   help="with --same-person: Adam steps of the joint stage (default 200)")
     defaults = FitConfig()
     for name, (kind, metavar, text) in FIT_OPTIONS.items():
         default = getattr(defaults, name)

@@ -60,11 +60,12 @@ class JointConfig:
         photometric: the photometric term of every view (``fit_photo``); ``False`` fits the
             landmarks alone (``fit_landmarks``; ``tex`` and the lights stay at their phase-1 values).
         w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
-            takes the fit config's. The default ``w_shape`` (0.003, against the single-photo
-            fit's 0.01) and steps were chosen on synthetic people of seeds 9000-9001, the
-            defaults ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102, ``w_tex`` 0.1
-            (the fit's is 0.5) on seeds 9100-9108 and 9200-9205; the benchmarks
-            (benchmarks/multi_view.py, identity_views.py) score none of them (docs/multi_view.md).
+            takes the fit config's. The defaults ``w_shape`` 0.001 (the single-photo fit's is
+            0.01) with 200 steps (since session 25; 0.003 with 60 before), ``w_tex`` 0.1 (the
+            fit's is 0.5) and ``depth_scale`` 0 were chosen on tuning seeds 9100-9108 and
+            9200-9205, ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102; the
+            benchmarks (benchmarks/multi_view.py, identity_views.py) score none of them
+            (docs/multi_view.md).
         w_exp: weight of every view's expression regulariser (``None``: the fit config's).
         w_light2: with ``photometric``, weight of every view's ``|band-2 SH light coefficients|^2``
             (0: none). Measured without a gain (docs/multi_view.md).
@@ -120,9 +121,9 @@ class JointConfig:
             fit's crop side over this one (landmark errors are in crop pixels).
     """
 
-    iterations: int = 60
+    iterations: int = 200
     photometric: bool = True
-    w_shape: float | None = 0.003
+    w_shape: float | None = 0.001
     w_tex: float | None = 0.1
     w_exp: float | None = None
     w_light2: float = 0.0

@@ -108,11 +108,22 @@ def fit_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
     return _joint_keyframe_identity(fitter, keyframes)
 
 
+def keyframe_joint_config():
+    """The joint stage of the keyframes' identity: :class:`~fv_runtime.multi_view.JointConfig`'s
+    defaults with its steps and shape prior of before session 25 (60 steps, ``w_shape`` 0.003).
+    The defaults since (200 steps, 0.001) were chosen on 8 varied photos of a person and cost
+    3.3x the joint stage's time; the tracker's 5 keyframes of one turning head were measured
+    with these (docs/tracking.md)."""
+    from .multi_view import JointConfig
+
+    return JointConfig(iterations=60, w_shape=0.003)
+
+
 def _joint_keyframe_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
     from .multi_view import fit_same_person
 
     joint = fit_same_person(fitter, [k.rgb for k in keyframes], names=[f"frame {k.index}" for k in keyframes],
-                            faces=[k.face for k in keyframes])
+                            config=keyframe_joint_config(), faces=[k.face for k in keyframes])
     used = [(k, r) for k, r in zip(keyframes, joint.per_photo) if isinstance(r, FitResult)]
     key, fitted = used[0]  # the most frontal keyframe that fitted: identity/ is written over its frame
     params = {**fitted.params, "exp": np.zeros_like(fitted.params["exp"])}

@@ -2,6 +2,7 @@
 without the face: the pose followed, when the detector runs, the outputs and the errors."""
 
 import csv
+import dataclasses
 import json
 import logging
 
@@ -9,6 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
+from fv_runtime import multi_view
 from fv_runtime.cli import main
 from fv_runtime.fit_config import FitConfig
 from fv_runtime.fitting import Fitter
@@ -32,14 +34,34 @@ def video(fitter):
     return make_video(fitter.model, N_FRAMES, SIZE, seed=3, blank=BLANK, yaw_amplitude=30)
 
 
+JOINT_CONFIGS = []  # the joint stages' configs of the tracked fixture's keyframe identity
+
+
 @pytest.fixture(scope="module")
 def tracked(video, tmp_path_factory):
     """The video as an mp4, tracked by the command line with the default smoothing."""
     root = tmp_path_factory.mktemp("track")
     write_video(video, root / "clip.mp4")
-    assert main(["track", str(root / "clip.mp4"), "-o", str(root / "out"), *FAST]) == 0
+    real = multi_view.fit_same_person
+
+    def recording(*args, **kwargs):
+        JOINT_CONFIGS.append(kwargs.get("config"))
+        return real(*args, **kwargs)
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(multi_view, "fit_same_person", recording)
+        assert main(["track", str(root / "clip.mp4"), "-o", str(root / "out"), *FAST]) == 0
     records = [json.loads(line) for line in (root / "out" / "params.jsonl").read_text().splitlines()]
     return root / "out", records
+
+
+def test_the_keyframe_identity_keeps_its_own_joint_steps_and_shape_prior(tracked):
+    # the keyframes were fitted jointly, with the tracker's setting, not the --same-person default
+    assert len(JOINT_CONFIGS) == 1
+    config = JOINT_CONFIGS[0]
+    assert (config.iterations, config.w_shape) == (60, 0.003)
+    assert (multi_view.JointConfig().iterations, multi_view.JointConfig().w_shape) == (200, 0.001)
+    assert dataclasses.replace(config, iterations=200, w_shape=0.001) == multi_view.JointConfig()
 
 
 def test_the_fitted_yaw_follows_the_truth(video, tracked):
