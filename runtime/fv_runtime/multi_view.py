@@ -61,9 +61,9 @@ class JointConfig:
             landmarks alone (``fit_landmarks``; ``tex`` and the lights stay at their phase-1 values).
         w_shape, w_tex: weights of the regularisers, counted once for all the views; ``None``
             takes the fit config's. The defaults ``w_shape`` 0.001 (the single-photo fit's is
-            0.01) with 200 steps (since session 25; 0.003 with 60 before), ``w_tex`` 0.1 (the
-            fit's is 0.5) and ``depth_scale`` 0 were chosen on tuning seeds 9100-9108 and
-            9200-9205, ``lms_scale`` 0.3 and ``mask_grow`` 0.15 on seeds 9100-9102; the
+            0.01) with 200 steps (since session 25; 0.003 with 60 before) and ``w_tex`` 0.1 (the
+            fit's is 0.5) were chosen on tuning seeds 9100-9108 and 9200-9205, ``lms_scale`` 0.3
+            and ``mask_grow`` 0.15 on seeds 9100-9102; the
             benchmarks (benchmarks/multi_view.py, identity_views.py) score none of them
             (docs/multi_view.md).
         w_exp: weight of every view's expression regulariser (``None``: the fit config's).

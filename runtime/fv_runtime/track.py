@@ -111,8 +111,8 @@ def fit_identity(fitter: Fitter, keyframes: list[Keyframe]) -> Identity:
 def keyframe_joint_config():
     """The joint stage of the keyframes' identity: :class:`~fv_runtime.multi_view.JointConfig`'s
     defaults with its steps and shape prior of before session 25 (60 steps, ``w_shape`` 0.003).
-    The defaults since (200 steps, 0.001) were chosen on 8 varied photos of a person and cost
-    3.3x the joint stage's time; the tracker's 5 keyframes of one turning head were measured
+    The defaults since (200 steps, 0.001) were chosen on 8 varied photos of a person and take
+    about 3x the joint stage's time; the tracker's 5 keyframes of one turning head were measured
     with these (docs/tracking.md)."""
     from .multi_view import JointConfig
 
