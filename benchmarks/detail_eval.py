@@ -31,7 +31,8 @@ phases the bundle has) and scored after each phase:
 (``fv-train detail --normal-discriminator no``); its phase-2 and phase-3 rows are added.
 ``--split train`` fits training identities instead (for choosing settings without the held-out
 faces), ``--set NAME=VALUE`` changes a :class:`~fv_runtime.FitConfig` setting of every fit,
-``--variant NAME=VALUE,...`` adds the rows of the main bundle fitted with other settings.
+``--variant NAME=VALUE,...`` adds the rows of the main bundle fitted with other settings (with
+its own base row where they change phase 1).
 Not a test.
 """
 
@@ -237,14 +238,17 @@ def main(argv: list[str] | None = None) -> int:
     for name, index in tests:
         for e in expressions:
             face = held_out_face(prior, cfg, args.data, layout, mean_geometry, name, index, e, args.seed, args.size)
-            record = {"identity": name, "expression": e, "rows": {}}
+            record, main_base = {"identity": name, "expression": e, "rows": {}}, None
             for prefix, fitter in fitters.items():
                 try:
                     result = fitter.fit_image(face["image"])[0]
                 except Exception as exc:  # noqa: BLE001 - report each failure and go on
                     record["rows"][prefix + "failure"] = f"{type(exc).__name__}: {exc}"
                     continue
-                rows = score(result, face, layout, region, fitter.model.triangles, skip_base=bool(prefix))
+                # a variant's or the ablation's base row only where its phase 1 differs from the main one's
+                same_base = main_base is not None and np.array_equal(result.vertices, main_base)
+                main_base = result.vertices if not prefix else main_base
+                rows = score(result, face, layout, region, fitter.model.triangles, skip_base=same_base)
                 record["rows"].update({prefix + k: v for k, v in rows.items()})
             records.append(record)
             print(f"{name} exp {e}: " + ", ".join(f"{k} {v['mean_mm']:.3f} mm {v['normal_deg']:.2f} deg"
