@@ -4,6 +4,7 @@
                                      [--n 6] [--expressions 0,4,9] [--size 512] [--seed 3000]
                                      [--ict DIR] [--out results.json] [--split test|train]
                                      [--set NAME=VALUE ...] [--variant NAME=VALUE,... ...]
+                                     [--same-person K]
 
 The faces are the test identities of a detail data folder (``fv-train detail-data``: the
 detailed set's people beyond the training ones), in the chosen expressions, with their ground
@@ -26,6 +27,10 @@ phases the bundle has) and scored after each phase:
   correlation, the same of their high-passes, the angle between the normal maps of the fit's
   base carrying either, and the fitted detail's own RMS. The base row has no detail: its errors
   are the truth's detail's size.
+
+``--same-person K``: also fit each face with K - 1 more renders of the same person and expression
+(other poses, lights and backgrounds) through :func:`fv_runtime.multi_view.fit_same_person`, and
+score the first photo's fit (rows ``K photos: ``): the phases over an identity from K photos.
 
 ``--ablation DIR``: a bundle whose detail model was trained without the normal discriminator
 (``fv-train detail --normal-discriminator no``); its phase-2 and phase-3 rows are added.
@@ -51,7 +56,7 @@ import numpy as np
 import onnxruntime as ort
 
 import fv_runtime
-from fv_runtime import FitConfig, Fitter
+from fv_runtime import FitConfig, Fitter, multi_view
 from fv_runtime.bundle import load_bundle
 from fv_runtime.config import ConfigError
 from fv_runtime.detail_model import DetailModel
@@ -208,7 +213,11 @@ def main(argv: list[str] | None = None) -> int:
                         help="a FitConfig setting for every bundle's fits (repeatable)")
     parser.add_argument("--variant", action="append", default=[], metavar="NAME=VALUE[,NAME=VALUE]",
                         help="also fit with the main bundle and these settings; its phase rows are added (repeatable)")
+    parser.add_argument("--same-person", type=int, default=1, metavar="K",
+                        help="also fit K renders of each face's person together and score the first (default 1: no)")
     args = parser.parse_args(argv)
+    if args.same_person < 1:
+        parser.error("--same-person must be at least 1")
     logging.basicConfig(level=logging.WARNING, format="%(message)s")
 
     manifest = json.loads((args.data / MANIFEST).read_text())
@@ -250,6 +259,19 @@ def main(argv: list[str] | None = None) -> int:
                 main_base = result.vertices if not prefix else main_base
                 rows = score(result, face, layout, region, fitter.model.triangles, skip_base=same_base)
                 record["rows"].update({prefix + k: v for k, v in rows.items()})
+            if args.same_person > 1:
+                prefix = f"{args.same_person} photos: "
+                others = [held_out_face(prior, cfg, args.data, layout, mean_geometry, name, index, e, args.seed + k,
+                                        args.size)["image"] for k in range(1, args.same_person)]
+                try:
+                    first = multi_view.fit_same_person(base, [face["image"]] + others).per_photo[0]
+                except Exception as exc:  # noqa: BLE001 - report each failure and go on
+                    first = multi_view.PhotoFailure(face["image"].name, f"{type(exc).__name__}: {exc}")
+                if isinstance(first, multi_view.PhotoFailure):
+                    record["rows"][prefix + "failure"] = first.message
+                else:
+                    rows = score(first, face, layout, region, base.model.triangles)
+                    record["rows"].update({prefix + k: v for k, v in rows.items()})
             records.append(record)
             print(f"{name} exp {e}: " + ", ".join(f"{k} {v['mean_mm']:.3f} mm {v['normal_deg']:.2f} deg"
                                                  for k, v in record["rows"].items() if isinstance(v, dict)), flush=True)
